@@ -1,0 +1,52 @@
+//! `stageact-policy`: run a StageACT (stage-conditioned ACT) ONNX policy, raw inputs to raw
+//! actions, with tract.
+//!
+//! The crate owns the model side of the console and nothing else (no async runtime, no network,
+//! no GPU):
+//!
+//! - [`contract`]: the `stageact.*` metadata an export carries (dims, names, image and
+//!   normalisation stats), read from ONNX `metadata_props` or a sidecar `<model>.json`, and
+//!   validated against the graph;
+//! - [`norm`]: the normalisation formulas, exactly as the PyTorch side applies them;
+//! - [`preprocess`]: camera frame (u8 RGB/BGR, any size) → normalised NCHW tensor;
+//! - [`runner`]: loading with tract (concrete shapes, optimised, planned once, state reused) and
+//!   [`Policy::run`];
+//! - [`scheduler`]: [`ActionScheduler`], temporal ensembling or chunked execution with latency
+//!   alignment and stage-change flushes.
+//!
+//! ```no_run
+//! use stageact_policy::{Frame, LoadOptions, Observation, Policy};
+//! # fn main() -> Result<(), stageact_policy::PolicyError> {
+//! let mut policy = Policy::load("policy/models/stageact_tiny.onnx".as_ref(), &LoadOptions::default())?;
+//! let frame = vec![0u8; 480 * 640 * 3];
+//! let qpos = vec![0.0f32; policy.contract().state_dim];
+//! let mut stage = vec![0.0f32; policy.contract().num_stages];
+//! policy.contract().one_hot(0, &mut stage);
+//! let chunk = policy.run(&Observation { frame: Frame::rgb(&frame, 640, 480), qpos: &qpos, stage: &stage })?;
+//! assert_eq!(chunk.len(), 100 * 32);
+//! # Ok(()) }
+//! ```
+
+#![warn(missing_docs)]
+
+pub mod contract;
+pub mod error;
+pub mod norm;
+pub mod preprocess;
+pub mod runner;
+pub mod scheduler;
+
+pub use contract::{ColorOrder, Contract, ImageSpec, ResizeFilter};
+pub use error::{PolicyError, Result};
+pub use norm::Norm;
+pub use preprocess::{Frame, ImagePreprocessor};
+pub use runner::{LoadOptions, ModelFile, Observation, Policy, Sidecar};
+pub use scheduler::{ActionScheduler, Inserted, Mode, SchedulerConfig, SchedulerStats, StageChange, Ticket};
+
+/// The bundled default model, relative to the repository root.
+pub const BUNDLED_MODEL: &str = "policy/models/stageact_tiny.onnx";
+
+/// Absolute path of the bundled models directory in this source tree.
+pub fn models_dir() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models")
+}

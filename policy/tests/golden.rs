@@ -1,0 +1,243 @@
+//! Golden tests: tract raw → raw against the PyTorch pipeline, and the contract's refusals.
+//!
+//! The models and vectors in `policy/models/` come from `policy/train/export_reference.py`.
+
+use std::path::{Path, PathBuf};
+
+use stageact_policy::{
+    ColorOrder, Frame, ImagePreprocessor, LoadOptions, ModelFile, Observation, Policy, PolicyError, Sidecar, models_dir,
+};
+
+fn model(name: &str) -> PathBuf {
+    models_dir().join(name)
+}
+
+fn read_png(path: &Path) -> (Vec<u8>, usize, usize) {
+    let img = image::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).to_rgb8();
+    let (w, h) = img.dimensions();
+    (img.into_raw(), w as usize, h as usize)
+}
+
+/// Runs every case of `<stem>.golden.json` through tract and compares the raw chunk.
+fn check_golden(stem: &str, threads: usize) {
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(model(&format!("{stem}.golden.json"))).unwrap()).unwrap();
+    let tol = doc["tolerance_abs"].as_f64().unwrap() as f32;
+    assert!(tol <= 1e-4);
+    let mut policy = Policy::load(&model(&format!("{stem}.onnx")), &LoadOptions { threads, sidecar: Sidecar::Ignore }).unwrap();
+    let (chunk, dims) = (policy.contract().chunk_size, policy.contract().action_dim);
+    for (ci, case) in doc["cases"].as_array().unwrap().iter().enumerate() {
+        policy.reset();
+        let qpos: Vec<Vec<f32>> = serde_json::from_value(case["qpos"].clone()).unwrap();
+        let stage: Vec<f32> = serde_json::from_value(case["stage"].clone()).unwrap_or_default();
+        let pngs: Vec<String> = serde_json::from_value(case["images_png"].clone()).unwrap();
+        assert_eq!(pngs.len(), qpos.len());
+        let mut result = Vec::new();
+        for (png, q) in pngs.iter().zip(&qpos) {
+            let (rgb, w, h) = read_png(&model(png));
+            result = policy.run(&Observation { frame: Frame::rgb(&rgb, w, h), qpos: q, stage: &stage }).unwrap().to_vec();
+        }
+        let want: Vec<Vec<f32>> = serde_json::from_value(case["actions"].clone()).unwrap();
+        assert_eq!(want.len(), chunk);
+        let mut worst = 0.0f32;
+        for (step, row) in want.iter().enumerate() {
+            assert_eq!(row.len(), dims);
+            for (j, w) in row.iter().enumerate() {
+                worst = worst.max((result[step * dims + j] - w).abs());
+            }
+        }
+        assert!(worst <= tol, "{stem} case {ci} ({threads} threads): max abs error {worst:e} > {tol:e}");
+        eprintln!("{stem} case {ci} ({threads} threads): max abs error {worst:e}");
+    }
+}
+
+#[test]
+fn stage_model_matches_pytorch_raw_to_raw() {
+    check_golden("stageact_tiny", 1);
+}
+
+#[test]
+fn stage_model_matches_pytorch_with_two_threads() {
+    check_golden("stageact_tiny", 2);
+}
+
+#[test]
+fn baseline_model_without_stage_input_matches_pytorch() {
+    check_golden("act_tiny", 1);
+    let policy = Policy::load(&model("act_tiny.onnx"), &LoadOptions::default()).unwrap();
+    assert_eq!(policy.contract().num_stages, 0);
+}
+
+#[test]
+fn history_model_matches_pytorch() {
+    check_golden("stageact_hist2", 1);
+}
+
+#[test]
+fn bgr_frames_give_the_same_chunk_as_rgb() {
+    let mut policy = Policy::load(&model("stageact_tiny.onnx"), &LoadOptions::default()).unwrap();
+    let (rgb, w, h) = read_png(&model("stageact_tiny.golden.0.png"));
+    let bgr: Vec<u8> = rgb.chunks(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
+    let qpos = vec![0.1; 29];
+    let stage = [0.0, 1.0, 0.0, 0.0, 0.0];
+    let a = policy.run(&Observation { frame: Frame::rgb(&rgb, w, h), qpos: &qpos, stage: &stage }).unwrap().to_vec();
+    let frame = Frame { data: &bgr, width: w, height: h, order: ColorOrder::Bgr };
+    let b = policy.run(&Observation { frame, qpos: &qpos, stage: &stage }).unwrap().to_vec();
+    assert_eq!(a, b);
+}
+
+#[test]
+fn stage_input_changes_the_chunk() {
+    let mut policy = Policy::load(&model("stageact_tiny.onnx"), &LoadOptions::default()).unwrap();
+    let (rgb, w, h) = read_png(&model("stageact_tiny.golden.0.png"));
+    let qpos = vec![0.0; 29];
+    let mut outs = Vec::new();
+    for s in 0..5 {
+        let mut stage = [0.0; 5];
+        policy.contract().one_hot(s, &mut stage);
+        outs.push(policy.run(&Observation { frame: Frame::rgb(&rgb, w, h), qpos: &qpos, stage: &stage }).unwrap().to_vec());
+    }
+    for i in 1..5 {
+        assert_ne!(outs[0], outs[i], "stage S{} gave the same chunk as S1", i + 1);
+    }
+}
+
+#[test]
+fn resize_matches_pil_bilinear() {
+    let (big, w, h) = read_png(&model("resize.golden.480x640.png"));
+    let (pil, sw, sh) = read_png(&model("resize.golden.120x160.png"));
+    let policy = Policy::load(&model("stageact_tiny.onnx"), &LoadOptions::default()).unwrap();
+    let spec = policy.contract().image.clone();
+    assert_eq!((spec.width, spec.height), (sw, sh));
+    let mut pre = ImagePreprocessor::new(&spec);
+    let ours = pre.resize(&Frame::rgb(&big, w, h)).unwrap().to_vec();
+    let diffs: Vec<i32> = ours.iter().zip(&pil).map(|(a, b)| (*a as i32 - *b as i32).abs()).collect();
+    let max = *diffs.iter().max().unwrap();
+    let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
+    eprintln!("resize vs PIL: max |diff| {max}, mean {mean:.4}");
+    // Not bit-exact: fast_image_resize's fixed-point rounding differs from PIL's by one level on
+    // some pixels (about 13 % on this frame, measured). Exact parity needs frames at model size.
+    assert!(max <= 1, "max |diff| {max}");
+    assert!(mean < 0.2, "mean |diff| {mean}");
+}
+
+#[test]
+fn a_full_size_frame_runs_through_the_resize_path() {
+    let mut policy = Policy::load(&model("stageact_tiny.onnx"), &LoadOptions::default()).unwrap();
+    let (big, w, h) = read_png(&model("resize.golden.480x640.png"));
+    let chunk = policy.run(&Observation { frame: Frame::rgb(&big, w, h), qpos: &[0.0; 29], stage: &[1.0, 0.0, 0.0, 0.0, 0.0] }).unwrap();
+    assert_eq!(chunk.len(), 100 * 32);
+}
+
+#[test]
+fn nan_model_reports_the_non_finite_output_by_name() {
+    let mut policy = Policy::load(&model("stageact_nan.onnx"), &LoadOptions::default()).unwrap();
+    let frame = vec![100u8; 120 * 160 * 3];
+    let obs = |stage| Observation { frame: Frame::rgb(&frame, 160, 120), qpos: &[0.0; 29], stage };
+    assert!(policy.run(&obs(&[1.0, 0.0, 0.0, 0.0, 0.0])).is_ok(), "finite under S1");
+    let err = policy.run(&obs(&[0.0, 0.0, 0.0, 0.0, 1.0])).unwrap_err();
+    assert!(matches!(err, PolicyError::NonFinite { step: 0, index: 0, .. }), "{err}");
+    let msg = err.to_string();
+    assert!(msg.starts_with("output `actions` is not finite: NaN at step 0, action `left_shoulder_pitch` (index 0)"), "{msg}");
+}
+
+#[test]
+fn wrong_shape_model_names_the_tensor() {
+    let err = ModelFile::open(&model("broken_qpos28.onnx"), &Sidecar::Ignore).unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(&err, PolicyError::Tensor { tensor, .. } if tensor == "qpos"), "{msg}");
+    assert!(msg.starts_with("input `qpos`: expected f32 [1, 29], found [1, 28]; model "), "{msg}");
+    assert!(msg.ends_with("broken_qpos28.onnx"), "{msg}");
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("stageact-policy-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn sidecar_overrides_metadata_and_a_wrong_dimension_is_named() {
+    let dir = temp_dir("sidecar");
+    let onnx = dir.join("m.onnx");
+    std::fs::copy(model("stageact_tiny.onnx"), &onnx).unwrap();
+
+    // A sidecar that changes stats is applied.
+    let stats = serde_json::json!({"stageact.norm.stage": {"mode": "mean_std", "mean": [0.2, 0.2, 0.2, 0.2, 0.2], "std": [0.4, 0.4, 0.4, 0.4, 0.4], "eps": 0.0}});
+    std::fs::write(dir.join("m.json"), stats.to_string()).unwrap();
+    let file = ModelFile::open(&onnx, &Sidecar::Auto).unwrap();
+    assert_eq!(file.contract.norm_stage.mode(), "mean_std");
+    assert_eq!(file.sidecar.as_deref(), Some(dir.join("m.json").as_path()));
+
+    // A sidecar claiming a state of 30 joints no longer fits the names or the graph.
+    std::fs::write(dir.join("m.json"), r#"{"stageact.state_dim": "30"}"#).unwrap();
+    let msg = ModelFile::open(&onnx, &Sidecar::Auto).unwrap_err().to_string();
+    assert!(msg.starts_with("metadata key `stageact.state_names`: expected 30 names, found 29 names"), "{msg}");
+
+    std::fs::write(dir.join("m.json"), r#"{"stageact.chunk_size": 50}"#).unwrap();
+    let msg = ModelFile::open(&onnx, &Sidecar::Auto).unwrap_err().to_string();
+    assert!(msg.starts_with("output `actions`: expected f32 [1, 50, 32], found [1, 100, 32]"), "{msg}");
+
+    std::fs::write(dir.join("m.json"), r#"{"stageact.norm.qpos": {"mode": "mean_std", "mean": [0.0], "std": [1.0]}}"#).unwrap();
+    let msg = ModelFile::open(&onnx, &Sidecar::Auto).unwrap_err().to_string();
+    assert!(msg.starts_with(&format!(
+        "metadata key `stageact.norm.qpos.mean` (from sidecar {}): expected 29 values, found 1 values",
+        dir.join("m.json").display()
+    )), "{msg}");
+
+    std::fs::write(dir.join("m.json"), r#"{"state_dim": 29}"#).unwrap();
+    let msg = ModelFile::open(&onnx, &Sidecar::Auto).unwrap_err().to_string();
+    assert!(msg.contains("key `state_dim` does not start with `stageact.`"), "{msg}");
+
+    // Ignoring the sidecar restores the file's own metadata.
+    assert!(ModelFile::open(&onnx, &Sidecar::Ignore).is_ok());
+}
+
+#[test]
+fn corrupt_file_and_missing_metadata_are_refused() {
+    let dir = temp_dir("corrupt");
+    let corrupt = dir.join("corrupt.onnx");
+    let mut bytes = std::fs::read(model("act_tiny.onnx")).unwrap();
+    bytes.truncate(bytes.len() / 3);
+    std::fs::write(&corrupt, &bytes).unwrap();
+    let err = ModelFile::open(&corrupt, &Sidecar::Ignore).unwrap_err();
+    assert!(matches!(err, PolicyError::Onnx { .. }), "{err}");
+
+    let junk = dir.join("junk.onnx");
+    std::fs::write(&junk, b"this is not a protobuf at all \xff\xff\xff").unwrap();
+    assert!(ModelFile::open(&junk, &Sidecar::Ignore).is_err());
+
+    let missing = ModelFile::open(&dir.join("absent.onnx"), &Sidecar::Ignore).unwrap_err();
+    assert!(missing.to_string().starts_with("failed to read model: "), "{missing}");
+}
+
+#[test]
+fn history_input_is_validated_against_stageact_history() {
+    let dir = temp_dir("history");
+    let onnx = dir.join("h.onnx");
+    std::fs::copy(model("stageact_hist2.onnx"), &onnx).unwrap();
+    std::fs::write(dir.join("h.json"), r#"{"stageact.history": "3"}"#).unwrap();
+    let msg = ModelFile::open(&onnx, &Sidecar::Auto).unwrap_err().to_string();
+    assert!(msg.starts_with("input `image`: expected f32 [1, 3, 3, 120, 160], found [1, 2, 3, 120, 160]"), "{msg}");
+}
+
+#[test]
+fn observations_of_the_wrong_size_are_refused() {
+    let mut policy = Policy::load(&model("stageact_tiny.onnx"), &LoadOptions::default()).unwrap();
+    let frame = vec![0u8; 120 * 160 * 3];
+    let err = policy
+        .run(&Observation { frame: Frame::rgb(&frame, 160, 120), qpos: &[0.0; 28], stage: &[1.0, 0.0, 0.0, 0.0, 0.0] })
+        .unwrap_err();
+    assert_eq!(err.to_string(), "observation `qpos`: expected 29 values, found 28 values");
+    let err = policy
+        .run(&Observation { frame: Frame::rgb(&frame, 160, 120), qpos: &[0.0; 29], stage: &[1.0] })
+        .unwrap_err();
+    assert_eq!(err.to_string(), "observation `stage`: expected 5 values, found 1 values");
+    let mut q = [0.0; 29];
+    q[3] = f32::NAN;
+    let err = policy
+        .run(&Observation { frame: Frame::rgb(&frame, 160, 120), qpos: &q, stage: &[1.0, 0.0, 0.0, 0.0, 0.0] })
+        .unwrap_err();
+    assert_eq!(err.to_string(), "observation `qpos`: expected finite values, found NaN at index 3 (`left_elbow`)");
+}

@@ -1,0 +1,218 @@
+"""Export the reference StageACT models and their golden vectors (a developer step; CI does not run it).
+
+Writes into ``policy/models/``:
+
+* ``stageact_tiny.onnx``       the bundled default: stage input, 120x160 image, chunk 100 x 32
+* ``act_tiny.onnx``            the plain ACT baseline shape (no ``stage`` input, num_stages 0)
+* ``stageact_nan.onnx``        emits NaN for every action while stage S5 is given (fault tests)
+* ``stageact_hist2.onnx``      sees the last 2 observations (the paper's "ACT with history" shape)
+* ``broken_qpos28.onnx``       qpos input is [1, 28] while its metadata says state_dim 29
+* ``<model>.golden.json`` + ``<model>.golden.<i>.png``   raw inputs and the raw expected chunk
+* ``resize.golden.*``          a 480x640 frame and PIL's bilinear resize of it to 120x160
+
+The weights are random (seeded): these models test the runtime, they are not trained policies.
+
+Run (from the repository root, in a venv with ``pip install -r policy/train/requirements.txt``)::
+
+    python policy/train/export_reference.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+from PIL import Image
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from stageact.contract import (  # noqa: E402
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    Norm,
+    Pipeline,
+    Stats,
+    metadata,
+)
+from stageact.model import Config, NanOnStage, StageACT  # noqa: E402
+
+OPSET = 17
+
+
+def make_stats(cfg: Config, rng: np.random.Generator) -> Stats:
+    s, a = cfg.state_dim, cfg.action_dim
+    qpos = Norm("mean_std", mean=rng.uniform(-0.4, 0.4, s).tolist(), std=rng.uniform(0.05, 0.6, s).tolist(), eps=1e-8)
+    act_mean = rng.uniform(-0.4, 0.4, a)
+    act_std = rng.uniform(0.05, 0.6, a)
+    act_mean[-3:] = 0.0
+    act_std[-3:] = [0.3, 0.1, 0.3]
+    action = Norm("mean_std", mean=act_mean.tolist(), std=act_std.tolist(), eps=0.0)
+    return Stats(qpos=qpos, stage=Norm("identity"), action=action, image_mean=IMAGENET_MEAN, image_std=IMAGENET_STD)
+
+
+def randomize(model: torch.nn.Module, seed: int) -> None:
+    """Random weights with some spread, and non-trivial batch-norm statistics."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if p.dim() >= 2:
+                fan_in = p[0].numel()
+                p.copy_(torch.randn(p.shape, generator=g) / np.sqrt(fan_in))
+            elif "norm" in name or name.endswith(".weight"):
+                p.copy_(1.0 + 0.1 * torch.randn(p.shape, generator=g))
+            else:
+                p.copy_(0.1 * torch.randn(p.shape, generator=g))
+        for name, b in model.named_buffers():
+            if name.endswith("running_mean"):
+                b.copy_(0.1 * torch.randn(b.shape, generator=g))
+            elif name.endswith("running_var"):
+                b.copy_(0.5 + torch.rand(b.shape, generator=g))
+
+
+def export(model: torch.nn.Module, cfg: Config, path: Path, props: dict[str, str], qpos_dim: int | None = None) -> None:
+    model.eval()
+    k = cfg.history
+    s = qpos_dim or cfg.state_dim
+    if k == 1:
+        image = torch.zeros(1, 3, cfg.height, cfg.width)
+        qpos = torch.zeros(1, s)
+    else:
+        image = torch.zeros(1, k, 3, cfg.height, cfg.width)
+        qpos = torch.zeros(1, k, s)
+    args: tuple = (image, qpos)
+    names = ["image", "qpos"]
+    if cfg.num_stages > 0:
+        args = args + (torch.zeros(1, cfg.num_stages),)
+        names.append("stage")
+    torch.onnx.export(
+        model,
+        args,
+        str(path),
+        input_names=names,
+        output_names=["actions"],
+        opset_version=OPSET,
+        dynamo=False,
+        do_constant_folding=True,
+    )
+    proto = onnx.load(str(path))
+    onnx.helper.set_model_props(proto, props)
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(path))
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
+
+
+def golden(pipe: Pipeline, cfg: Config, out_dir: Path, stem: str, rng: np.random.Generator, stages: list[int]) -> None:
+    cases = []
+    png_index = 0
+    for stage_ix in stages:
+        images, qposes = [], []
+        for _ in range(cfg.history):
+            # A smooth gradient plus noise: exercises every channel and keeps PNG files small-ish.
+            yy, xx = np.mgrid[0 : cfg.height, 0 : cfg.width]
+            base = np.stack([xx * 255 / cfg.width, yy * 255 / cfg.height, (xx + yy) * 127 / (cfg.width + cfg.height)], -1)
+            img = np.clip(base + rng.normal(0, 25, base.shape), 0, 255).astype(np.uint8)
+            images.append(img)
+            qposes.append(rng.uniform(-1.0, 1.0, cfg.state_dim).astype(np.float32))
+        stage = None
+        if cfg.num_stages > 0:
+            stage = np.zeros(cfg.num_stages, np.float32)
+            stage[stage_ix] = 1.0
+        actions = pipe(images, qposes, stage)
+        png_names = []
+        for img in images:
+            name = f"{stem}.golden.{png_index}.png"
+            Image.fromarray(img, "RGB").save(out_dir / name)
+            png_names.append(name)
+            png_index += 1
+        cases.append(
+            {
+                "images_png": png_names,
+                "color": "RGB",
+                "qpos": [q.tolist() for q in qposes],
+                "stage": None if stage is None else stage.tolist(),
+                "actions": actions.tolist(),
+            }
+        )
+    doc = {
+        "model": f"{stem}.onnx",
+        "what": "raw inputs and the raw action chunk of the PyTorch pipeline (normalise, model, de-normalise)",
+        "torch": torch.__version__,
+        "onnx_opset": OPSET,
+        "tolerance_abs": 1e-4,
+        "cases": cases,
+    }
+    (out_dir / f"{stem}.golden.json").write_text(json.dumps(doc))
+    print(f"wrote {out_dir / (stem + '.golden.json')}")
+
+
+def resize_golden(out_dir: Path, rng: np.random.Generator) -> None:
+    yy, xx = np.mgrid[0:480, 0:640]
+    base = np.stack([xx * 255 / 640, yy * 255 / 480, 128 + 100 * np.sin(xx / 17.0) * np.cos(yy / 23.0)], -1)
+    img = np.clip(base + rng.normal(0, 20, base.shape), 0, 255).astype(np.uint8)
+    Image.fromarray(img, "RGB").save(out_dir / "resize.golden.480x640.png")
+    small = Image.fromarray(img, "RGB").resize((160, 120), Image.Resampling.BILINEAR)
+    small.save(out_dir / "resize.golden.120x160.png")
+    print("wrote resize goldens")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "models")
+    parser.add_argument("--seed", type=int, default=20261213)
+    args = parser.parse_args()
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    source = f"stageact-console reference exporter (random weights), torch {torch.__version__}, opset {OPSET}"
+
+    # The bundled default.
+    cfg = Config()
+    stats = make_stats(cfg, rng)
+    model = StageACT(cfg)
+    randomize(model, args.seed)
+    export(model, cfg, out / "stageact_tiny.onnx", metadata(cfg, stats, source))
+    golden(Pipeline(model, cfg, stats), cfg, out, "stageact_tiny", rng, stages=[0, 3])
+
+    # The non-stage ACT baseline.
+    cfg_b = Config(num_stages=0)
+    stats_b = make_stats(cfg_b, rng)
+    base = StageACT(cfg_b)
+    randomize(base, args.seed + 1)
+    export(base, cfg_b, out / "act_tiny.onnx", metadata(cfg_b, stats_b, source))
+    golden(Pipeline(base, cfg_b, stats_b), cfg_b, out, "act_tiny", rng, stages=[0])
+
+    # NaN while S5 is given; the small width keeps the file small.
+    cfg_n = Config(d_model=32, dim_feedforward=64, backbone_channels=[8, 16, 32, 32], n_encoder_layers=1)
+    stats_n = make_stats(cfg_n, rng)
+    inner = StageACT(cfg_n)
+    randomize(inner, args.seed + 2)
+    nan_props = metadata(cfg_n, stats_n, source, {"stageact.test.nan_on_stage": "S5"})
+    export(NanOnStage(inner, trigger_stage=4), cfg_n, out / "stageact_nan.onnx", nan_props)
+
+    # Two observations of history.
+    cfg_h = Config(d_model=32, dim_feedforward=64, backbone_channels=[8, 16, 32, 32], n_encoder_layers=1, history=2)
+    stats_h = make_stats(cfg_h, rng)
+    hist = StageACT(cfg_h)
+    randomize(hist, args.seed + 3)
+    export(hist, cfg_h, out / "stageact_hist2.onnx", metadata(cfg_h, stats_h, source))
+    golden(Pipeline(hist, cfg_h, stats_h), cfg_h, out, "stageact_hist2", rng, stages=[1])
+
+    # A mislabelled model: its graph takes 28 joints, its metadata claims 29.
+    cfg_x = Config(state_dim=28, d_model=16, dim_feedforward=32, backbone_channels=[4, 8, 8, 16], n_encoder_layers=1, chunk_size=10)
+    stats_x = make_stats(Config(), rng)
+    broken = StageACT(cfg_x)
+    randomize(broken, args.seed + 4)
+    props_x = metadata(Config(chunk_size=10), stats_x, source)
+    export(broken, cfg_x, out / "broken_qpos28.onnx", props_x)
+
+    resize_golden(out, rng)
+
+
+if __name__ == "__main__":
+    main()

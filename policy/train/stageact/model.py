@@ -1,0 +1,157 @@
+"""A small StageACT-shaped network: ACT's inference path with a stage token.
+
+The layout follows ACT (Zhao et al. 2023) at inference time, scaled down so that it runs in a few
+milliseconds on two CPU cores:
+
+* a convolutional backbone turns the normalised image into a feature map; a 1x1 projection and a
+  fixed 2-D sine positional embedding turn it into tokens (ACT uses ResNet18's layer4);
+* the encoder sees ``[latent, qpos, stage?, image tokens...]``; the latent token is the projection
+  of a zero latent (ACT's CVAE at inference), qpos and stage each get a Linear and a learned
+  positional slot (the stage as its own token, as LeRobot's ``environment_state``);
+* one decoder layer (ACT's original code computes seven but uses only the first) runs learned
+  queries, one per action of the chunk, over the encoder memory; a linear head gives the chunk.
+
+Everything the network sees and emits is in *model space*: the runtime (Rust, or ``Pipeline``
+below for the golden vectors) normalises raw inputs and de-normalises the chunk with the stats
+stored in the ONNX metadata.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+
+@dataclass
+class Config:
+    height: int = 120
+    width: int = 160
+    state_dim: int = 29
+    action_dim: int = 32
+    num_stages: int = 5  # 0 builds the plain ACT baseline (no stage input)
+    chunk_size: int = 100
+    d_model: int = 128
+    n_heads: int = 4
+    n_encoder_layers: int = 2
+    dim_feedforward: int = 256
+    backbone_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 128])
+    latent_dim: int = 32
+    history: int = 1  # k > 1: image [1, k, 3, H, W] and qpos [1, k, state_dim], oldest first
+    dropout: float = 0.1
+
+
+def sine_position_2d(d_model: int, h: int, w: int) -> torch.Tensor:
+    """DETR's normalised 2-D sine embedding, [h*w, d_model] (half the features per axis)."""
+    num_pos_feats = d_model // 2
+    scale = 2 * math.pi
+    eps = 1e-6
+    y = torch.arange(1, h + 1, dtype=torch.float32).unsqueeze(1).expand(h, w)
+    x = torch.arange(1, w + 1, dtype=torch.float32).unsqueeze(0).expand(h, w)
+    y = y / (h + eps) * scale
+    x = x / (w + eps) * scale
+    dim_t = torch.arange(num_pos_feats, dtype=torch.float32)
+    dim_t = 10000 ** (2 * (dim_t // 2) / num_pos_feats)
+    px = x[:, :, None] / dim_t
+    py = y[:, :, None] / dim_t
+    px = torch.stack((px[:, :, 0::2].sin(), px[:, :, 1::2].cos()), dim=3).flatten(2)
+    py = torch.stack((py[:, :, 0::2].sin(), py[:, :, 1::2].cos()), dim=3).flatten(2)
+    return torch.cat((py, px), dim=2).reshape(h * w, d_model)
+
+
+class Backbone(nn.Module):
+    """Stride-2 conv blocks (conv, batch norm, ReLU): 16x downsampling for four blocks."""
+
+    def __init__(self, channels: list[int]):
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = 3
+        for c in channels:
+            layers += [nn.Conv2d(c_in, c, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU()]
+            c_in = c
+        self.body = nn.Sequential(*layers)
+        self.out_channels = c_in
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body(x)
+
+
+class StageACT(nn.Module):
+    """Inference-time StageACT: ``forward(image, qpos[, stage]) -> actions`` in model space."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d_model
+        self.backbone = Backbone(cfg.backbone_channels)
+        self.input_proj = nn.Conv2d(self.backbone.out_channels, d, 1)
+        fh, fw = cfg.height, cfg.width
+        for _ in cfg.backbone_channels:
+            fh, fw = (fh + 1) // 2, (fw + 1) // 2
+        self.feature_hw = (fh, fw)
+        self.register_buffer("image_pos", sine_position_2d(d, fh, fw), persistent=False)
+        k = cfg.history
+        self.qpos_proj = nn.Linear(cfg.state_dim * k, d)
+        self.latent_proj = nn.Linear(cfg.latent_dim, d)
+        n_1d = 3 if cfg.num_stages > 0 else 2
+        if cfg.num_stages > 0:
+            self.stage_proj = nn.Linear(cfg.num_stages, d)
+        self.pos_1d = nn.Embedding(n_1d, d)
+        self.history_mix = nn.Linear(d * k, d) if k > 1 else None
+        layer = nn.TransformerEncoderLayer(
+            d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout, activation="relu", batch_first=True
+        )
+        self.encoder = nn.TransformerEncoder(layer, cfg.n_encoder_layers, enable_nested_tensor=False)
+        self.decoder = nn.TransformerDecoderLayer(
+            d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout, activation="relu", batch_first=True
+        )
+        self.decoder_norm = nn.LayerNorm(d)
+        self.query_embed = nn.Embedding(cfg.chunk_size, d)
+        self.action_head = nn.Linear(d, cfg.action_dim)
+
+    def image_tokens(self, image: torch.Tensor) -> torch.Tensor:
+        """[B, 3, H, W] -> [B, h*w, d] with the sine positional embedding added."""
+        f = self.input_proj(self.backbone(image))
+        tokens = f.flatten(2).transpose(1, 2)
+        return tokens + self.image_pos
+
+    def forward(self, image: torch.Tensor, qpos: torch.Tensor, stage: torch.Tensor | None = None) -> torch.Tensor:
+        cfg = self.cfg
+        b = qpos.shape[0]
+        if cfg.history > 1:
+            # image [B, k, 3, H, W]: per-frame tokens, mixed across time into one set of tokens.
+            frames = [self.image_tokens(image[:, i]) for i in range(cfg.history)]
+            img = self.history_mix(torch.cat(frames, dim=2))
+            qpos_flat = qpos.reshape(b, cfg.history * cfg.state_dim)
+        else:
+            img = self.image_tokens(image)
+            qpos_flat = qpos
+        latent = self.latent_proj(torch.zeros(b, cfg.latent_dim, dtype=qpos.dtype))
+        tokens_1d = [latent, self.qpos_proj(qpos_flat)]
+        if cfg.num_stages > 0:
+            assert stage is not None, "a stage model needs the stage input"
+            tokens_1d.append(self.stage_proj(stage))
+        t1d = torch.stack(tokens_1d, dim=1) + self.pos_1d.weight.unsqueeze(0)
+        memory = self.encoder(torch.cat([t1d, img], dim=1))
+        queries = self.query_embed.weight.unsqueeze(0).expand(b, -1, -1)
+        out = self.decoder_norm(self.decoder(queries, memory))
+        return self.action_head(out)
+
+
+class NanOnStage(nn.Module):
+    """Wraps a stage model so that it emits NaN for every action when a chosen stage is active.
+
+    Used by fault tests: prompting that stage must make the console abort (non-finite output).
+    """
+
+    def __init__(self, inner: StageACT, trigger_stage: int):
+        super().__init__()
+        self.inner = inner
+        self.trigger_stage = trigger_stage
+
+    def forward(self, image: torch.Tensor, qpos: torch.Tensor, stage: torch.Tensor) -> torch.Tensor:
+        actions = self.inner(image, qpos, stage)
+        trigger = stage[:, self.trigger_stage].reshape(-1, 1, 1) > 0.5
+        return torch.where(trigger, torch.full_like(actions, float("nan")), actions)

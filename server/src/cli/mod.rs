@@ -1,0 +1,32 @@
+//! The `stageact` command line: clap-derive definitions and dispatch.
+//!
+//! `main.rs` only parses [`Cli`] and calls [`run`]; each subcommand group lives in its own
+//! module and returns `anyhow::Result`, reported once by `main` with `{:#}`.
+
+pub mod model;
+
+use clap::{Parser, Subcommand};
+
+/// StageACT Console: supervise a Unitree G1 opening doors with a stage-conditioned ACT policy.
+#[derive(Debug, Parser)]
+#[command(name = "stageact", version, about, long_about = None)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Top-level subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Inspect, run or benchmark a StageACT ONNX model.
+    #[command(subcommand)]
+    Model(model::ModelCommand),
+}
+
+/// Runs the parsed command line.
+pub fn run(cli: &Cli) -> anyhow::Result<()> {
+    match &cli.command {
+        Command::Model(cmd) => model::run(cmd),
+    }
+}

@@ -1,0 +1,8 @@
+//! `stageact-server`: the StageACT console — command line today; the HTTP/WebSocket server, the
+//! 30 Hz control loop, the G1 bridge, the simulator and the recorder join it as they land.
+//!
+//! | module | owns |
+//! | --- | --- |
+//! | [`cli`] | the `stageact` command line (clap derive) and its subcommands |
+
+pub mod cli;

@@ -1,0 +1,14 @@
+//! The `stageact` binary: parse arguments, run, report an error once.
+
+use clap::Parser;
+
+fn main() -> std::process::ExitCode {
+    let cli = stageact_server::cli::Cli::parse();
+    match stageact_server::cli::run(&cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,4 @@
+//! End-to-end tests across crates, built as one test binary (ripgrep's layout): each module is a
+//! concern, `stageact_tests` (in `src/`) is the shared harness.
+
+mod policy_loop;
