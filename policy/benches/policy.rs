@@ -58,7 +58,7 @@ fn scheduler(c: &mut Criterion) {
     c.bench_function("scheduler tick: next only", |b| {
         let mut t = 0u64;
         b.iter(|| {
-            if t % 100 == 0 {
+            if t.is_multiple_of(100) {
                 s.insert(&chunk, s.ticket(t), t);
             }
             black_box(s.next(t));

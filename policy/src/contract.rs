@@ -130,8 +130,7 @@ impl Props {
     /// so that a typo does not silently leave the ONNX value in force.
     pub fn apply_sidecar(&mut self, text: &str, sidecar: &Path) -> Result<()> {
         let err = |message: String| PolicyError::Sidecar { message, path: sidecar.to_owned() };
-        let value: serde_json::Value =
-            serde_json::from_str(text).map_err(|e| err(format!("invalid JSON: {e}")))?;
+        let value: serde_json::Value = serde_json::from_str(text).map_err(|e| err(format!("invalid JSON: {e}")))?;
         let Some(obj) = value.as_object() else {
             return Err(err(format!("expected a JSON object, found {}", short_json(&value))));
         };
@@ -225,9 +224,7 @@ impl Reader<'_> {
 
     fn json(&self, key: &str) -> Result<Option<serde_json::Value>> {
         let Some(raw) = self.props.get(key) else { return Ok(None) };
-        serde_json::from_str(raw)
-            .map(Some)
-            .map_err(|e| self.bad(key, "JSON", format!("{} ({e})", cut(raw))))
+        serde_json::from_str(raw).map(Some).map_err(|e| self.bad(key, "JSON", format!("{} ({e})", cut(raw))))
     }
 
     fn required_json(&self, key: &str) -> Result<serde_json::Value> {
@@ -246,8 +243,7 @@ impl Reader<'_> {
         let Some(list) = value.as_array() else {
             return Err(self.bad(key, "a JSON list of names", short_json(&value)));
         };
-        let names: Option<Vec<String>> =
-            list.iter().map(|v| v.as_str().map(str::to_owned)).collect();
+        let names: Option<Vec<String>> = list.iter().map(|v| v.as_str().map(str::to_owned)).collect();
         let Some(names) = names else {
             return Err(self.bad(key, "a JSON list of strings", short_json(&value)));
         };
@@ -286,16 +282,12 @@ impl Reader<'_> {
             return Err(self.bad(KEY, "a JSON object", short_json(&value)));
         };
         let field_err = |field: &str, expected: &str, found: Option<&serde_json::Value>| {
-            self.bad(
-                &format!("{KEY}.{field}"),
-                expected,
-                found.map_or_else(|| "nothing".to_owned(), short_json),
-            )
+            self.bad(&format!("{KEY}.{field}"), expected, found.map_or_else(|| "nothing".to_owned(), short_json))
         };
         let dim = |field: &str| -> Result<usize> {
             let v = obj.get(field);
             match v.and_then(serde_json::Value::as_u64) {
-                Some(n) if n >= 1 && n <= 8192 => Ok(n as usize),
+                Some(n) if (1..=8192).contains(&n) => Ok(n as usize),
                 _ => Err(field_err(field, "an integer in 1..=8192", v)),
             }
         };
@@ -327,11 +319,7 @@ impl Reader<'_> {
             });
             match parsed {
                 Some(p) => Ok([p[0], p[1], p[2]]),
-                None => Err(field_err(
-                    field,
-                    if positive { "3 numbers > 0" } else { "3 numbers" },
-                    Some(v),
-                )),
+                None => Err(field_err(field, if positive { "3 numbers > 0" } else { "3 numbers" }, Some(v))),
             }
         };
         let mean = triple("mean", [0.0; 3], false)?;
@@ -341,11 +329,7 @@ impl Reader<'_> {
             Some("cv_linear") => ResizeFilter::CvLinear,
             Some("nearest") => ResizeFilter::Nearest,
             Some(_) => {
-                return Err(field_err(
-                    "resize",
-                    "\"pil_bilinear\", \"cv_linear\" or \"nearest\"",
-                    obj.get("resize"),
-                ));
+                return Err(field_err("resize", "\"pil_bilinear\", \"cv_linear\" or \"nearest\"", obj.get("resize")));
             }
         };
         let camera = obj.get("camera").and_then(|c| c.as_str()).map(str::to_owned);
@@ -408,10 +392,7 @@ impl Contract {
     pub fn input_shapes(&self) -> Vec<(&'static str, Vec<usize>)> {
         let (h, w) = (self.image.height, self.image.width);
         let mut out = if self.history > 1 {
-            vec![
-                ("image", vec![1, self.history, 3, h, w]),
-                ("qpos", vec![1, self.history, self.state_dim]),
-            ]
+            vec![("image", vec![1, self.history, 3, h, w]), ("qpos", vec![1, self.history, self.state_dim])]
         } else {
             vec![("image", vec![1, 3, h, w]), ("qpos", vec![1, self.state_dim])]
         };

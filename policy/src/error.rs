@@ -33,9 +33,7 @@ pub enum PolicyError {
     },
 
     /// A required `stageact.*` metadata key is absent.
-    #[error(
-        "metadata key `{key}` is missing{hint}; model {path}"
-    )]
+    #[error("metadata key `{key}` is missing{hint}; model {path}")]
     MissingKey {
         /// The key, e.g. `stageact.state_dim`.
         key: String,
@@ -114,9 +112,7 @@ pub enum PolicyError {
     },
 
     /// The model produced NaN or an infinity.
-    #[error(
-        "output `actions` is not finite: {value} at step {step}, action `{action}` (index {index}); model {path}"
-    )]
+    #[error("output `actions` is not finite: {value} at step {step}, action `{action}` (index {index}); model {path}")]
     NonFinite {
         /// The offending value.
         value: f32,

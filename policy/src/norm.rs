@@ -51,11 +51,8 @@ impl Norm {
     /// Parses `{"mode": .., "mean": [..], "std": [..], "min": [..], "max": [..], "eps": e}` for a
     /// feature of `dim` values.
     pub fn from_json(value: &serde_json::Value, dim: usize) -> Result<Self, NormIssue> {
-        let issue = |field: &str, expected: String, found: String| NormIssue {
-            field: field.to_owned(),
-            expected,
-            found,
-        };
+        let issue =
+            |field: &str, expected: String, found: String| NormIssue { field: field.to_owned(), expected, found };
         let Some(obj) = value.as_object() else {
             return Err(issue("", "a JSON object".into(), short_json(value)));
         };
@@ -114,11 +111,7 @@ impl Norm {
                 }
                 Ok(Norm::MinMax { min, max, eps })
             }
-            other => Err(issue(
-                "mode",
-                "\"mean_std\", \"min_max\" or \"identity\"".into(),
-                format!("{other:?}"),
-            )),
+            other => Err(issue("mode", "\"mean_std\", \"min_max\" or \"identity\"".into(), format!("{other:?}"))),
         }
     }
 

@@ -89,28 +89,36 @@ impl ImagePreprocessor {
         if frame.width == self.spec.width && frame.height == self.spec.height {
             return Ok(frame.data);
         }
-        let too_big = |what: usize| u32::try_from(what).map_err(|_| PolicyError::Observation {
-            field: "frame",
-            expected: "a size below 2^32".into(),
-            found: format!("{}×{}", frame.height, frame.width),
-        });
-        let src = fir::images::ImageRef::new(
-            too_big(frame.width)?,
-            too_big(frame.height)?,
-            frame.data,
-            fir::PixelType::U8x3,
-        )
-        .map_err(|e| PolicyError::Observation { field: "frame", expected: "a packed RGB buffer".into(), found: e.to_string() })?;
+        let too_big = |what: usize| {
+            u32::try_from(what).map_err(|_| PolicyError::Observation {
+                field: "frame",
+                expected: "a size below 2^32".into(),
+                found: format!("{}×{}", frame.height, frame.width),
+            })
+        };
+        let src =
+            fir::images::ImageRef::new(too_big(frame.width)?, too_big(frame.height)?, frame.data, fir::PixelType::U8x3)
+                .map_err(|e| PolicyError::Observation {
+                    field: "frame",
+                    expected: "a packed RGB buffer".into(),
+                    found: e.to_string(),
+                })?;
         let mut dst = fir::images::Image::from_slice_u8(
             self.spec.width as u32,
             self.spec.height as u32,
             &mut self.resized,
             fir::PixelType::U8x3,
         )
-        .map_err(|e| PolicyError::Observation { field: "frame", expected: "a resizable frame".into(), found: e.to_string() })?;
-        self.resizer
-            .resize(&src, &mut dst, &self.options)
-            .map_err(|e| PolicyError::Observation { field: "frame", expected: "a resizable frame".into(), found: e.to_string() })?;
+        .map_err(|e| PolicyError::Observation {
+            field: "frame",
+            expected: "a resizable frame".into(),
+            found: e.to_string(),
+        })?;
+        self.resizer.resize(&src, &mut dst, &self.options).map_err(|e| PolicyError::Observation {
+            field: "frame",
+            expected: "a resizable frame".into(),
+            found: e.to_string(),
+        })?;
         Ok(&self.resized)
     }
 
@@ -182,7 +190,7 @@ mod tests {
     #[test]
     fn resizes_a_uniform_frame_to_the_same_colour() {
         let mut pre = ImagePreprocessor::new(&spec(3, 4));
-        let big: Vec<u8> = std::iter::repeat([200u8, 100, 50]).take(12 * 16).flatten().collect();
+        let big: Vec<u8> = std::iter::repeat_n([200u8, 100, 50], 12 * 16).flatten().collect();
         let small = pre.resize(&Frame::rgb(&big, 16, 12)).unwrap();
         assert_eq!(small.len(), 3 * 4 * 3);
         assert!(small.chunks(3).all(|p| p == [200, 100, 50]));

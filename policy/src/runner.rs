@@ -92,7 +92,8 @@ fn decl(v: &pb::ValueInfoProto) -> TensorDecl {
 impl ModelFile {
     /// Reads `path`, applies the sidecar, and validates the contract against the declared graph.
     pub fn open(path: &Path, sidecar: &Sidecar) -> Result<ModelFile> {
-        let bytes = std::fs::read(path).map_err(|source| PolicyError::Io { what: "model", source, path: path.to_owned() })?;
+        let bytes =
+            std::fs::read(path).map_err(|source| PolicyError::Io { what: "model", source, path: path.to_owned() })?;
         Self::from_bytes(&bytes, path, sidecar)
     }
 
@@ -117,15 +118,28 @@ impl ModelFile {
             Sidecar::Auto => Some(path.with_extension("json")).filter(|p| p.is_file()),
         };
         if let Some(sc) = &sidecar_path {
-            let text = std::fs::read_to_string(sc)
-                .map_err(|source| PolicyError::Io { what: "sidecar", source, path: sc.clone() })?;
+            let text = std::fs::read_to_string(sc).map_err(|source| PolicyError::Io {
+                what: "sidecar",
+                source,
+                path: sc.clone(),
+            })?;
             props.apply_sidecar(&text, sc)?;
         }
         let contract = Contract::from_props(&props, path)?;
         contract.check_graph(&inputs, &outputs, path)?;
         let opset = proto.opset_import.iter().find(|o| o.domain.is_empty() || o.domain == "ai.onnx").map(|o| o.version);
         let producer = format!("{} {}", proto.producer_name, proto.producer_version).trim().to_owned();
-        Ok(ModelFile { path: path.to_owned(), sidecar: sidecar_path, contract, props, inputs, outputs, opset, producer, proto })
+        Ok(ModelFile {
+            path: path.to_owned(),
+            sidecar: sidecar_path,
+            contract,
+            props,
+            inputs,
+            outputs,
+            opset,
+            producer,
+            proto,
+        })
     }
 }
 
@@ -201,7 +215,10 @@ impl Policy {
                 });
             };
             model
-                .set_input_fact(ix, InferenceFact::dt_shape(f32::datum_type(), shape.iter().copied().collect::<TVec<_>>()))
+                .set_input_fact(
+                    ix,
+                    InferenceFact::dt_shape(f32::datum_type(), shape.iter().copied().collect::<TVec<_>>()),
+                )
                 .map_err(prepare_err)?;
             slots.push(match name.as_str() {
                 "image" => Slot::Image,
@@ -218,15 +235,15 @@ impl Policy {
                 direction: "output",
                 tensor: "actions".into(),
                 expected: format!("f32 {}", fmt_shape(&expected)),
-                found: found.map_or_else(|| "a shape tract cannot fix".to_owned(), |s| format!("{} (inferred by tract)", fmt_shape(&s))),
+                found: found.map_or_else(
+                    || "a shape tract cannot fix".to_owned(),
+                    |s| format!("{} (inferred by tract)", fmt_shape(&s)),
+                ),
                 path,
             });
         }
-        let executor = if threads > 1 {
-            Some(multithread::Executor::multithread_with_name(threads, "policy"))
-        } else {
-            None
-        };
+        let executor =
+            if threads > 1 { Some(multithread::Executor::multithread_with_name(threads, "policy")) } else { None };
         let options = RunOptions { executor, ..RunOptions::default() };
         let plan = typed.into_runnable_with_options(&options).map_err(prepare_err)?;
         let state = plan.spawn().map_err(prepare_err)?;
@@ -383,6 +400,7 @@ impl Policy {
     }
 }
 
+#[allow(clippy::needless_pass_by_value)] // Used as `map_err(|e| run_err(path, e))`.
 fn run_err(path: &Path, e: TractError) -> PolicyError {
     PolicyError::Run { message: format!("{e:#}"), path: path.to_owned() }
 }

@@ -480,6 +480,9 @@ mod tests {
         )
         .unwrap_err();
         assert_eq!(e.to_string(), "scheduler setting `chunk.n_action_steps`: expected 1..=10, found 11");
-        assert!(ActionScheduler::new(SchedulerConfig { mode: Mode::Ensemble { k: f32::NAN }, ..Default::default() }, C, D).is_err());
+        assert!(
+            ActionScheduler::new(SchedulerConfig { mode: Mode::Ensemble { k: f32::NAN }, ..Default::default() }, C, D)
+                .is_err()
+        );
     }
 }

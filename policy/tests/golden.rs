@@ -2,6 +2,8 @@
 //!
 //! The models and vectors in `policy/models/` come from `policy/train/export_reference.py`.
 
+#![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
+
 use std::path::{Path, PathBuf};
 
 use stageact_policy::{
@@ -24,7 +26,8 @@ fn check_golden(stem: &str, threads: usize) {
         serde_json::from_str(&std::fs::read_to_string(model(&format!("{stem}.golden.json"))).unwrap()).unwrap();
     let tol = doc["tolerance_abs"].as_f64().unwrap() as f32;
     assert!(tol <= 1e-4);
-    let mut policy = Policy::load(&model(&format!("{stem}.onnx")), &LoadOptions { threads, sidecar: Sidecar::Ignore }).unwrap();
+    let mut policy =
+        Policy::load(&model(&format!("{stem}.onnx")), &LoadOptions { threads, sidecar: Sidecar::Ignore }).unwrap();
     let (chunk, dims) = (policy.contract().chunk_size, policy.contract().action_dim);
     for (ci, case) in doc["cases"].as_array().unwrap().iter().enumerate() {
         policy.reset();
@@ -35,7 +38,8 @@ fn check_golden(stem: &str, threads: usize) {
         let mut result = Vec::new();
         for (png, q) in pngs.iter().zip(&qpos) {
             let (rgb, w, h) = read_png(&model(png));
-            result = policy.run(&Observation { frame: Frame::rgb(&rgb, w, h), qpos: q, stage: &stage }).unwrap().to_vec();
+            result =
+                policy.run(&Observation { frame: Frame::rgb(&rgb, w, h), qpos: q, stage: &stage }).unwrap().to_vec();
         }
         let want: Vec<Vec<f32>> = serde_json::from_value(case["actions"].clone()).unwrap();
         assert_eq!(want.len(), chunk);
@@ -95,7 +99,9 @@ fn stage_input_changes_the_chunk() {
     for s in 0..5 {
         let mut stage = [0.0; 5];
         policy.contract().one_hot(s, &mut stage);
-        outs.push(policy.run(&Observation { frame: Frame::rgb(&rgb, w, h), qpos: &qpos, stage: &stage }).unwrap().to_vec());
+        outs.push(
+            policy.run(&Observation { frame: Frame::rgb(&rgb, w, h), qpos: &qpos, stage: &stage }).unwrap().to_vec(),
+        );
     }
     for i in 1..5 {
         assert_ne!(outs[0], outs[i], "stage S{} gave the same chunk as S1", i + 1);
@@ -125,7 +131,9 @@ fn resize_matches_pil_bilinear() {
 fn a_full_size_frame_runs_through_the_resize_path() {
     let mut policy = Policy::load(&model("stageact_tiny.onnx"), &LoadOptions::default()).unwrap();
     let (big, w, h) = read_png(&model("resize.golden.480x640.png"));
-    let chunk = policy.run(&Observation { frame: Frame::rgb(&big, w, h), qpos: &[0.0; 29], stage: &[1.0, 0.0, 0.0, 0.0, 0.0] }).unwrap();
+    let chunk = policy
+        .run(&Observation { frame: Frame::rgb(&big, w, h), qpos: &[0.0; 29], stage: &[1.0, 0.0, 0.0, 0.0, 0.0] })
+        .unwrap();
     assert_eq!(chunk.len(), 100 * 32);
 }
 
@@ -138,7 +146,10 @@ fn nan_model_reports_the_non_finite_output_by_name() {
     let err = policy.run(&obs(&[0.0, 0.0, 0.0, 0.0, 1.0])).unwrap_err();
     assert!(matches!(err, PolicyError::NonFinite { step: 0, index: 0, .. }), "{err}");
     let msg = err.to_string();
-    assert!(msg.starts_with("output `actions` is not finite: NaN at step 0, action `left_shoulder_pitch` (index 0)"), "{msg}");
+    assert!(
+        msg.starts_with("output `actions` is not finite: NaN at step 0, action `left_shoulder_pitch` (index 0)"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -179,12 +190,16 @@ fn sidecar_overrides_metadata_and_a_wrong_dimension_is_named() {
     let msg = ModelFile::open(&onnx, &Sidecar::Auto).unwrap_err().to_string();
     assert!(msg.starts_with("output `actions`: expected f32 [1, 50, 32], found [1, 100, 32]"), "{msg}");
 
-    std::fs::write(dir.join("m.json"), r#"{"stageact.norm.qpos": {"mode": "mean_std", "mean": [0.0], "std": [1.0]}}"#).unwrap();
+    std::fs::write(dir.join("m.json"), r#"{"stageact.norm.qpos": {"mode": "mean_std", "mean": [0.0], "std": [1.0]}}"#)
+        .unwrap();
     let msg = ModelFile::open(&onnx, &Sidecar::Auto).unwrap_err().to_string();
-    assert!(msg.starts_with(&format!(
-        "metadata key `stageact.norm.qpos.mean` (from sidecar {}): expected 29 values, found 1 values",
-        dir.join("m.json").display()
-    )), "{msg}");
+    assert!(
+        msg.starts_with(&format!(
+            "metadata key `stageact.norm.qpos.mean` (from sidecar {}): expected 29 values, found 1 values",
+            dir.join("m.json").display()
+        )),
+        "{msg}"
+    );
 
     std::fs::write(dir.join("m.json"), r#"{"state_dim": 29}"#).unwrap();
     let msg = ModelFile::open(&onnx, &Sidecar::Auto).unwrap_err().to_string();
@@ -230,9 +245,8 @@ fn observations_of_the_wrong_size_are_refused() {
         .run(&Observation { frame: Frame::rgb(&frame, 160, 120), qpos: &[0.0; 28], stage: &[1.0, 0.0, 0.0, 0.0, 0.0] })
         .unwrap_err();
     assert_eq!(err.to_string(), "observation `qpos`: expected 29 values, found 28 values");
-    let err = policy
-        .run(&Observation { frame: Frame::rgb(&frame, 160, 120), qpos: &[0.0; 29], stage: &[1.0] })
-        .unwrap_err();
+    let err =
+        policy.run(&Observation { frame: Frame::rgb(&frame, 160, 120), qpos: &[0.0; 29], stage: &[1.0] }).unwrap_err();
     assert_eq!(err.to_string(), "observation `stage`: expected 5 values, found 1 values");
     let mut q = [0.0; 29];
     q[3] = f32::NAN;

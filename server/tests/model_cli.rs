@@ -1,5 +1,7 @@
 //! `stageact model …` as a user runs it: exit codes, one-line reasons, JSON output.
 
+#![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
+
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
@@ -72,7 +74,12 @@ fn inspect_refuses_a_file_without_metadata_in_one_line() {
     let path = dir.join("plain.onnx");
     std::fs::write(&path, strip_metadata(&std::fs::read(models().join("act_tiny.onnx")).unwrap())).unwrap();
     let line = assert_one_line_failure(&stageact(&["model", "inspect", "--no-sidecar", path.to_str().unwrap()]));
-    assert!(line.starts_with("error: metadata key `stageact.contract_version` is missing: the file carries no `stageact.*` metadata"), "{line}");
+    assert!(
+        line.starts_with(
+            "error: metadata key `stageact.contract_version` is missing: the file carries no `stageact.*` metadata"
+        ),
+        "{line}"
+    );
 }
 
 #[test]
@@ -82,7 +89,10 @@ fn inspect_refuses_a_sidecar_with_a_wrong_dimension_in_one_line() {
     std::fs::copy(models().join("stageact_tiny.onnx"), &path).unwrap();
     std::fs::write(dir.join("m.json"), r#"{"stageact.action_dim": "30"}"#).unwrap();
     let line = assert_one_line_failure(&stageact(&["model", "inspect", path.to_str().unwrap()]));
-    assert!(line.starts_with("error: metadata key `stageact.action_names`: expected 30 names, found 32 names"), "{line}");
+    assert!(
+        line.starts_with("error: metadata key `stageact.action_names`: expected 30 names, found 32 names"),
+        "{line}"
+    );
     std::fs::write(dir.join("m.json"), r#"{"stageact.num_stages": "4", "stageact.stage_names": ["S1","S2","S3","S4"], "stageact.norm.stage": {"mode": "identity"}}"#).unwrap();
     let line = assert_one_line_failure(&stageact(&["model", "inspect", path.to_str().unwrap()]));
     assert!(line.starts_with("error: input `stage`: expected f32 [1, 4], found [1, 5]"), "{line}");
@@ -97,7 +107,17 @@ fn run_prints_the_golden_chunk() {
     let stage_ix = case["stage"].as_array().unwrap().iter().position(|v| v.as_f64() == Some(1.0)).unwrap();
     let image = model(case["images_png"][0].as_str().unwrap());
     let stage = format!("S{}", stage_ix + 1);
-    let out = stageact(&["model", "run", &model("stageact_tiny.onnx"), "--image", &image, "--qpos", &qpos, "--stage", &stage]);
+    let out = stageact(&[
+        "model",
+        "run",
+        &model("stageact_tiny.onnx"),
+        "--image",
+        &image,
+        "--qpos",
+        &qpos,
+        "--stage",
+        &stage,
+    ]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let got = got["actions"].as_array().unwrap();
@@ -112,19 +132,58 @@ fn run_prints_the_golden_chunk() {
     }
     assert!(worst < 1e-4, "max abs error {worst}");
     // The stage as a 1-based number gives the same result.
-    let out2 = stageact(&["model", "run", &model("stageact_tiny.onnx"), "--image", &image, "--qpos", &qpos, "--stage", &(stage_ix + 1).to_string()]);
+    let out2 = stageact(&[
+        "model",
+        "run",
+        &model("stageact_tiny.onnx"),
+        "--image",
+        &image,
+        "--qpos",
+        &qpos,
+        "--stage",
+        &(stage_ix + 1).to_string(),
+    ]);
     assert_eq!(out.stdout, out2.stdout);
 }
 
 #[test]
 fn run_refuses_bad_arguments_in_one_line() {
     let image = model("stageact_tiny.golden.0.png");
-    let line = assert_one_line_failure(&stageact(&["model", "run", &model("stageact_tiny.onnx"), "--image", &image, "--qpos", "[0.0, 1.0]"]));
+    let line = assert_one_line_failure(&stageact(&[
+        "model",
+        "run",
+        &model("stageact_tiny.onnx"),
+        "--image",
+        &image,
+        "--qpos",
+        "[0.0, 1.0]",
+    ]));
     assert_eq!(line, "error: observation `qpos`: expected 29 values, found 2 values");
     let zeros = format!("[{}]", vec!["0"; 29].join(","));
-    let line = assert_one_line_failure(&stageact(&["model", "run", &model("stageact_tiny.onnx"), "--image", &image, "--qpos", &zeros, "--stage", "S9"]));
-    assert!(line.starts_with("error: --stage S9: expected a stage name (S1, S2, S3, S4, S5) or a number 1..=5"), "{line}");
-    let line = assert_one_line_failure(&stageact(&["model", "run", &model("stageact_tiny.onnx"), "--image", "/nonexistent.png", "--qpos", &zeros]));
+    let line = assert_one_line_failure(&stageact(&[
+        "model",
+        "run",
+        &model("stageact_tiny.onnx"),
+        "--image",
+        &image,
+        "--qpos",
+        &zeros,
+        "--stage",
+        "S9",
+    ]));
+    assert!(
+        line.starts_with("error: --stage S9: expected a stage name (S1, S2, S3, S4, S5) or a number 1..=5"),
+        "{line}"
+    );
+    let line = assert_one_line_failure(&stageact(&[
+        "model",
+        "run",
+        &model("stageact_tiny.onnx"),
+        "--image",
+        "/nonexistent.png",
+        "--qpos",
+        &zeros,
+    ]));
     assert!(line.starts_with("error: failed to read image /nonexistent.png"), "{line}");
 }
 

@@ -23,7 +23,12 @@ impl Run {
     fn new(mode: Mode, latency: u64) -> Run {
         let policy = Policy::load(&models_dir().join("stageact_tiny.onnx"), &LoadOptions::default()).unwrap();
         let c = policy.contract();
-        let sched = ActionScheduler::new(SchedulerConfig { mode, on_stage_change: StageChange::Flush }, c.chunk_size, c.action_dim).unwrap();
+        let sched = ActionScheduler::new(
+            SchedulerConfig { mode, on_stage_change: StageChange::Flush },
+            c.chunk_size,
+            c.action_dim,
+        )
+        .unwrap();
         let mut stage = vec![0.0; c.num_stages];
         c.one_hot(0, &mut stage);
         Run { policy, sched, in_flight: VecDeque::new(), stage, frame: textured_frame(480, 640, 1), latency }
@@ -71,7 +76,10 @@ fn late_chunks_are_aligned_and_the_loop_never_starves_after_the_first() {
             assert!(action.is_none(), "tick {t}: nothing has arrived yet");
         } else if t == latency {
             // Only the first chunk covers this tick: its entry `latency`, exactly.
-            assert_eq!(action.unwrap(), first_chunk.as_ref().unwrap()[latency as usize * 32..(latency as usize + 1) * 32]);
+            assert_eq!(
+                action.unwrap(),
+                first_chunk.as_ref().unwrap()[latency as usize * 32..(latency as usize + 1) * 32]
+            );
         } else {
             assert!(action.is_some(), "tick {t} starved");
         }

@@ -123,7 +123,9 @@ fn inspect(a: &InspectArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&doc)?);
     } else {
         print!("{summary}");
-        println!("valid: yes (contract matches the graph; tract typed, optimised and planned it in {prepare_ms:.0} ms)");
+        println!(
+            "valid: yes (contract matches the graph; tract typed, optimised and planned it in {prepare_ms:.0} ms)"
+        );
     }
     Ok(())
 }
@@ -146,7 +148,14 @@ fn describe(file: &ModelFile) -> String {
         let _ = writeln!(s, "  {name:<6} f32 {}", stageact_policy::contract::fmt_shape(&shape));
     }
     let _ = writeln!(s, "output:     actions f32 {}", stageact_policy::contract::fmt_shape(&c.output_shape()));
-    let _ = writeln!(s, "chunk:      {} actions × {} dims at {} Hz ({:.2} s)", c.chunk_size, c.action_dim, c.control_hz, c.chunk_size as f64 / c.control_hz);
+    let _ = writeln!(
+        s,
+        "chunk:      {} actions × {} dims at {} Hz ({:.2} s)",
+        c.chunk_size,
+        c.action_dim,
+        c.control_hz,
+        c.chunk_size as f64 / c.control_hz
+    );
     if c.history > 1 {
         let _ = writeln!(s, "history:    {} observations, oldest first", c.history);
     }
@@ -160,7 +169,7 @@ fn describe(file: &ModelFile) -> String {
     );
     let _ = writeln!(s, "norm qpos:  {}", c.norm_qpos.summary());
     let _ = writeln!(s, "norm stage: {}", c.norm_stage.summary());
-    let _ = writeln!(s, "norm action:{}", format!(" {}", c.norm_action.summary()));
+    let _ = writeln!(s, "norm action: {}", c.norm_action.summary());
     let _ = writeln!(s, "state ({}):  {}", c.state_dim, c.state_names.join(", "));
     let _ = writeln!(s, "action ({}): {}", c.action_dim, c.action_names.join(", "));
     if let Some(sched) = &c.scheduler {
@@ -187,12 +196,19 @@ fn stage_index(c: &Contract, given: Option<&str>) -> anyhow::Result<usize> {
     }
     match given.parse::<usize>() {
         Ok(n) if (1..=c.num_stages).contains(&n) => Ok(n - 1),
-        _ => bail!("--stage {given}: expected a stage name ({}) or a number 1..={}", c.stage_names.join(", "), c.num_stages),
+        _ => bail!(
+            "--stage {given}: expected a stage name ({}) or a number 1..={}",
+            c.stage_names.join(", "),
+            c.num_stages
+        ),
     }
 }
 
 fn run_once(a: &RunArgs) -> anyhow::Result<()> {
-    let mut policy = Policy::load(&a.model, &stageact_policy::LoadOptions { threads: a.threads, sidecar: Sidecar::from(&a.sidecar) })?;
+    let mut policy = Policy::load(
+        &a.model,
+        &stageact_policy::LoadOptions { threads: a.threads, sidecar: Sidecar::from(&a.sidecar) },
+    )?;
     let c = policy.contract().clone();
     let qpos: Vec<f32> = serde_json::from_str(&a.qpos)
         .with_context(|| format!("--qpos: expected a JSON array of {} numbers", c.state_dim))?;
@@ -242,7 +258,8 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     contract.one_hot(0, &mut stage);
     for &threads in &a.threads {
         let t0 = Instant::now();
-        let mut policy = Policy::load(&a.model, &stageact_policy::LoadOptions { threads, sidecar: Sidecar::from(&a.sidecar) })?;
+        let mut policy =
+            Policy::load(&a.model, &stageact_policy::LoadOptions { threads, sidecar: Sidecar::from(&a.sidecar) })?;
         let this_load = t0.elapsed().as_secs_f64() * 1e3;
         let obs = Observation { frame: Frame::rgb(&pixels, w, h), qpos: &qpos, stage: &stage };
         for _ in 0..5 {
@@ -282,7 +299,13 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         let doc = serde_json::json!({ "model": a.model, "frame": [h, w], "results": results });
         println!("{}", serde_json::to_string_pretty(&doc)?);
     } else {
-        println!("model {} · frame {h}×{w} → {}×{} · {} runs each", a.model.display(), contract.image.height, contract.image.width, a.runs);
+        println!(
+            "model {} · frame {h}×{w} → {}×{} · {} runs each",
+            a.model.display(),
+            contract.image.height,
+            contract.image.width,
+            a.runs
+        );
         println!(
             "{:>7}  {:>8}  {:>22}  {:>22}  {:>23}",
             "threads", "load ms", "total median / p99 ms", "infer median / p99 ms", "preproc median / p99 ms"
