@@ -4,5 +4,7 @@
 //! | module | owns |
 //! | --- | --- |
 //! | [`cli`] | the `stageact` command line (clap derive) and its subcommands |
+//! | [`robot`] | the Unitree G1 wire formats: CDR codec for the hg / api messages, the LowCmd_/LowState_ CRC |
 
 pub mod cli;
+pub mod robot;

@@ -3,6 +3,7 @@
 //! `main.rs` only parses [`Cli`] and calls [`run`]; each subcommand group lives in its own
 //! module and returns `anyhow::Result`, reported once by `main` with `{:#}`.
 
+pub mod bridge;
 pub mod model;
 
 use clap::{Parser, Subcommand};
@@ -22,11 +23,15 @@ pub enum Command {
     /// Inspect, run or benchmark a StageACT ONNX model.
     #[command(subcommand)]
     Model(model::ModelCommand),
+    /// Decode and encode the Unitree messages of the G1 bridge (CDR payloads ⇄ JSON).
+    #[command(subcommand)]
+    Bridge(bridge::BridgeCommand),
 }
 
 /// Runs the parsed command line.
 pub fn run(cli: &Cli) -> anyhow::Result<()> {
     match &cli.command {
         Command::Model(cmd) => model::run(cmd),
+        Command::Bridge(cmd) => bridge::run(cmd),
     }
 }
