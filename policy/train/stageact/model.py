@@ -61,6 +61,60 @@ def sine_position_2d(d_model: int, h: int, w: int) -> torch.Tensor:
     return torch.cat((py, px), dim=2).reshape(h * w, d_model)
 
 
+class Attention(nn.Module):
+    """Multi-head attention written out as matmuls on a ``[B, heads, T, d_head]`` layout.
+
+    Same maths as ``nn.MultiheadAttention`` (no dropout at inference), but it exports to about a
+    third of the Reshape/Transpose/Gather nodes, which tract pays for per op: measured 9.2 -> 7.1 ms
+    per inference of the bundled model (BENCHMARKS.md).
+    """
+
+    def __init__(self, d: int, heads: int):
+        super().__init__()
+        self.heads, self.d_head = heads, d // heads
+        self.q, self.k, self.v, self.out = (nn.Linear(d, d) for _ in range(4))
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        b, t, d = x.shape
+        s = memory.shape[1]
+        q = self.q(x).reshape(b, t, self.heads, self.d_head).transpose(1, 2)
+        k = self.k(memory).reshape(b, s, self.heads, self.d_head).permute(0, 2, 3, 1)
+        v = self.v(memory).reshape(b, s, self.heads, self.d_head).transpose(1, 2)
+        weights = torch.softmax((q @ k) * (1.0 / math.sqrt(self.d_head)), dim=-1)
+        return self.out((weights @ v).transpose(1, 2).reshape(b, t, d))
+
+
+class EncoderLayer(nn.Module):
+    """Post-norm transformer encoder layer (ACT's default), ReLU feed-forward."""
+
+    def __init__(self, d: int, heads: int, ff: int, dropout: float):
+        super().__init__()
+        self.attn = Attention(d, heads)
+        self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.ff1, self.ff2 = nn.Linear(d, ff), nn.Linear(ff, d)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.norm1(x + self.drop(self.attn(x, x)))
+        return self.norm2(x + self.drop(self.ff2(torch.relu(self.ff1(x)))))
+
+
+class DecoderLayer(nn.Module):
+    """Post-norm decoder layer: self-attention over the queries, cross-attention to the memory."""
+
+    def __init__(self, d: int, heads: int, ff: int, dropout: float):
+        super().__init__()
+        self.self_attn, self.cross_attn = Attention(d, heads), Attention(d, heads)
+        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.ff1, self.ff2 = nn.Linear(d, ff), nn.Linear(ff, d)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        x = self.norm1(x + self.drop(self.self_attn(x, x)))
+        x = self.norm2(x + self.drop(self.cross_attn(x, memory)))
+        return self.norm3(x + self.drop(self.ff2(torch.relu(self.ff1(x)))))
+
+
 class Backbone(nn.Module):
     """Stride-2 conv blocks (conv, batch norm, ReLU): 16x downsampling for four blocks."""
 
@@ -100,13 +154,10 @@ class StageACT(nn.Module):
             self.stage_proj = nn.Linear(cfg.num_stages, d)
         self.pos_1d = nn.Embedding(n_1d, d)
         self.history_mix = nn.Linear(d * k, d) if k > 1 else None
-        layer = nn.TransformerEncoderLayer(
-            d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout, activation="relu", batch_first=True
+        self.encoder = nn.Sequential(
+            *[EncoderLayer(d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout) for _ in range(cfg.n_encoder_layers)]
         )
-        self.encoder = nn.TransformerEncoder(layer, cfg.n_encoder_layers, enable_nested_tensor=False)
-        self.decoder = nn.TransformerDecoderLayer(
-            d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout, activation="relu", batch_first=True
-        )
+        self.decoder = DecoderLayer(d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout)
         self.decoder_norm = nn.LayerNorm(d)
         self.query_embed = nn.Embedding(cfg.chunk_size, d)
         self.action_head = nn.Linear(d, cfg.action_dim)
