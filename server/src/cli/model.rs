@@ -213,12 +213,9 @@ fn run_once(a: &RunArgs) -> anyhow::Result<()> {
     let qpos: Vec<f32> = serde_json::from_str(&a.qpos)
         .with_context(|| format!("--qpos: expected a JSON array of {} numbers", c.state_dim))?;
     let (pixels, width, height) = load_image(&a.image)?;
+    // For a non-stage model the vector is empty and stage_index only refuses a given --stage.
     let mut stage = vec![0.0; c.num_stages];
-    if c.num_stages > 0 {
-        c.one_hot(stage_index(&c, a.stage.as_deref())?, &mut stage);
-    } else {
-        stage_index(&c, a.stage.as_deref())?;
-    }
+    c.one_hot(stage_index(&c, a.stage.as_deref())?, &mut stage);
     let order = if a.bgr { ColorOrder::Bgr } else { ColorOrder::Rgb };
     let frame = Frame { data: &pixels, width, height, order };
     let chunk = policy.run(&Observation { frame, qpos: &qpos, stage: &stage })?;
