@@ -3,8 +3,12 @@
 //!
 //! | module | owns |
 //! | --- | --- |
+//! | [`bridge`] | the G1 bridge at run time: the [`bridge::Robot`] trait, the Zenoh session and keys, arm_sdk / Dex-3 / LocoClient command streams |
+//! | [`camera`] | camera input: the Unitree image server (ZeroMQ) or a Zenoh key, JPEG decoding off the control thread, the latest frame |
 //! | [`cli`] | the `stageact` command line (clap derive) and its subcommands |
 //! | [`robot`] | the Unitree G1 wire formats: CDR codec for the hg / api messages, the LowCmd_/LowState_ CRC |
 
+pub mod bridge;
+pub mod camera;
 pub mod cli;
 pub mod robot;

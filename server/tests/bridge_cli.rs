@@ -154,3 +154,88 @@ fn corrupt_files_fail_in_one_line() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("unknown message type `LowStat`: expected one of LowState_, LowCmd_"), "{stderr}");
 }
+
+/// `bridge echo` against a publisher in this process: it listens, we connect and publish
+/// `rt/lowstate` until it has printed what we asked for.
+fn echo_with_publisher(extra: &[&str]) -> Output {
+    use stageact_server::robot::{LowState, Message};
+    use zenoh::Wait;
+
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut args = vec!["bridge", "echo", "--listen", &endpoint];
+    args.extend_from_slice(extra);
+    let child = Command::new(env!("CARGO_BIN_EXE_stageact"))
+        .args(&args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let session = stageact_server::bridge::SessionOptions::connect_to(&endpoint).open().unwrap();
+    let publisher = session.declare_publisher("rt/lowstate").wait().unwrap();
+    let done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = std::sync::Arc::clone(&done);
+    let feeder = std::thread::Builder::new()
+        .name("lowstate-feeder".into())
+        .spawn(move || {
+            let mut tick = 0;
+            while !flag.load(std::sync::atomic::Ordering::Relaxed) {
+                tick += 1;
+                let s = LowState { tick, mode_machine: 5, ..LowState::default() };
+                let mut b = Vec::new();
+                s.encode_with_crc(&mut b);
+                publisher.put(b).wait().unwrap();
+                // And one corrupt sample now and then.
+                if tick % 10 == 0 {
+                    publisher.put(vec![0u8, 1, 0, 0, 9]).wait().unwrap();
+                }
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
+        })
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    done.store(true, std::sync::atomic::Ordering::Relaxed);
+    feeder.join().unwrap();
+    out
+}
+
+#[test]
+fn echo_prints_decoded_samples_as_json_lines() {
+    let out = echo_with_publisher(&["--json", "--count", "25", "--key", "rt/lowstate"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lines: Vec<serde_json::Value> =
+        String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert!(lines.len() >= 25, "{}", lines.len());
+    let good: Vec<_> = lines.iter().filter(|l| l["error"].is_null()).collect();
+    assert!(!good.is_empty());
+    assert_eq!(good[0]["key"], "rt/lowstate");
+    assert_eq!(good[0]["type"], "LowState_");
+    assert_eq!(good[0]["bytes"], 2092);
+    assert_eq!(good[0]["message"]["mode_machine"], 5);
+    assert!(good[0]["message"]["tick"].as_u64().unwrap() >= 1);
+    let bad: Vec<_> = lines.iter().filter(|l| !l["error"].is_null()).collect();
+    assert!(!bad.is_empty(), "the corrupt samples are reported");
+    assert!(bad[0]["error"].as_str().unwrap().contains("LowState_"), "{}", bad[0]);
+}
+
+#[test]
+fn echo_prints_a_table_of_rates_and_ages() {
+    let out = echo_with_publisher(&["--duration", "2.5"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let row = text.lines().rev().find(|l| l.starts_with("rt/lowstate ")).unwrap_or_else(|| panic!("{text}"));
+    let cols: Vec<&str> = row.split_whitespace().collect();
+    let rate: f64 = cols[2].parse().unwrap();
+    assert!(rate > 20.0, "about 100 Hz published: {row}");
+    assert!(cols[6].starts_with("tick"), "{row}");
+    assert!(text.contains("rt/arm_sdk"), "every G1 key is listed: {text}");
+    assert!(text.contains("last error"), "decode errors are shown: {text}");
+}
+
+#[test]
+fn echo_refuses_unknown_keys_and_bad_scopes() {
+    let e = assert_one_line_failure(&stageact(&["bridge", "echo", "--key", "rt/nope", "--count", "1"]));
+    assert!(e.contains("rt/nope") && e.contains("rt/lowstate"), "{e}");
+    let e = assert_one_line_failure(&stageact(&["bridge", "echo", "--scope", "a/*", "--count", "1"]));
+    assert!(e.contains("scope"), "{e}");
+}

@@ -8,13 +8,22 @@
 //! cargo run -- bridge decode --type LowState_ server/tests/vectors/lowstate.cdr > state.json
 //! cargo run -- bridge encode --type LowCmd_ cmd.json -o cmd.cdr
 //! ```
+//!
+//! `echo` joins the Zenoh network and prints what flows on the G1 keys, like `ros2 topic echo`:
+//! a table of rates and ages once a second, or one JSON line per decoded sample with `--json`.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
+use zenoh::Wait;
+use zenoh::sample::Sample;
 
+use crate::bridge::{Keys, Mode, SessionOptions};
 use crate::robot::{AnyMessage, MessageType};
 
 /// Bridge subcommands.
@@ -24,6 +33,70 @@ pub enum BridgeCommand {
     Decode(DecodeArgs),
     /// Encode a message given as JSON (as `decode` prints it) into a CDR payload file.
     Encode(EncodeArgs),
+    /// Join the Zenoh network and print the G1 streams: rates, ages and errors once a second, or
+    /// every decoded sample as JSON. The first thing to run against a new robot.
+    Echo(EchoArgs),
+}
+
+/// How to reach the robot's Zenoh network (shared by every command that talks to a robot).
+#[derive(Debug, Clone, Args)]
+pub struct ZenohArgs {
+    /// Zenoh endpoint to connect to, e.g. tcp/192.168.123.161:7447 (where zenoh-bridge-dds
+    /// listens). Repeatable.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447. Repeatable.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// Zenoh mode: peer (talk to the endpoints directly) or client (through a router).
+    #[arg(long, value_enum, default_value_t = Mode::Peer)]
+    pub mode: Mode,
+    /// Key prefix: the `scope` zenoh-bridge-dds was started with (e.g. robot1 → robot1/rt/lowstate).
+    #[arg(long, value_name = "PREFIX")]
+    pub scope: Option<String>,
+    /// A Zenoh JSON5 config file to start from (the flags above are applied on top).
+    #[arg(long, value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Turn multicast scouting on (off by default: it would find every robot on the LAN).
+    #[arg(long)]
+    pub multicast_scouting: bool,
+}
+
+impl ZenohArgs {
+    /// The session options these flags describe.
+    pub fn session_options(&self) -> SessionOptions {
+        SessionOptions {
+            mode: self.mode,
+            connect: self.connect.clone(),
+            listen: self.listen.clone(),
+            multicast_scouting: self.multicast_scouting,
+            config_file: self.zenoh_config.clone(),
+        }
+    }
+}
+
+/// `bridge echo`.
+#[derive(Debug, Args)]
+pub struct EchoArgs {
+    /// Where the robot is.
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+    /// Print every decoded sample as one JSON line: {"key", "type", "t", "bytes", "message"}.
+    #[arg(long)]
+    pub json: bool,
+    /// Stop after this many samples (all keys together).
+    #[arg(long, value_name = "N")]
+    pub count: Option<u64>,
+    /// Stop after this many seconds.
+    #[arg(long, value_name = "S")]
+    pub duration: Option<f64>,
+    /// Only these topics (as on the robot, e.g. rt/lowstate). Repeatable. Default: every G1 key
+    /// the console reads or writes, plus rt/lowcmd.
+    #[arg(long = "key", value_name = "TOPIC")]
+    pub keys: Vec<String>,
+    /// Also watch this Zenoh key as a camera (one JPEG per sample), e.g. rt/camera/head.
+    #[arg(long, value_name = "KEY")]
+    pub camera_key: Option<String>,
 }
 
 /// `bridge decode`.
@@ -61,6 +134,7 @@ pub fn run(cmd: &BridgeCommand) -> anyhow::Result<()> {
     match cmd {
         BridgeCommand::Decode(args) => decode(args),
         BridgeCommand::Encode(args) => encode(args),
+        BridgeCommand::Echo(args) => echo(args),
     }
 }
 
@@ -89,4 +163,212 @@ fn encode(args: &EncodeArgs) -> anyhow::Result<()> {
 
 fn read(path: &Path) -> anyhow::Result<Vec<u8>> {
     std::fs::read(path).with_context(|| format!("failed to read {}", path.display()))
+}
+
+/// What a watched key carries.
+#[derive(Debug, Clone, Copy)]
+enum Kind {
+    Msg(MessageType),
+    Jpeg,
+}
+
+impl Kind {
+    fn name(self) -> &'static str {
+        match self {
+            Kind::Msg(t) => t.name(),
+            Kind::Jpeg => "JPEG",
+        }
+    }
+}
+
+#[derive(Debug, Default)]
+struct EchoStream {
+    received: u64,
+    errors: u64,
+    last: Option<Instant>,
+    last_summary: String,
+    last_error: Option<String>,
+    at_last_report: u64,
+}
+
+/// The G1 keys (topic, unscoped) and what they carry.
+fn echo_topics() -> Vec<(&'static str, Kind)> {
+    use MessageType as T;
+    vec![
+        ("rt/lowstate", Kind::Msg(T::LowState)),
+        ("rt/dex3/left/state", Kind::Msg(T::HandState)),
+        ("rt/dex3/right/state", Kind::Msg(T::HandState)),
+        ("rt/sportmodestate", Kind::Msg(T::SportModeState)),
+        ("rt/api/sport/response", Kind::Msg(T::Response)),
+        ("rt/arm_sdk", Kind::Msg(T::LowCmd)),
+        ("rt/dex3/left/cmd", Kind::Msg(T::HandCmd)),
+        ("rt/dex3/right/cmd", Kind::Msg(T::HandCmd)),
+        ("rt/api/sport/request", Kind::Msg(T::Request)),
+        ("rt/lowcmd", Kind::Msg(T::LowCmd)),
+    ]
+}
+
+/// A one-line summary of a message for the table.
+fn summarise(msg: &AnyMessage) -> String {
+    match msg {
+        AnyMessage::LowState(s) => {
+            format!("tick {} mode_machine {} q[15] {:+.3}", s.tick, s.mode_machine, s.motor_state[15].q)
+        }
+        AnyMessage::LowCmd(c) => {
+            format!("weight {:.3} mode_machine {} q[15] {:+.3}", c.motor_cmd[29].q, c.mode_machine, c.motor_cmd[15].q)
+        }
+        AnyMessage::HandState(h) => {
+            format!("{} motors q[0] {:+.3}", h.motor_state.len(), h.motor_state.first().map_or(0.0, |m| m.q))
+        }
+        AnyMessage::HandCmd(h) => {
+            format!("{} motors q[0] {:+.3}", h.motor_cmd.len(), h.motor_cmd.first().map_or(0.0, |m| m.q))
+        }
+        AnyMessage::Request(r) => {
+            format!("id {} api {} {}", r.header.identity.id, r.header.identity.api_id, r.parameter)
+        }
+        AnyMessage::Response(r) => {
+            format!("id {} api {} code {}", r.header.identity.id, r.header.identity.api_id, r.header.status.code)
+        }
+        AnyMessage::SportModeState(s) => format!("fsm_id {} fsm_mode {}", s.fsm_id, s.fsm_mode),
+        other => format!("{:?}", other.message_type()),
+    }
+}
+
+fn echo(args: &EchoArgs) -> anyhow::Result<()> {
+    let keys = Keys::new(args.zenoh.scope.as_deref())?;
+    let prefix = keys.lowstate.strip_suffix("rt/lowstate").unwrap_or_default().to_owned();
+    let mut topics: Vec<(String, Kind)> = echo_topics()
+        .into_iter()
+        .filter(|(t, _)| args.keys.is_empty() || args.keys.iter().any(|k| k.trim_matches('/') == *t))
+        .map(|(t, k)| (t.to_owned(), k))
+        .collect();
+    if let Some(cam) = &args.camera_key {
+        topics.push((cam.trim_matches('/').to_owned(), Kind::Jpeg));
+    }
+    for k in &args.keys {
+        if !topics.iter().any(|(t, _)| t == k.trim_matches('/')) {
+            anyhow::bail!(
+                "--key {k}: not a G1 topic the console knows; expected one of {}",
+                echo_topics().iter().map(|(t, _)| *t).collect::<Vec<_>>().join(", ")
+            );
+        }
+    }
+    let opts = args.zenoh.session_options();
+    let session = opts.open()?;
+    eprintln!(
+        "stageact bridge echo: zenoh {}; watching {} keys{}",
+        opts.describe(),
+        topics.len(),
+        if prefix.is_empty() { String::new() } else { format!(" under {prefix}") }
+    );
+
+    let start = Instant::now();
+    let total = Arc::new(AtomicU64::new(0));
+    let streams: Arc<Mutex<Vec<EchoStream>>> =
+        Arc::new(Mutex::new(topics.iter().map(|_| EchoStream::default()).collect()));
+    let mut subscribers = Vec::new();
+    for (i, (topic, kind)) in topics.iter().cloned().enumerate() {
+        let key = format!("{prefix}{topic}");
+        let (streams, total, json) = (Arc::clone(&streams), Arc::clone(&total), args.json);
+        let key_for_cb = key.clone();
+        let sub = session
+            .declare_subscriber(key.clone())
+            .callback(move |sample: Sample| {
+                let bytes = sample.payload().to_bytes();
+                let decoded = match kind {
+                    Kind::Msg(t) => AnyMessage::decode(t, &bytes, true).map(Some).map_err(|e| e.to_string()),
+                    Kind::Jpeg => Ok(None),
+                };
+                let summary = match &decoded {
+                    Ok(Some(m)) => summarise(m),
+                    Ok(None) => format!("{} bytes", bytes.len()),
+                    Err(_) => String::new(),
+                };
+                if json {
+                    let line = serde_json::json!({
+                        "key": key_for_cb,
+                        "type": kind.name(),
+                        "t": start.elapsed().as_secs_f64(),
+                        "bytes": bytes.len(),
+                        "message": decoded.as_ref().ok().and_then(|m| m.as_ref()),
+                        "error": decoded.as_ref().err(),
+                    });
+                    let mut out = std::io::stdout().lock();
+                    let _ = writeln!(out, "{line}");
+                }
+                let mut s = streams.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                let st = &mut s[i];
+                st.last = Some(Instant::now());
+                match decoded {
+                    Ok(_) => {
+                        st.received += 1;
+                        st.last_summary = summary;
+                    }
+                    Err(e) => {
+                        st.errors += 1;
+                        st.last_error = Some(e);
+                    }
+                }
+                total.fetch_add(1, Ordering::Relaxed);
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("declaring the subscriber {key}: {e}"))?;
+        subscribers.push(sub);
+    }
+
+    let deadline = match args.duration {
+        None => None,
+        Some(s) => Some(
+            start
+                + Duration::try_from_secs_f64(s)
+                    .map_err(|_| anyhow::anyhow!("--duration {s}: expected a number of seconds >= 0"))?,
+        ),
+    };
+    let mut last_report = Instant::now();
+    loop {
+        std::thread::sleep(Duration::from_millis(50));
+        let now = Instant::now();
+        let done = args.count.is_some_and(|n| total.load(Ordering::Relaxed) >= n) || deadline.is_some_and(|d| now >= d);
+        if !args.json && (now - last_report >= Duration::from_secs(1) || done) {
+            let interval = (now - last_report).as_secs_f64();
+            last_report = now;
+            let mut s = streams.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            let mut out = String::new();
+            out += &format!(
+                "-- {:.1} s\n{:<28} {:<16} {:>9} {:>9} {:>8} {:>6}  last\n",
+                start.elapsed().as_secs_f64(),
+                "key",
+                "type",
+                "rate Hz",
+                "age ms",
+                "n",
+                "err"
+            );
+            for ((topic, kind), st) in topics.iter().zip(s.iter_mut()) {
+                let rate = (st.received - st.at_last_report) as f64 / interval;
+                st.at_last_report = st.received;
+                let age = st.last.map_or("-".to_owned(), |t| format!("{:.0}", (now - t).as_secs_f64() * 1e3));
+                out += &format!(
+                    "{:<28} {:<16} {:>9.1} {:>9} {:>8} {:>6}  {}\n",
+                    format!("{prefix}{topic}"),
+                    kind.name(),
+                    rate,
+                    age,
+                    st.received,
+                    st.errors,
+                    st.last_summary
+                );
+                if let Some(e) = &st.last_error {
+                    out += &format!("{:<28} last error: {e}\n", "");
+                }
+            }
+            let _ = std::io::stdout().lock().write_all(out.as_bytes());
+        }
+        if done {
+            break;
+        }
+    }
+    drop(subscribers);
+    session.close().wait().map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
+    Ok(())
 }

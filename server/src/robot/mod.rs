@@ -8,6 +8,7 @@
 //! | [`hg`] | the `unitree_hg` messages: [`LowState`], [`LowCmd`], [`MotorState`], [`MotorCmd`], [`ImuState`], [`HandState`], [`HandCmd`], [`PressSensorState`], [`SportModeState`] |
 //! | [`api`] | the `unitree_api` RPC messages [`Request`] and [`Response`] (LocoClient, MotionSwitcher) |
 //! | [`crc`] | Unitree's CRC-32 over the C struct layout of `LowCmd_` / `LowState_` |
+//! | [`joints`] | the G1 body and Dex-3 joints by name: slots, URDF limits, the arm_sdk joint set |
 //! | [`any`] | [`MessageType`] / [`AnyMessage`]: a type chosen at run time (CLI, fuzzing) |
 //!
 //! The codec is written by hand rather than with a serialisation crate: the Unitree types are a
@@ -42,6 +43,7 @@ pub mod api;
 pub mod cdr;
 pub mod crc;
 pub mod hg;
+pub mod joints;
 
 pub use any::{AnyMessage, MessageType, UnknownType};
 pub use api::{

@@ -1,0 +1,464 @@
+//! The command streams that hold the arms and hands between policy ticks, as Unitree's own
+//! teleoperation code does: `rt/arm_sdk` at 250 Hz and `rt/dex3/*/cmd` at 100 Hz while the policy
+//! runs at 30 Hz (`shared/reference/g1-interface.md` §1.2, §3.3, "Design implications" 1–2).
+//!
+//! [`ArmStreamer`] is pure state (no I/O, no clock): each [`step`](ArmStreamer::step) moves the
+//! commanded position toward the target by at most `max_velocity × dt` per joint, ramps the weight
+//! in `motor_cmd[29].q` (0 → 1 on engage, 1 → 0 on release; never stepped) and encodes the
+//! `LowCmd_` with its CRC into a buffer it keeps. [`HandStreamer`] does the same for the Dex-3
+//! (mode = slot | 0x10, no weight).
+
+use std::time::Duration;
+
+use serde::Serialize;
+
+use crate::robot::joints::{ARM_SDK_JOINTS, BODY, BODY_JOINTS, HAND_JOINTS, WAIST_YAW};
+use crate::robot::{ARM_SDK_WEIGHT_SLOT, HandCmd, LOW_CMD_SIZE, LowCmd, Message, MotorCmd};
+
+/// Weights this close to 0 or 1 are sent as exactly 0 or 1.
+const WEIGHT_SNAP: f32 = 1e-4;
+
+/// Settings of the `rt/arm_sdk` stream.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArmConfig {
+    /// Publish rate, Hz (Unitree's teleop: 250).
+    pub rate_hz: f64,
+    /// Body slots commanded (default waist yaw + both arms, [`ARM_SDK_JOINTS`]).
+    pub joints: Vec<usize>,
+    /// Per-joint velocity limit of the commanded position, rad/s. Targets further away are
+    /// approached at this speed, so a jump in the target never reaches the motors as a jump.
+    pub max_velocity: f32,
+    /// Weight ramp 0 → 1 when engaging.
+    pub ramp_up: Duration,
+    /// Weight ramp 1 → 0 when releasing (Unitree's teleop: about 2 s).
+    pub ramp_down: Duration,
+    /// Stiffness per body slot (N·m/rad).
+    pub kp: [f32; BODY_JOINTS],
+    /// Damping per body slot (N·m·s/rad).
+    pub kd: [f32; BODY_JOINTS],
+}
+
+impl Default for ArmConfig {
+    /// Gains from Unitree's xr_teleoperate G1_29 arm controller (kp 80 / kd 3, wrists 40 / 1.5)
+    /// and, for the waist, the SDK's arm_sdk example (60 / 1.5).
+    fn default() -> Self {
+        let mut kp = [0.0; BODY_JOINTS];
+        let mut kd = [0.0; BODY_JOINTS];
+        for (i, info) in BODY.iter().enumerate() {
+            let (p, d) = if i == WAIST_YAW {
+                (60.0, 1.5)
+            } else if info.name.contains("wrist") {
+                (40.0, 1.5)
+            } else {
+                (80.0, 3.0)
+            };
+            kp[i] = p;
+            kd[i] = d;
+        }
+        ArmConfig {
+            rate_hz: 250.0,
+            joints: ARM_SDK_JOINTS.to_vec(),
+            max_velocity: 4.0,
+            ramp_up: Duration::from_millis(1000),
+            ramp_down: Duration::from_millis(2000),
+            kp,
+            kd,
+        }
+    }
+}
+
+impl ArmConfig {
+    /// Refuses settings that cannot work, naming the field.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.rate_hz.is_finite() && (1.0..=1000.0).contains(&self.rate_hz)) {
+            return Err(format!("arm rate_hz: expected 1–1000 Hz, found {}", self.rate_hz));
+        }
+        if !(self.max_velocity.is_finite() && self.max_velocity > 0.0) {
+            return Err(format!("arm max_velocity: expected > 0 rad/s, found {}", self.max_velocity));
+        }
+        if let Some(&bad) = self.joints.iter().find(|&&j| j >= BODY_JOINTS) {
+            return Err(format!("arm joints: slot {bad} is not a body joint (expected 0–28)"));
+        }
+        if self.ramp_up.is_zero() || self.ramp_down.is_zero() {
+            return Err("arm ramp_up / ramp_down: the weight must ramp, expected a duration > 0".into());
+        }
+        Ok(())
+    }
+
+    /// One publish period.
+    pub fn period(&self) -> Duration {
+        Duration::from_nanos((1e9 / self.rate_hz) as u64)
+    }
+}
+
+/// Where the `rt/arm_sdk` stream stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ArmPhase {
+    /// Not publishing: Unitree's controller owns the arms.
+    #[default]
+    Released,
+    /// Publishing, weight ramping up.
+    Engaging,
+    /// Publishing at weight 1.
+    Engaged,
+    /// Publishing, weight ramping down; then [`Released`](Self::Released).
+    Releasing,
+}
+
+/// The `rt/arm_sdk` stream's state.
+#[derive(Debug)]
+pub struct ArmStreamer {
+    cfg: ArmConfig,
+    phase: ArmPhase,
+    weight: f32,
+    current: [f32; BODY_JOINTS],
+    target: [f32; BODY_JOINTS],
+    cmd: LowCmd,
+    buf: Vec<u8>,
+}
+
+impl ArmStreamer {
+    /// A released stream.
+    pub fn new(cfg: ArmConfig) -> Self {
+        let mut cmd = LowCmd::default();
+        for &j in &cfg.joints {
+            cmd.motor_cmd[j] = MotorCmd { mode: 1, kp: cfg.kp[j], kd: cfg.kd[j], ..MotorCmd::default() };
+        }
+        ArmStreamer {
+            cfg,
+            phase: ArmPhase::Released,
+            weight: 0.0,
+            current: [0.0; BODY_JOINTS],
+            target: [0.0; BODY_JOINTS],
+            cmd,
+            buf: Vec::with_capacity(LOW_CMD_SIZE),
+        }
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &ArmConfig {
+        &self.cfg
+    }
+
+    /// Phase now.
+    pub fn phase(&self) -> ArmPhase {
+        self.phase
+    }
+
+    /// Weight now.
+    pub fn weight(&self) -> f32 {
+        self.weight
+    }
+
+    /// The position last commanded for each body slot.
+    pub fn current(&self) -> &[f32; BODY_JOINTS] {
+        &self.current
+    }
+
+    /// Starts (or resumes) streaming. From released, the commanded pose starts at `measured` so
+    /// nothing moves when the weight comes up; while already publishing, the commanded pose is
+    /// kept and the weight ramps up from where it is.
+    pub fn engage(&mut self, measured: &[f32; BODY_JOINTS]) {
+        if self.phase == ArmPhase::Released {
+            self.current = *measured;
+            self.weight = 0.0;
+        }
+        self.target = self.current;
+        self.phase = if self.weight >= 1.0 { ArmPhase::Engaged } else { ArmPhase::Engaging };
+    }
+
+    /// Starts the ramp down (no-op when released).
+    pub fn release(&mut self) {
+        if self.phase != ArmPhase::Released {
+            self.phase = ArmPhase::Releasing;
+        }
+    }
+
+    /// New targets for the commanded slots (non-finite values keep the previous target; returns
+    /// how many were refused).
+    pub fn set_target(&mut self, q: &[f32; BODY_JOINTS]) -> usize {
+        let mut refused = 0;
+        for &j in &self.cfg.joints {
+            if q[j].is_finite() {
+                self.target[j] = q[j].clamp(BODY[j].lower, BODY[j].upper);
+            } else {
+                refused += 1;
+            }
+        }
+        refused
+    }
+
+    /// Advances by `dt` and encodes the next `LowCmd_` (with CRC), or `None` when released.
+    pub fn step(&mut self, dt: Duration, mode_machine: u8, mode_pr: u8) -> Option<&[u8]> {
+        let dt_s = dt.as_secs_f32();
+        match self.phase {
+            ArmPhase::Released => return None,
+            ArmPhase::Engaging => {
+                self.weight += dt_s / self.cfg.ramp_up.as_secs_f32();
+                // Snap the last step (f32 sums of the increment land a hair off 1).
+                if self.weight >= 1.0 - WEIGHT_SNAP {
+                    self.weight = 1.0;
+                    self.phase = ArmPhase::Engaged;
+                }
+            }
+            ArmPhase::Engaged => {}
+            ArmPhase::Releasing => {
+                self.weight -= dt_s / self.cfg.ramp_down.as_secs_f32();
+                if self.weight <= WEIGHT_SNAP {
+                    self.weight = 0.0;
+                }
+            }
+        }
+        let max_step = self.cfg.max_velocity * dt_s;
+        for &j in &self.cfg.joints {
+            let delta = (self.target[j] - self.current[j]).clamp(-max_step, max_step);
+            self.current[j] += delta;
+            self.cmd.motor_cmd[j].q = self.current[j];
+        }
+        self.cmd.mode_machine = mode_machine;
+        self.cmd.mode_pr = mode_pr;
+        self.cmd.motor_cmd[ARM_SDK_WEIGHT_SLOT].q = self.weight;
+        self.buf.clear();
+        self.cmd.encode_with_crc(&mut self.buf);
+        // The last sample of a release carries weight 0; after it the stream stops.
+        if self.phase == ArmPhase::Releasing && self.weight <= 0.0 {
+            self.phase = ArmPhase::Released;
+        }
+        Some(&self.buf)
+    }
+}
+
+/// Settings of the Dex-3 command streams.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HandConfig {
+    /// Publish rate, Hz (Unitree's teleop: 100).
+    pub rate_hz: f64,
+    /// Stiffness (xr/il use 1.5).
+    pub kp: f32,
+    /// Damping (xr/il use 0.2).
+    pub kd: f32,
+    /// Velocity limit of the commanded position, rad/s.
+    pub max_velocity: f32,
+}
+
+impl Default for HandConfig {
+    fn default() -> Self {
+        HandConfig { rate_hz: 100.0, kp: 1.5, kd: 0.2, max_velocity: 6.0 }
+    }
+}
+
+impl HandConfig {
+    /// Refuses settings that cannot work, naming the field.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.rate_hz.is_finite() && (1.0..=1000.0).contains(&self.rate_hz)) {
+            return Err(format!("hand rate_hz: expected 1–1000 Hz, found {}", self.rate_hz));
+        }
+        if !(self.max_velocity.is_finite() && self.max_velocity > 0.0) {
+            return Err(format!("hand max_velocity: expected > 0 rad/s, found {}", self.max_velocity));
+        }
+        Ok(())
+    }
+
+    /// One publish period.
+    pub fn period(&self) -> Duration {
+        Duration::from_nanos((1e9 / self.rate_hz) as u64)
+    }
+}
+
+/// One Dex-3 hand's command stream.
+#[derive(Debug)]
+pub struct HandStreamer {
+    cfg: HandConfig,
+    limits: [[f32; 2]; HAND_JOINTS],
+    active: bool,
+    current: [f32; HAND_JOINTS],
+    target: [f32; HAND_JOINTS],
+    cmd: HandCmd,
+    buf: Vec<u8>,
+}
+
+impl HandStreamer {
+    /// An inactive stream for the hand with these per-slot limits.
+    pub fn new(cfg: HandConfig, limits: [[f32; 2]; HAND_JOINTS]) -> Self {
+        let motor_cmd = (0..HAND_JOINTS)
+            .map(|slot| MotorCmd { mode: slot as u8 | 0x10, kp: cfg.kp, kd: cfg.kd, ..MotorCmd::default() })
+            .collect();
+        HandStreamer {
+            cfg,
+            limits,
+            active: false,
+            current: [0.0; HAND_JOINTS],
+            target: [0.0; HAND_JOINTS],
+            cmd: HandCmd { motor_cmd, reserve: [0; 4] },
+            buf: Vec::with_capacity(256),
+        }
+    }
+
+    /// Whether it publishes.
+    pub fn active(&self) -> bool {
+        self.active
+    }
+
+    /// Starts publishing, holding `measured` (kept if already active).
+    pub fn engage(&mut self, measured: &[f32; HAND_JOINTS]) {
+        if !self.active {
+            self.current = *measured;
+            self.active = true;
+        }
+        self.target = self.current;
+    }
+
+    /// Stops publishing.
+    pub fn release(&mut self) {
+        self.active = false;
+    }
+
+    /// New targets (non-finite values keep the previous target; returns how many were refused).
+    pub fn set_target(&mut self, q: &[f32; HAND_JOINTS]) -> usize {
+        let mut refused = 0;
+        for (slot, &v) in q.iter().enumerate() {
+            if v.is_finite() {
+                self.target[slot] = v.clamp(self.limits[slot][0], self.limits[slot][1]);
+            } else {
+                refused += 1;
+            }
+        }
+        refused
+    }
+
+    /// Advances by `dt` and encodes the next `HandCmd_`, or `None` when inactive.
+    pub fn step(&mut self, dt: Duration) -> Option<&[u8]> {
+        if !self.active {
+            return None;
+        }
+        let max_step = self.cfg.max_velocity * dt.as_secs_f32();
+        for (slot, m) in self.cmd.motor_cmd.iter_mut().enumerate() {
+            self.current[slot] += (self.target[slot] - self.current[slot]).clamp(-max_step, max_step);
+            m.q = self.current[slot];
+        }
+        self.buf.clear();
+        self.cmd.encode(&mut self.buf);
+        Some(&self.buf)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DT: Duration = Duration::from_millis(4);
+
+    fn decode(b: &[u8]) -> LowCmd {
+        LowCmd::decode_checked(b).expect("valid LowCmd_ with CRC")
+    }
+
+    #[test]
+    fn weight_ramps_up_and_down_and_the_stream_stops() {
+        let mut s = ArmStreamer::new(ArmConfig::default());
+        assert!(s.step(DT, 5, 0).is_none(), "released: nothing published");
+        s.engage(&[0.1; BODY_JOINTS]);
+        let mut weights = vec![];
+        for _ in 0..300 {
+            weights.push(decode(s.step(DT, 5, 0).unwrap()).motor_cmd[29].q);
+        }
+        assert!(weights.windows(2).all(|w| w[1] >= w[0]), "monotonic up");
+        assert!(weights[0] > 0.0 && weights[0] < 0.01, "first step is small: {}", weights[0]);
+        // 1 s ramp at 4 ms: 250 steps to reach 1.
+        assert!((weights[248] - 0.996).abs() < 1e-3, "{}", weights[248]);
+        assert_eq!(weights[249], 1.0);
+        assert_eq!(s.phase(), ArmPhase::Engaged);
+        s.release();
+        let mut n = 0;
+        let mut last = 1.0;
+        while let Some(b) = s.step(DT, 5, 0) {
+            let w = decode(b).motor_cmd[29].q;
+            assert!(w <= last);
+            last = w;
+            n += 1;
+            assert!(n < 1000);
+        }
+        assert_eq!(last, 0.0, "the last sample says weight 0");
+        assert_eq!(n, 500, "2 s at 250 Hz");
+        assert_eq!(s.phase(), ArmPhase::Released);
+    }
+
+    #[test]
+    fn targets_are_approached_under_the_velocity_limit_and_clamped() {
+        let cfg = ArmConfig { max_velocity: 2.0, ..ArmConfig::default() };
+        let mut s = ArmStreamer::new(cfg);
+        s.engage(&[0.0; BODY_JOINTS]);
+        let mut q = [0.0; BODY_JOINTS];
+        q[18] = 1.0; // left elbow
+        q[0] = 1.0; // a leg: not commanded
+        q[19] = 100.0; // beyond the wrist-roll limit
+        assert_eq!(s.set_target(&q), 0);
+        let c = decode(s.step(DT, 5, 0).unwrap());
+        assert!((c.motor_cmd[18].q - 0.008).abs() < 1e-6, "2 rad/s x 4 ms: {}", c.motor_cmd[18].q);
+        assert_eq!(c.motor_cmd[0].q, 0.0);
+        assert_eq!((c.motor_cmd[0].kp, c.motor_cmd[0].mode), (0.0, 0), "legs untouched");
+        assert_eq!((c.motor_cmd[18].kp, c.motor_cmd[18].kd, c.motor_cmd[18].mode), (80.0, 3.0, 1));
+        assert_eq!(c.motor_cmd[20].kp, 40.0, "wrist gain");
+        assert_eq!(c.mode_machine, 5);
+        for _ in 0..2000 {
+            s.step(DT, 5, 0);
+        }
+        assert!((s.current()[18] - 1.0).abs() < 1e-6);
+        assert!((s.current()[19] - 1.9722).abs() < 1e-5, "clamped to the URDF limit");
+        q[18] = f32::NAN;
+        assert_eq!(s.set_target(&q), 1);
+        s.step(DT, 5, 0);
+        assert!((s.current()[18] - 1.0).abs() < 1e-6, "a NaN target holds the previous one");
+    }
+
+    #[test]
+    fn engaging_starts_from_the_measured_pose() {
+        let mut s = ArmStreamer::new(ArmConfig::default());
+        let mut measured = [0.0; BODY_JOINTS];
+        measured[22] = -0.7;
+        s.engage(&measured);
+        let c = decode(s.step(DT, 5, 0).unwrap());
+        assert_eq!(c.motor_cmd[22].q, -0.7, "no jump");
+        // Re-engaging during a release keeps the commanded pose and ramps back up.
+        s.release();
+        s.step(DT, 5, 0);
+        let w = s.weight();
+        s.engage(&[0.0; BODY_JOINTS]);
+        assert_eq!(s.phase(), ArmPhase::Engaging);
+        let c = decode(s.step(DT, 5, 0).unwrap());
+        assert_eq!(c.motor_cmd[22].q, -0.7);
+        assert!(c.motor_cmd[29].q > w);
+    }
+
+    #[test]
+    fn hand_commands_carry_the_mode_byte_and_limits() {
+        let mut h = HandStreamer::new(HandConfig::default(), [[-1.0, 1.0]; HAND_JOINTS]);
+        assert!(h.step(Duration::from_millis(10)).is_none());
+        h.engage(&[0.2; HAND_JOINTS]);
+        h.set_target(&[5.0; HAND_JOINTS]);
+        let b = h.step(Duration::from_millis(10)).unwrap().to_vec();
+        assert_eq!(b.len(), 220, "HandCmd_ with 7 motors");
+        let c = HandCmd::decode(&b).unwrap();
+        for (slot, m) in c.motor_cmd.iter().enumerate() {
+            assert_eq!(m.mode, slot as u8 | 0x10);
+            assert_eq!((m.kp, m.kd), (1.5, 0.2));
+            assert!((m.q - 0.26).abs() < 1e-6, "6 rad/s x 10 ms from 0.2: {}", m.q);
+        }
+        for _ in 0..100 {
+            h.step(Duration::from_millis(10));
+        }
+        let c = HandCmd::decode(h.step(Duration::from_millis(10)).unwrap()).unwrap();
+        assert_eq!(c.motor_cmd[0].q, 1.0, "clamped");
+    }
+
+    #[test]
+    fn config_is_validated() {
+        assert!(ArmConfig::default().validate().is_ok());
+        let e = ArmConfig { joints: vec![40], ..ArmConfig::default() }.validate().unwrap_err();
+        assert!(e.contains("slot 40"), "{e}");
+        let e = ArmConfig { max_velocity: 0.0, ..ArmConfig::default() }.validate().unwrap_err();
+        assert!(e.contains("max_velocity"), "{e}");
+        let e = HandConfig { rate_hz: 0.0, ..HandConfig::default() }.validate().unwrap_err();
+        assert!(e.contains("rate_hz"), "{e}");
+    }
+}

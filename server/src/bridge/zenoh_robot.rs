@@ -1,0 +1,529 @@
+//! [`ZenohRobot`]: the [`Robot`] that talks to a G1 through `zenoh-bridge-dds` (or to the
+//! simulator, which answers on the same keys with the same bytes).
+//!
+//! Incoming: subscriber callbacks (on Zenoh's threads) decode `rt/lowstate` (CRC checked, bad
+//! frames dropped and counted), `rt/dex3/*/state` and `rt/api/sport/response`, and copy what they
+//! carry into the shared snapshot under a short lock. Outgoing: the `g1-bridge` thread publishes
+//! `rt/arm_sdk` (250 Hz), `rt/dex3/*/cmd` (100 Hz) while engaged, and a `SetVelocity` per
+//! [`Robot::command`] — woken at once by it — or a `StopMove` on [`Robot::stop`]. It never
+//! publishes `rt/lowcmd`.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock, PoisonError};
+use std::thread::{JoinHandle, Thread};
+use std::time::{Duration, Instant};
+
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::sample::Sample;
+use zenoh::{Session, Wait};
+
+use super::arm::{ArmConfig, ArmPhase, ArmStreamer, HandConfig, HandStreamer};
+use super::rpc::{ResponseMatch, SportClient, SportConfig};
+use super::session::Keys;
+use super::{BridgeError, BridgeStats, Command, Observation, Robot, StreamStats};
+use crate::robot::joints::{BODY_JOINTS, HAND_JOINTS, Side, hand_limits};
+use crate::robot::{DecodeError, HandState, LowState, Message, Response};
+
+/// Everything the bridge can be told.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BridgeConfig {
+    /// The `rt/arm_sdk` stream.
+    pub arm: ArmConfig,
+    /// The Dex-3 streams.
+    pub hand: HandConfig,
+    /// The velocity channel.
+    pub sport: SportConfig,
+    /// Check the CRC of every `LowState_` and drop the ones that fail (as the SDK does).
+    pub check_lowstate_crc: bool,
+    /// [`Robot::engage`] refuses if the last `rt/lowstate` is older than this.
+    pub engage_max_state_age: Duration,
+}
+
+impl Default for BridgeConfig {
+    fn default() -> Self {
+        BridgeConfig {
+            arm: ArmConfig::default(),
+            hand: HandConfig::default(),
+            sport: SportConfig::default(),
+            check_lowstate_crc: true,
+            engage_max_state_age: Duration::from_millis(250),
+        }
+    }
+}
+
+impl BridgeConfig {
+    /// Refuses settings that cannot work, naming the field.
+    pub fn validate(&self) -> Result<(), BridgeError> {
+        self.arm.validate().and(self.hand.validate()).and(self.sport.validate()).map_err(BridgeError::Config)
+    }
+}
+
+/// Robot → console: the latest decoded state, with receive times.
+#[derive(Debug, Default)]
+struct StateSlot {
+    obs: Observation,
+    lowstate_at: Option<Instant>,
+    hand_at: [Option<Instant>; 2],
+}
+
+/// Console → bridge thread.
+#[derive(Debug, Default)]
+struct ControlSlot {
+    cmd: Command,
+    generation: u64,
+    engage: Option<Pose>,
+    release: bool,
+    stop: Option<Pose>,
+    stopped: bool,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Pose {
+    body: [f32; BODY_JOINTS],
+    hands: [Option<[f32; HAND_JOINTS]>; 2],
+}
+
+#[derive(Debug, Default)]
+struct StreamCounters {
+    received: AtomicU64,
+    decode_errors: AtomicU64,
+    crc_errors: AtomicU64,
+}
+
+impl StreamCounters {
+    fn snapshot(&self) -> StreamStats {
+        StreamStats {
+            received: self.received.load(Ordering::Relaxed),
+            decode_errors: self.decode_errors.load(Ordering::Relaxed),
+            crc_errors: self.crc_errors.load(Ordering::Relaxed),
+        }
+    }
+
+    fn count_error(&self, e: &DecodeError) {
+        match e {
+            DecodeError::Crc { .. } => &self.crc_errors,
+            _ => &self.decode_errors,
+        }
+        .fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+#[derive(Debug, Default)]
+struct Counters {
+    lowstate: StreamCounters,
+    hand_state: [StreamCounters; 2],
+    sport_response: StreamCounters,
+    arm_sdk_sent: AtomicU64,
+    hand_cmd_sent: AtomicU64,
+    velocity_sent: AtomicU64,
+    stop_sent: AtomicU64,
+    responses_ok: AtomicU64,
+    responses_failed: AtomicU64,
+    responses_unmatched: AtomicU64,
+    requests_unanswered: AtomicU64,
+    put_errors: AtomicU64,
+    non_finite_commands: AtomicU64,
+    missed_periods: AtomicU64,
+    commands_ignored: AtomicU64,
+}
+
+fn bump(c: &AtomicU64) {
+    c.fetch_add(1, Ordering::Relaxed);
+}
+
+struct Shared {
+    cfg: BridgeConfig,
+    keys: Keys,
+    state: Mutex<StateSlot>,
+    control: Mutex<ControlSlot>,
+    sport: Mutex<SportClient>,
+    counters: Counters,
+    shutdown: AtomicBool,
+    thread: OnceLock<Thread>,
+}
+
+/// A poisoned lock only means another thread panicked mid-copy of plain data; keep going.
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+impl Shared {
+    fn wake(&self) {
+        if let Some(t) = self.thread.get() {
+            t.unpark();
+        }
+    }
+
+    fn on_lowstate(&self, payload: &[u8]) {
+        let decoded =
+            if self.cfg.check_lowstate_crc { LowState::decode_checked(payload) } else { LowState::decode(payload) };
+        let s = match decoded {
+            Ok(s) => s,
+            Err(e) => return self.counters.lowstate.count_error(&e),
+        };
+        let now = Instant::now();
+        let mut slot = lock(&self.state);
+        let obs = &mut slot.obs;
+        for (i, m) in s.motor_state.iter().take(BODY_JOINTS).enumerate() {
+            obs.body_q[i] = m.q;
+            obs.body_dq[i] = m.dq;
+            obs.body_tau[i] = m.tau_est;
+        }
+        obs.imu = s.imu_state;
+        obs.mode_machine = s.mode_machine;
+        obs.mode_pr = s.mode_pr;
+        obs.tick = s.tick;
+        obs.wireless_remote = s.wireless_remote;
+        slot.lowstate_at = Some(now);
+        drop(slot);
+        bump(&self.counters.lowstate.received);
+    }
+
+    fn on_hand_state(&self, side: Side, payload: &[u8]) {
+        let counters = &self.counters.hand_state[side.index()];
+        let s = match HandState::decode(payload) {
+            Ok(s) if s.motor_state.len() >= HAND_JOINTS => s,
+            Ok(_) => return bump(&counters.decode_errors),
+            Err(e) => return counters.count_error(&e),
+        };
+        let now = Instant::now();
+        let h = side.index();
+        let mut slot = lock(&self.state);
+        for (i, m) in s.motor_state.iter().take(HAND_JOINTS).enumerate() {
+            slot.obs.hand_q[h][i] = m.q;
+            slot.obs.hand_dq[h][i] = m.dq;
+            slot.obs.hand_tau[h][i] = m.tau_est;
+        }
+        slot.hand_at[h] = Some(now);
+        drop(slot);
+        bump(&counters.received);
+    }
+
+    fn on_sport_response(&self, payload: &[u8]) {
+        let r = match Response::decode(payload) {
+            Ok(r) => r,
+            Err(e) => return self.counters.sport_response.count_error(&e),
+        };
+        bump(&self.counters.sport_response.received);
+        let c = &self.counters;
+        match lock(&self.sport).on_response(&r, Instant::now()) {
+            ResponseMatch::Ours { code: 0, .. } => bump(&c.responses_ok),
+            ResponseMatch::Ours { .. } => bump(&c.responses_failed),
+            ResponseMatch::Unmatched => bump(&c.responses_unmatched),
+        }
+    }
+
+    fn measured_pose(&self, max_age: Duration) -> Result<Pose, String> {
+        let slot = lock(&self.state);
+        let now = Instant::now();
+        match slot.lowstate_at {
+            None => return Err(format!("no {} received yet", self.keys.lowstate)),
+            Some(at) if now.saturating_duration_since(at) > max_age => {
+                return Err(format!(
+                    "the last {} is {} ms old (limit {} ms)",
+                    self.keys.lowstate,
+                    now.saturating_duration_since(at).as_millis(),
+                    max_age.as_millis()
+                ));
+            }
+            Some(_) => {}
+        }
+        let fresh = |at: Option<Instant>| at.is_some_and(|at| now.saturating_duration_since(at) <= max_age);
+        Ok(Pose { body: slot.obs.body_q, hands: [0, 1].map(|h| fresh(slot.hand_at[h]).then_some(slot.obs.hand_q[h])) })
+    }
+
+    fn stats(&self) -> BridgeStats {
+        let c = &self.counters;
+        let l = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        BridgeStats {
+            lowstate: c.lowstate.snapshot(),
+            hand_state: [c.hand_state[0].snapshot(), c.hand_state[1].snapshot()],
+            sport_response: c.sport_response.snapshot(),
+            arm_sdk_sent: l(&c.arm_sdk_sent),
+            hand_cmd_sent: l(&c.hand_cmd_sent),
+            velocity_sent: l(&c.velocity_sent),
+            stop_sent: l(&c.stop_sent),
+            responses_ok: l(&c.responses_ok),
+            responses_failed: l(&c.responses_failed),
+            responses_unmatched: l(&c.responses_unmatched),
+            requests_unanswered: l(&c.requests_unanswered),
+            put_errors: l(&c.put_errors),
+            non_finite_commands: l(&c.non_finite_commands),
+            missed_periods: l(&c.missed_periods),
+            commands_ignored: l(&c.commands_ignored),
+        }
+    }
+}
+
+/// The Zenoh G1 bridge. Dropping it stops the publisher thread (after which Unitree's controller
+/// keeps holding the arms: call [`Robot::release`] first for a smooth hand-back) and undeclares
+/// its keys.
+pub struct ZenohRobot {
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<()>>,
+    _subscribers: Vec<Subscriber<()>>,
+}
+
+impl std::fmt::Debug for ZenohRobot {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ZenohRobot").field("keys", &self.shared.keys).finish_non_exhaustive()
+    }
+}
+
+/// What a subscriber does with a payload.
+type SampleHandler = Box<dyn Fn(&Shared, &[u8]) + Send + Sync>;
+
+struct Publishers {
+    arm_sdk: Publisher<'static>,
+    hand_cmd: [Publisher<'static>; 2],
+    sport_request: Publisher<'static>,
+}
+
+impl ZenohRobot {
+    /// Declares the keys on `session` and starts the publisher thread.
+    pub fn start(session: &Session, keys: &Keys, cfg: BridgeConfig) -> Result<Self, BridgeError> {
+        cfg.validate()?;
+        let zerr = |what: String| move |source| BridgeError::Zenoh { what, source };
+        let publisher = |key: &str| {
+            session
+                .declare_publisher(key.to_owned())
+                .congestion_control(CongestionControl::Drop)
+                .priority(Priority::InteractiveHigh)
+                .express(true)
+                .wait()
+                .map_err(zerr(format!("declaring the publisher {key}")))
+        };
+        let pubs = Publishers {
+            arm_sdk: publisher(&keys.arm_sdk)?,
+            hand_cmd: [publisher(&keys.hand_cmd[0])?, publisher(&keys.hand_cmd[1])?],
+            sport_request: publisher(&keys.sport_request)?,
+        };
+        let shared = Arc::new(Shared {
+            sport: Mutex::new(SportClient::new(cfg.sport.clone())),
+            cfg,
+            keys: keys.clone(),
+            state: Mutex::new(StateSlot::default()),
+            control: Mutex::new(ControlSlot::default()),
+            counters: Counters::default(),
+            shutdown: AtomicBool::new(false),
+            thread: OnceLock::new(),
+        });
+
+        let mut subscribers = Vec::new();
+        let mut subscribe = |key: &str, f: SampleHandler| {
+            let sh = Arc::clone(&shared);
+            let sub = session
+                .declare_subscriber(key.to_owned())
+                .callback(move |sample: Sample| f(&sh, &sample.payload().to_bytes()))
+                .wait()
+                .map_err(zerr(format!("declaring the subscriber {key}")))?;
+            subscribers.push(sub);
+            Ok::<_, BridgeError>(())
+        };
+        subscribe(&keys.lowstate, Box::new(Shared::on_lowstate))?;
+        subscribe(&keys.hand_state[0], Box::new(|s, p| s.on_hand_state(Side::Left, p)))?;
+        subscribe(&keys.hand_state[1], Box::new(|s, p| s.on_hand_state(Side::Right, p)))?;
+        subscribe(&keys.sport_response, Box::new(Shared::on_sport_response))?;
+
+        let sh = Arc::clone(&shared);
+        let thread = std::thread::Builder::new()
+            .name("g1-bridge".into())
+            .spawn(move || publisher_loop(&sh, &pubs))
+            .map_err(|source| BridgeError::Thread { name: "g1-bridge", source })?;
+        let _ = shared.thread.set(thread.thread().clone());
+        Ok(ZenohRobot { shared, thread: Some(thread), _subscribers: subscribers })
+    }
+
+    /// The keys in use.
+    pub fn keys(&self) -> &Keys {
+        &self.shared.keys
+    }
+}
+
+impl Drop for ZenohRobot {
+    fn drop(&mut self) {
+        self.shared.shutdown.store(true, Ordering::Release);
+        self.shared.wake();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Robot for ZenohRobot {
+    fn observe(&self, out: &mut Observation) {
+        let slot = lock(&self.shared.state);
+        let now = Instant::now();
+        out.clone_from(&slot.obs);
+        out.lowstate_age = slot.lowstate_at.map(|at| now.saturating_duration_since(at));
+        out.hand_age = slot.hand_at.map(|at| at.map(|at| now.saturating_duration_since(at)));
+    }
+
+    fn command(&self, cmd: &Command) {
+        let mut c = lock(&self.shared.control);
+        if c.stopped {
+            bump(&self.shared.counters.commands_ignored);
+            return;
+        }
+        c.cmd = *cmd;
+        c.generation += 1;
+        drop(c);
+        self.shared.wake();
+    }
+
+    fn engage(&self) -> Result<(), BridgeError> {
+        let pose = self.shared.measured_pose(self.shared.cfg.engage_max_state_age).map_err(BridgeError::NotReady)?;
+        let mut c = lock(&self.shared.control);
+        c.engage = Some(pose);
+        c.release = false;
+        c.stopped = false;
+        drop(c);
+        self.shared.wake();
+        Ok(())
+    }
+
+    fn release(&self) {
+        let mut c = lock(&self.shared.control);
+        c.release = true;
+        c.engage = None;
+        drop(c);
+        self.shared.wake();
+    }
+
+    fn stop(&self) {
+        // Hold where the robot is now, even if the state is old: holding an old measured pose is
+        // still better than holding a target the policy produced.
+        let pose = {
+            let slot = lock(&self.shared.state);
+            Pose { body: slot.obs.body_q, hands: [0, 1].map(|h| slot.hand_at[h].map(|_| slot.obs.hand_q[h])) }
+        };
+        let mut c = lock(&self.shared.control);
+        c.stop = Some(pose);
+        c.stopped = true;
+        drop(c);
+        self.shared.wake();
+    }
+
+    fn stats(&self) -> BridgeStats {
+        self.shared.stats()
+    }
+}
+
+/// A deadline for a periodic stream: fires at most once per period, skips (and counts) periods
+/// it woke too late for instead of bursting.
+struct Ticker {
+    period: Duration,
+    next: Instant,
+}
+
+impl Ticker {
+    fn new(period: Duration, now: Instant) -> Self {
+        Ticker { period, next: now }
+    }
+
+    fn due(&mut self, now: Instant, missed: &AtomicU64) -> bool {
+        if now < self.next {
+            return false;
+        }
+        self.next += self.period;
+        if self.next <= now {
+            let behind = (now - self.next).as_nanos() / self.period.as_nanos().max(1) + 1;
+            missed.fetch_add(behind as u64, Ordering::Relaxed);
+            self.next = now + self.period;
+        }
+        true
+    }
+}
+
+fn publisher_loop(sh: &Shared, pubs: &Publishers) {
+    let c = &sh.counters;
+    let put = |p: &Publisher<'static>, bytes: &[u8], sent: &AtomicU64| {
+        if p.put(bytes).wait().is_ok() {
+            bump(sent);
+        } else {
+            bump(&c.put_errors);
+        }
+    };
+    let mut arm = ArmStreamer::new(sh.cfg.arm.clone());
+    let mut hands =
+        Side::BOTH.map(|s| HandStreamer::new(sh.cfg.hand.clone(), std::array::from_fn(|slot| hand_limits(s, slot))));
+    let start = Instant::now();
+    let mut arm_tick = Ticker::new(sh.cfg.arm.period(), start);
+    let mut hand_tick = Ticker::new(sh.cfg.hand.period(), start);
+    let mut generation = 0;
+    while !sh.shutdown.load(Ordering::Acquire) {
+        let (engage, release, stop, cmd) = {
+            let mut ctl = lock(&sh.control);
+            let cmd = (ctl.generation != generation).then_some(ctl.cmd);
+            generation = ctl.generation;
+            (ctl.engage.take(), std::mem::take(&mut ctl.release), ctl.stop.take(), cmd)
+        };
+        let now = Instant::now();
+        if let Some(pose) = stop {
+            // Hold the measured pose and stop walking, before anything else this iteration.
+            arm.set_target(&pose.body);
+            for (h, hand) in hands.iter_mut().enumerate() {
+                if let Some(q) = pose.hands[h] {
+                    hand.set_target(&q);
+                }
+            }
+            let mut sport = lock(&sh.sport);
+            let (bytes, _) = sport.set_velocity([0.0; 3], now);
+            put(&pubs.sport_request, bytes, &c.velocity_sent);
+            bump(&c.stop_sent);
+        }
+        if let Some(pose) = engage {
+            arm.engage(&pose.body);
+            for (h, hand) in hands.iter_mut().enumerate() {
+                if let Some(q) = pose.hands[h] {
+                    hand.engage(&q);
+                }
+            }
+        }
+        if release {
+            arm.release();
+        }
+        if let Some(cmd) = cmd.filter(|_| stop.is_none()) {
+            let mut refused = arm.set_target(&cmd.body_q);
+            for (h, hand) in hands.iter_mut().enumerate() {
+                refused += hand.set_target(&cmd.hand_q[h]);
+            }
+            if refused > 0 || cmd.velocity.iter().any(|v| !v.is_finite()) {
+                bump(&c.non_finite_commands);
+            }
+            let mut sport = lock(&sh.sport);
+            let (bytes, _) = sport.set_velocity(cmd.velocity, now);
+            put(&pubs.sport_request, bytes, &c.velocity_sent);
+        }
+        if arm_tick.due(now, &c.missed_periods) {
+            let (mode_machine, mode_pr) = {
+                let s = lock(&sh.state);
+                (s.obs.mode_machine, s.obs.mode_pr)
+            };
+            if let Some(bytes) = arm.step(arm_tick.period, mode_machine, mode_pr) {
+                put(&pubs.arm_sdk, bytes, &c.arm_sdk_sent);
+            }
+            if arm.phase() == ArmPhase::Released {
+                hands.iter_mut().for_each(HandStreamer::release);
+            }
+            let mut s = lock(&sh.state);
+            s.obs.arm_phase = arm.phase();
+            s.obs.arm_weight = arm.weight();
+        }
+        if hand_tick.due(now, &c.missed_periods) {
+            for (h, hand) in hands.iter_mut().enumerate() {
+                if let Some(bytes) = hand.step(hand_tick.period) {
+                    put(&pubs.hand_cmd[h], bytes, &c.hand_cmd_sent);
+                }
+            }
+            let expired = lock(&sh.sport).expire(now);
+            c.requests_unanswered.fetch_add(expired, Ordering::Relaxed);
+        }
+        let next = arm_tick.next.min(hand_tick.next);
+        let now = Instant::now();
+        if next > now {
+            std::thread::park_timeout(next - now);
+        }
+    }
+}
