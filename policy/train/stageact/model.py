@@ -34,7 +34,7 @@ class Config:
     num_stages: int = 5  # 0 builds the plain ACT baseline (no stage input)
     chunk_size: int = 100
     d_model: int = 128
-    n_heads: int = 4
+    n_heads: int = 2  # d_head 64, ACT's head width (512 / 8); tract pays its softmax per row
     n_encoder_layers: int = 2
     dim_feedforward: int = 256
     backbone_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 128])
@@ -67,7 +67,15 @@ class Attention(nn.Module):
     Same maths as ``nn.MultiheadAttention`` (no dropout at inference), but it exports to about a
     third of the Reshape/Transpose/Gather nodes, which tract pays for per op: measured 9.2 -> 7.1 ms
     per inference of the bundled model (BENCHMARKS.md).
+
+    The scores are padded with ``-inf`` to a multiple of ``KEY_MULTIPLE`` keys before the softmax
+    and sliced back after it: exp(-inf) = 0, so the weights are unchanged (exact). It is there for
+    tract, whose x86 softmax runs a row through its 64-lane kernels whole only when the row is a
+    multiple of 64 floats and starts aligned; an 83-key row goes through scratch copies at about
+    three times the cost (BENCHMARKS.md, "Closing the gap").
     """
+
+    KEY_MULTIPLE = 64
 
     def __init__(self, d: int, heads: int):
         super().__init__()
@@ -75,12 +83,19 @@ class Attention(nn.Module):
         self.q, self.k, self.v, self.out = (nn.Linear(d, d) for _ in range(4))
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        b, t, d = x.shape
-        s = memory.shape[1]
+        # Python ints: the shapes are static, and the exported Pad/Slice must be constants.
+        b, t, d = (int(n) for n in x.shape)
+        s = int(memory.shape[1])
         q = self.q(x).reshape(b, t, self.heads, self.d_head).transpose(1, 2)
         k = self.k(memory).reshape(b, s, self.heads, self.d_head).permute(0, 2, 3, 1)
         v = self.v(memory).reshape(b, s, self.heads, self.d_head).transpose(1, 2)
-        weights = torch.softmax((q @ k) * (1.0 / math.sqrt(self.d_head)), dim=-1)
+        scores = (q @ k) * (1.0 / math.sqrt(self.d_head))
+        pad = -s % self.KEY_MULTIPLE
+        if pad:
+            fill = torch.full((b, self.heads, t, pad), float("-inf"), dtype=scores.dtype)
+            weights = torch.softmax(torch.cat([scores, fill], dim=-1), dim=-1)[..., :s]
+        else:
+            weights = torch.softmax(scores, dim=-1)
         return self.out((weights @ v).transpose(1, 2).reshape(b, t, d))
 
 
