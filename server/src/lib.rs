@@ -6,9 +6,14 @@
 //! | [`bridge`] | the G1 bridge at run time: the [`bridge::Robot`] trait, the Zenoh session and keys, arm_sdk / Dex-3 / LocoClient command streams |
 //! | [`camera`] | camera input: the Unitree image server (ZeroMQ) or a Zenoh key, JPEG decoding off the control thread, the latest frame |
 //! | [`cli`] | the `stageact` command line (clap derive) and its subcommands |
+//! | [`sim`] | the built-in simulated G1 and spring-latched door (feature `sim`, on by default): rapier3d world, robot model, episodes, oracle, scripted expert |
+//! | [`stage`] | the task's stages S1–S5 |
 //! | [`robot`] | the Unitree G1 wire formats: CDR codec for the hg / api messages, the LowCmd_/LowState_ CRC |
 
 pub mod bridge;
 pub mod camera;
 pub mod cli;
 pub mod robot;
+#[cfg(feature = "sim")]
+pub mod sim;
+pub mod stage;

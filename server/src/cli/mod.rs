@@ -5,6 +5,8 @@
 
 pub mod bridge;
 pub mod model;
+#[cfg(feature = "sim")]
+pub mod sim;
 
 use clap::{Parser, Subcommand};
 
@@ -26,6 +28,10 @@ pub enum Command {
     /// Decode and encode the Unitree messages of the G1 bridge (CDR payloads ⇄ JSON).
     #[command(subcommand)]
     Bridge(bridge::BridgeCommand),
+    /// The built-in simulated G1 and door: a real-time Zenoh peer playing the robot, or
+    /// headless episodes with the scripted expert (`stageact sim episodes`).
+    #[cfg(feature = "sim")]
+    Sim(sim::SimArgs),
 }
 
 /// Runs the parsed command line.
@@ -33,5 +39,7 @@ pub fn run(cli: &Cli) -> anyhow::Result<()> {
     match &cli.command {
         Command::Model(cmd) => model::run(cmd),
         Command::Bridge(cmd) => bridge::run(cmd),
+        #[cfg(feature = "sim")]
+        Command::Sim(args) => sim::run(args),
     }
 }

@@ -1,0 +1,251 @@
+//! The simulator as a Zenoh peer in real time: it plays the robot side of `zenoh-bridge-dds`.
+//!
+//! Publishes `rt/lowstate` (`LowState_` with CRC, `mode_machine` 5) every physics step (200 Hz;
+//! the real robot sends about 500 Hz), `rt/dex3/{left,right}/state` at 100 Hz and an hg
+//! `rt/sportmodestate` at 10 Hz; consumes `rt/arm_sdk` (CRC checked; weight 0 = Unitree's
+//! controller holds the default pose), `rt/dex3/*/cmd` and `rt/api/sport/request` (SetVelocity is
+//! applied and answered on `rt/api/sport/response` with the request's identity and code 0; other
+//! api ids are answered with code 3104, "not supported here"). Incoming samples are queued by the
+//! Zenoh callbacks and applied by the `sim` thread at the start of the next step, so physics runs
+//! on one thread.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+use zenoh::pubsub::Subscriber;
+use zenoh::sample::Sample;
+use zenoh::{Session, Wait};
+
+use super::{PHYSICS_DT, PHYSICS_PERIOD, Sim};
+use crate::bridge::rpc::{API_SET_VELOCITY, parse_set_velocity};
+use crate::bridge::{BridgeError, Keys};
+use crate::robot::joints::Side;
+use crate::robot::{
+    HandCmd, LowCmd, LowState, Message, Request, Response, ResponseHeader, ResponseStatus, SportModeState,
+};
+use crate::stage::Stage;
+
+/// Status code for an API the simulator does not implement.
+pub const CODE_UNSUPPORTED: i32 = 3104;
+
+#[derive(Debug, Default)]
+struct Inbox {
+    arm: Option<LowCmd>,
+    hands: [Option<HandCmd>; 2],
+    velocity: Option<([f32; 3], f32)>,
+}
+
+/// Counters of the peer.
+#[derive(Debug, Default)]
+pub struct PeerStats {
+    /// Commands applied (arm_sdk, hands, velocity).
+    pub commands: AtomicU64,
+    /// Incoming samples refused (bad CDR or CRC, bad JSON).
+    pub rejected: AtomicU64,
+    /// Physics steps run.
+    pub steps: AtomicU64,
+    /// Steps that started late by more than one period.
+    pub late_steps: AtomicU64,
+}
+
+/// A snapshot of what the simulator knows that the robot would not tell (for the console's
+/// ground-truth recording and the oracle stage source).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct SimSnapshot {
+    /// Simulated time, s.
+    pub time: f64,
+    /// The oracle's stage.
+    pub oracle_stage: Stage,
+    /// Door state.
+    pub door_angle: f32,
+    /// Handle angle.
+    pub handle_angle: f32,
+    /// Latched?
+    pub latched: bool,
+    /// Ground truth so far.
+    pub truth: super::GroundTruth,
+}
+
+/// A running simulator peer. Dropping it stops the `sim` thread.
+pub struct SimPeer {
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+    stats: Arc<PeerStats>,
+    snapshot: Arc<Mutex<Option<SimSnapshot>>>,
+    _subs: Vec<Subscriber<()>>,
+}
+
+impl std::fmt::Debug for SimPeer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SimPeer").field("stats", &self.stats).finish_non_exhaustive()
+    }
+}
+
+impl SimPeer {
+    /// Starts the simulator on `session` under `keys`, in real time.
+    pub fn start(session: &Session, keys: &Keys, sim: Sim) -> Result<SimPeer, BridgeError> {
+        let zerr = |what: String| move |source| BridgeError::Zenoh { what, source };
+        let inbox = Arc::new(Mutex::new(Inbox::default()));
+        let stats = Arc::new(PeerStats::default());
+        let pub_ =
+            |key: &str| session.declare_publisher(key.to_owned()).wait().map_err(zerr(format!("declaring {key}")));
+        let low_pub = pub_(&keys.lowstate)?;
+        let hand_pubs = [pub_(&keys.hand_state[0])?, pub_(&keys.hand_state[1])?];
+        let sport_state_pub = pub_(&keys.sport_state)?;
+        let response_pub = pub_(&keys.sport_response)?;
+
+        let mut subs = Vec::new();
+        {
+            let (inbox, stats) = (Arc::clone(&inbox), Arc::clone(&stats));
+            subs.push(
+                session
+                    .declare_subscriber(keys.arm_sdk.clone())
+                    .callback(move |s: Sample| match LowCmd::decode_checked(&s.payload().to_bytes()) {
+                        Ok(cmd) => inbox.lock().unwrap_or_else(PoisonError::into_inner).arm = Some(cmd),
+                        Err(_) => {
+                            stats.rejected.fetch_add(1, Ordering::Relaxed);
+                        }
+                    })
+                    .wait()
+                    .map_err(zerr(format!("declaring {}", keys.arm_sdk)))?,
+            );
+        }
+        for side in Side::BOTH {
+            let (inbox, stats) = (Arc::clone(&inbox), Arc::clone(&stats));
+            subs.push(
+                session
+                    .declare_subscriber(keys.hand_cmd[side.index()].clone())
+                    .callback(move |s: Sample| match HandCmd::decode(&s.payload().to_bytes()) {
+                        Ok(cmd) => inbox.lock().unwrap_or_else(PoisonError::into_inner).hands[side.index()] = Some(cmd),
+                        Err(_) => {
+                            stats.rejected.fetch_add(1, Ordering::Relaxed);
+                        }
+                    })
+                    .wait()
+                    .map_err(zerr(format!("declaring {}", keys.hand_cmd[side.index()])))?,
+            );
+        }
+        {
+            let (inbox, stats) = (Arc::clone(&inbox), Arc::clone(&stats));
+            subs.push(
+                session
+                    .declare_subscriber(keys.sport_request.clone())
+                    .callback(move |s: Sample| {
+                        let Ok(req) = Request::decode(&s.payload().to_bytes()) else {
+                            stats.rejected.fetch_add(1, Ordering::Relaxed);
+                            return;
+                        };
+                        let code = if req.header.identity.api_id == API_SET_VELOCITY {
+                            match parse_set_velocity(&req.parameter) {
+                                Ok(v) => {
+                                    inbox.lock().unwrap_or_else(PoisonError::into_inner).velocity = Some(v);
+                                    0
+                                }
+                                Err(_) => {
+                                    stats.rejected.fetch_add(1, Ordering::Relaxed);
+                                    CODE_UNSUPPORTED
+                                }
+                            }
+                        } else {
+                            CODE_UNSUPPORTED
+                        };
+                        let resp = Response {
+                            header: ResponseHeader { identity: req.header.identity, status: ResponseStatus { code } },
+                            ..Response::default()
+                        };
+                        let _ = response_pub.put(resp.to_bytes()).wait();
+                    })
+                    .wait()
+                    .map_err(zerr(format!("declaring {}", keys.sport_request)))?,
+            );
+        }
+
+        let stop = Arc::new(AtomicBool::new(false));
+        let snapshot = Arc::new(Mutex::new(None));
+        let thread = {
+            let (stop, stats, snapshot) = (Arc::clone(&stop), Arc::clone(&stats), Arc::clone(&snapshot));
+            std::thread::Builder::new()
+                .name("sim".into())
+                .spawn(move || {
+                    let mut sim = sim;
+                    let mut state = LowState::default();
+                    let mut buf = Vec::with_capacity(2092);
+                    let period = PHYSICS_PERIOD;
+                    let mut next = Instant::now();
+                    let mut step: u64 = 0;
+                    while !stop.load(Ordering::Acquire) {
+                        let inbox = std::mem::take(&mut *inbox.lock().unwrap_or_else(PoisonError::into_inner));
+                        if let Some(cmd) = inbox.arm {
+                            sim.apply_arm_sdk(&cmd);
+                            stats.commands.fetch_add(1, Ordering::Relaxed);
+                        }
+                        for side in Side::BOTH {
+                            if let Some(cmd) = &inbox.hands[side.index()] {
+                                sim.apply_hand_cmd(side, cmd);
+                            }
+                        }
+                        if let Some((v, d)) = inbox.velocity {
+                            sim.apply_velocity(v, d);
+                            stats.commands.fetch_add(1, Ordering::Relaxed);
+                        }
+                        sim.advance(PHYSICS_DT);
+                        step += 1;
+                        stats.steps.fetch_add(1, Ordering::Relaxed);
+                        sim.lowstate(&mut state);
+                        buf.clear();
+                        state.encode(&mut buf);
+                        let _ = low_pub.put(buf.as_slice()).wait();
+                        if step.is_multiple_of(2) {
+                            for side in Side::BOTH {
+                                let _ = hand_pubs[side.index()].put(sim.hand_state(side).to_bytes()).wait();
+                            }
+                        }
+                        if step.is_multiple_of(20) {
+                            let s = SportModeState { fsm_id: 500, ..SportModeState::default() };
+                            let _ = sport_state_pub.put(s.to_bytes()).wait();
+                            let door = sim.door();
+                            *snapshot.lock().unwrap_or_else(PoisonError::into_inner) = Some(SimSnapshot {
+                                time: sim.time(),
+                                oracle_stage: sim.oracle_stage(),
+                                door_angle: door.door_angle,
+                                handle_angle: door.handle_angle,
+                                latched: door.latched,
+                                truth: sim.truth().clone(),
+                            });
+                        }
+                        next += period;
+                        let now = Instant::now();
+                        if next > now {
+                            std::thread::sleep(next - now);
+                        } else if now - next > period {
+                            stats.late_steps.fetch_add(1, Ordering::Relaxed);
+                            next = now;
+                        }
+                    }
+                })
+                .map_err(|source| BridgeError::Thread { name: "sim", source })?
+        };
+        Ok(SimPeer { stop, thread: Some(thread), stats, snapshot, _subs: subs })
+    }
+
+    /// The counters.
+    pub fn stats(&self) -> &PeerStats {
+        &self.stats
+    }
+
+    /// The latest ground-truth snapshot (10 Hz).
+    pub fn snapshot(&self) -> Option<SimSnapshot> {
+        self.snapshot.lock().unwrap_or_else(PoisonError::into_inner).clone()
+    }
+}
+
+impl Drop for SimPeer {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
