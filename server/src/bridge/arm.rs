@@ -67,15 +67,21 @@ impl Default for ArmConfig {
     }
 }
 
+/// The checks both command streams share: a usable rate and a positive velocity limit.
+fn check_stream(name: &str, rate_hz: f64, max_velocity: f32) -> Result<(), String> {
+    if !(rate_hz.is_finite() && (1.0..=1000.0).contains(&rate_hz)) {
+        return Err(format!("{name} rate_hz: expected 1–1000 Hz, found {rate_hz}"));
+    }
+    if !(max_velocity.is_finite() && max_velocity > 0.0) {
+        return Err(format!("{name} max_velocity: expected > 0 rad/s, found {max_velocity}"));
+    }
+    Ok(())
+}
+
 impl ArmConfig {
     /// Refuses settings that cannot work, naming the field.
     pub fn validate(&self) -> Result<(), String> {
-        if !(self.rate_hz.is_finite() && (1.0..=1000.0).contains(&self.rate_hz)) {
-            return Err(format!("arm rate_hz: expected 1–1000 Hz, found {}", self.rate_hz));
-        }
-        if !(self.max_velocity.is_finite() && self.max_velocity > 0.0) {
-            return Err(format!("arm max_velocity: expected > 0 rad/s, found {}", self.max_velocity));
-        }
+        check_stream("arm", self.rate_hz, self.max_velocity)?;
         if let Some(&bad) = self.joints.iter().find(|&&j| j >= BODY_JOINTS) {
             return Err(format!("arm joints: slot {bad} is not a body joint (expected 0–28)"));
         }
@@ -251,13 +257,7 @@ impl Default for HandConfig {
 impl HandConfig {
     /// Refuses settings that cannot work, naming the field.
     pub fn validate(&self) -> Result<(), String> {
-        if !(self.rate_hz.is_finite() && (1.0..=1000.0).contains(&self.rate_hz)) {
-            return Err(format!("hand rate_hz: expected 1–1000 Hz, found {}", self.rate_hz));
-        }
-        if !(self.max_velocity.is_finite() && self.max_velocity > 0.0) {
-            return Err(format!("hand max_velocity: expected > 0 rad/s, found {}", self.max_velocity));
-        }
-        Ok(())
+        check_stream("hand", self.rate_hz, self.max_velocity)
     }
 
     /// One publish period.
