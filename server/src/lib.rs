@@ -7,6 +7,7 @@
 //! | [`camera`] | camera input: the Unitree image server (ZeroMQ) or a Zenoh key, JPEG decoding off the control thread, the latest frame |
 //! | [`cli`] | the `stageact` command line (clap derive) and its subcommands |
 //! | [`sim`] | the built-in simulated G1 and spring-latched door (feature `sim`, on by default): rapier3d world, robot model, episodes, oracle, scripted expert |
+//! | [`sync`] | the poison-tolerant `lock` helper the threads share |
 //! | [`stage`] | the task's stages S1–S5 |
 //! | [`robot`] | the Unitree G1 wire formats: CDR codec for the hg / api messages, the LowCmd_/LowState_ CRC |
 
@@ -17,3 +18,4 @@ pub mod robot;
 #[cfg(feature = "sim")]
 pub mod sim;
 pub mod stage;
+pub mod sync;

@@ -9,7 +9,7 @@
 //! publishes `rt/lowcmd`.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard, OnceLock, PoisonError};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::thread::{JoinHandle, Thread};
 use std::time::{Duration, Instant};
 
@@ -24,6 +24,7 @@ use super::session::Keys;
 use super::{BridgeError, BridgeStats, Command, Observation, Robot, StreamStats};
 use crate::robot::joints::{BODY_JOINTS, HAND_JOINTS, Side, hand_limits};
 use crate::robot::{DecodeError, HandState, LowState, Message, Response};
+use crate::sync::lock;
 
 /// Everything the bridge can be told.
 #[derive(Debug, Clone, PartialEq)]
@@ -141,11 +142,6 @@ struct Shared {
     counters: Counters,
     shutdown: AtomicBool,
     thread: OnceLock<Thread>,
-}
-
-/// A poisoned lock only means another thread panicked mid-copy of plain data; keep going.
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
 impl Shared {

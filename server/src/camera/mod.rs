@@ -14,13 +14,15 @@
 //! publishes an `Arc<CameraFrame>` the control loop picks up with [`CameraFeed::latest`].
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 use serde::Serialize;
 use stageact_policy::{ColorOrder, Frame};
+
+use crate::sync::lock;
 
 pub mod decode;
 pub mod zenoh_source;
@@ -100,10 +102,6 @@ pub struct CameraFeed {
     last_error: Mutex<Option<String>>,
     counters: Counters,
     shutdown: AtomicBool,
-}
-
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
 impl std::fmt::Debug for CameraFeed {

@@ -25,6 +25,7 @@ use zenoh::sample::Sample;
 
 use crate::bridge::{Keys, Mode, SessionOptions};
 use crate::robot::{AnyMessage, MessageType};
+use crate::sync::lock;
 
 /// Bridge subcommands.
 #[derive(Debug, Subcommand)]
@@ -296,7 +297,7 @@ fn echo(args: &EchoArgs) -> anyhow::Result<()> {
                     let mut out = std::io::stdout().lock();
                     let _ = writeln!(out, "{line}");
                 }
-                let mut s = streams.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+                let mut s = lock(&streams);
                 let st = &mut s[i];
                 st.last = Some(Instant::now());
                 match decoded {
@@ -332,7 +333,7 @@ fn echo(args: &EchoArgs) -> anyhow::Result<()> {
         if !args.json && (now - last_report >= Duration::from_secs(1) || done) {
             let interval = (now - last_report).as_secs_f64();
             last_report = now;
-            let mut s = streams.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            let mut s = lock(&streams);
             let mut out = String::new();
             out += &format!(
                 "-- {:.1} s\n{:<28} {:<16} {:>9} {:>9} {:>8} {:>6}  last\n",

@@ -10,7 +10,7 @@
 //! on one thread.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, PoisonError};
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Instant;
 
@@ -26,6 +26,7 @@ use crate::robot::{
     HandCmd, LowCmd, LowState, Message, Request, Response, ResponseHeader, ResponseStatus, SportModeState,
 };
 use crate::stage::Stage;
+use crate::sync::lock;
 
 /// Status code for an API the simulator does not implement.
 pub const CODE_UNSUPPORTED: i32 = 3104;
@@ -103,7 +104,7 @@ impl SimPeer {
                 session
                     .declare_subscriber(keys.arm_sdk.clone())
                     .callback(move |s: Sample| match LowCmd::decode_checked(&s.payload().to_bytes()) {
-                        Ok(cmd) => inbox.lock().unwrap_or_else(PoisonError::into_inner).arm = Some(cmd),
+                        Ok(cmd) => lock(&inbox).arm = Some(cmd),
                         Err(_) => {
                             stats.rejected.fetch_add(1, Ordering::Relaxed);
                         }
@@ -118,7 +119,7 @@ impl SimPeer {
                 session
                     .declare_subscriber(keys.hand_cmd[side.index()].clone())
                     .callback(move |s: Sample| match HandCmd::decode(&s.payload().to_bytes()) {
-                        Ok(cmd) => inbox.lock().unwrap_or_else(PoisonError::into_inner).hands[side.index()] = Some(cmd),
+                        Ok(cmd) => lock(&inbox).hands[side.index()] = Some(cmd),
                         Err(_) => {
                             stats.rejected.fetch_add(1, Ordering::Relaxed);
                         }
@@ -140,7 +141,7 @@ impl SimPeer {
                         let code = if req.header.identity.api_id == API_SET_VELOCITY {
                             match parse_set_velocity(&req.parameter) {
                                 Ok(v) => {
-                                    inbox.lock().unwrap_or_else(PoisonError::into_inner).velocity = Some(v);
+                                    lock(&inbox).velocity = Some(v);
                                     0
                                 }
                                 Err(_) => {
@@ -176,7 +177,7 @@ impl SimPeer {
                     let mut next = Instant::now();
                     let mut step: u64 = 0;
                     while !stop.load(Ordering::Acquire) {
-                        let inbox = std::mem::take(&mut *inbox.lock().unwrap_or_else(PoisonError::into_inner));
+                        let inbox = std::mem::take(&mut *lock(&inbox));
                         if let Some(cmd) = inbox.arm {
                             sim.apply_arm_sdk(&cmd);
                             stats.commands.fetch_add(1, Ordering::Relaxed);
@@ -206,7 +207,7 @@ impl SimPeer {
                             let s = SportModeState { fsm_id: 500, ..SportModeState::default() };
                             let _ = sport_state_pub.put(s.to_bytes()).wait();
                             let door = sim.door();
-                            *snapshot.lock().unwrap_or_else(PoisonError::into_inner) = Some(SimSnapshot {
+                            *lock(&snapshot) = Some(SimSnapshot {
                                 time: sim.time(),
                                 oracle_stage: sim.oracle_stage(),
                                 door_angle: door.door_angle,
@@ -237,7 +238,7 @@ impl SimPeer {
 
     /// The latest ground-truth snapshot (10 Hz).
     pub fn snapshot(&self) -> Option<SimSnapshot> {
-        self.snapshot.lock().unwrap_or_else(PoisonError::into_inner).clone()
+        lock(&self.snapshot).clone()
     }
 }
 
