@@ -1,5 +1,6 @@
 //! The simulator as a Zenoh peer against the console's bridge on loopback: the bridge reads the
-//! simulated state, and its arm_sdk / SetVelocity commands move the simulated robot.
+//! simulated state and head camera, and its arm_sdk / SetVelocity commands move the simulated
+//! robot.
 
 #![cfg(feature = "sim")]
 #![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
@@ -9,7 +10,8 @@ use std::time::{Duration, Instant};
 use stageact_server::bridge::{
     ArmConfig, ArmPhase, BridgeConfig, Command, Keys, Observation, Robot, SessionOptions, ZenohRobot,
 };
-use stageact_server::sim::{DoorVariant, EpisodeParams, Sim, SimPeer};
+use stageact_server::camera::{Camera, CameraLayout, CameraSpec};
+use stageact_server::sim::{DoorVariant, EpisodeParams, PeerOptions, Sim, SimPeer};
 
 fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
     let start = Instant::now();
@@ -26,7 +28,15 @@ fn the_bridge_drives_the_simulated_robot() {
     let sim_session = SessionOptions::listen_on(&endpoint).open().unwrap();
     let console = SessionOptions::connect_to(&endpoint).open().unwrap();
     let keys = Keys::new(Some("sim")).unwrap();
-    let sim = SimPeer::start(&sim_session, &keys, Sim::new(EpisodeParams::from_seed(1, DoorVariant::Latched))).unwrap();
+    let sim = SimPeer::start(
+        &sim_session,
+        &keys,
+        Sim::new(EpisodeParams::from_seed(1, DoorVariant::Latched)),
+        PeerOptions { camera: true },
+    )
+    .unwrap();
+    let camera =
+        Camera::start(&CameraSpec::Zenoh(keys.camera.clone()), CameraLayout::default(), Some(&console)).unwrap();
     let cfg = BridgeConfig {
         arm: ArmConfig {
             ramp_up: Duration::from_millis(300),
@@ -44,6 +54,19 @@ fn the_bridge_drives_the_simulated_robot() {
     assert_eq!(obs.mode_machine, 5);
     assert!((obs.body_q[18] - 0.3).abs() < 0.02, "default pose: elbow bent 0.3 rad, got {}", obs.body_q[18]);
     assert_eq!(bridge.stats().lowstate.crc_errors, 0, "the simulator fills the CRC");
+
+    // The head camera arrives as the image server sends it: JPEG 640×480 with the 12-byte header.
+    wait_for("a camera frame", Duration::from_secs(20), || camera.feed().latest().is_some());
+    let frame = camera.feed().latest().unwrap();
+    assert_eq!((frame.width, frame.height), (640, 480));
+    let captured = frame.capture_time.expect("the simulator stamps its frames");
+    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64();
+    assert!((now - captured).abs() < 5.0, "capture time is wall-clock time: {captured} vs {now}");
+    let first_id = frame.frame_id;
+    std::thread::sleep(Duration::from_millis(500));
+    let later = camera.feed().latest().unwrap();
+    assert!(later.frame_id >= first_id + 5, "frames keep coming: {first_id} → {}", later.frame_id);
+    assert_eq!(camera.feed().stats().decode_errors, 0);
 
     // Lift the left arm forward through rt/arm_sdk.
     bridge.engage().unwrap();
@@ -79,6 +102,9 @@ fn the_bridge_drives_the_simulated_robot() {
     bridge.observe(&mut obs);
     assert!(obs.body_q[15].abs() < 0.05, "weight 0: back to the default pose, got {}", obs.body_q[15]);
     assert_eq!(sim.stats().rejected.load(std::sync::atomic::Ordering::Relaxed), 0);
+    let camera_stats = sim.camera_stats().unwrap();
+    assert_eq!(camera_stats.errors.load(std::sync::atomic::Ordering::Relaxed), 0);
+    drop(camera);
     drop(bridge);
     drop(sim);
 }

@@ -133,6 +133,9 @@ pub struct Keys {
     pub sport_state: String,
     /// `rt/lowcmd`: never published by the console; named so tools can warn about it.
     pub lowcmd: String,
+    /// `rt/camera/head`: the simulator's head camera (JPEG with the image server's header). A
+    /// real G1's camera comes from its image server over ZeroMQ instead.
+    pub camera: String,
 }
 
 impl Keys {
@@ -161,6 +164,7 @@ impl Keys {
             sport_response: k("rt/api/sport/response"),
             sport_state: k("rt/sportmodestate"),
             lowcmd: k("rt/lowcmd"),
+            camera: k("rt/camera/head"),
         })
     }
 }

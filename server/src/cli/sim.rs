@@ -9,7 +9,8 @@ use serde::Serialize;
 
 use super::bridge::ZenohArgs;
 use crate::bridge::Keys;
-use crate::sim::{DoorVariant, EpisodeParams, GroundTruth, Sim, SimPeer, run_expert};
+use crate::sim::camera::HeadCamera;
+use crate::sim::{DoorVariant, EpisodeParams, Expert, GroundTruth, PeerOptions, Sim, SimPeer, run_observed};
 use crate::stage::Stage;
 
 /// `stageact sim`.
@@ -31,6 +32,9 @@ pub struct SimArgs {
     /// Stop after this many seconds (default: run until interrupted).
     #[arg(long, value_name = "S")]
     pub duration: Option<f64>,
+    /// Do not render or publish the head camera (for machines without a graphics adapter).
+    #[arg(long)]
+    pub no_camera: bool,
 }
 
 /// Lockstep subcommands.
@@ -38,6 +42,25 @@ pub struct SimArgs {
 pub enum SimCommand {
     /// Run N seeded episodes headless with the scripted expert and print the outcomes.
     Episodes(EpisodesArgs),
+    /// Measure the lockstep cost of a 30 Hz control tick: physics, rendering, JPEG encoding.
+    Bench(BenchArgs),
+}
+
+/// `stageact sim bench`.
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    /// Control ticks to time (the expert drives; episodes restart when they end).
+    #[arg(long, default_value_t = 900)]
+    pub ticks: usize,
+    /// First seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Time physics only (no renderer needed).
+    #[arg(long)]
+    pub no_render: bool,
+    /// Print the medians as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// `stageact sim episodes`.
@@ -61,12 +84,19 @@ pub struct EpisodesArgs {
     /// Print `{"episodes", "success_rate", "per_stage", "results"}` as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Render the head camera and save JPEGs as DIR/seed-NNNN/tick-NNNNN-S<stage>.jpg.
+    #[arg(long, value_name = "DIR")]
+    pub save_frames: Option<std::path::PathBuf>,
+    /// With --save-frames: keep every Nth control tick (30 = one frame per simulated second).
+    #[arg(long, value_name = "N", default_value_t = 30, value_parser = clap::value_parser!(u64).range(1..))]
+    pub frame_every: u64,
 }
 
 /// Runs `stageact sim …`.
 pub fn run(args: &SimArgs) -> anyhow::Result<()> {
     match &args.command {
         Some(SimCommand::Episodes(e)) => episodes(e),
+        Some(SimCommand::Bench(b)) => bench(b),
         None => peer(args),
     }
 }
@@ -79,13 +109,15 @@ fn peer(args: &SimArgs) -> anyhow::Result<()> {
     let keys = Keys::new(args.zenoh.scope.as_deref())?;
     let session = opts.open()?;
     let params = EpisodeParams::from_seed(args.seed, args.variant);
-    let peer = SimPeer::start(&session, &keys, Sim::new(params))?;
+    let peer = SimPeer::start(&session, &keys, Sim::new(params), PeerOptions { camera: !args.no_camera })
+        .context("starting the simulator (--no-camera runs it without the head camera)")?;
     eprintln!(
-        "stageact sim: seed {} ({:?}), zenoh {}, keys {}…; Ctrl-C to stop",
+        "stageact sim: seed {} ({:?}), zenoh {}, keys {}…, camera {}; Ctrl-C to stop",
         args.seed,
         args.variant,
         opts.describe(),
-        keys.lowstate
+        keys.lowstate,
+        if args.no_camera { "off".to_owned() } else { format!("on {}", keys.camera) }
     );
     let start = Instant::now();
     let limit = match args.duration {
@@ -97,15 +129,24 @@ fn peer(args: &SimArgs) -> anyhow::Result<()> {
     loop {
         std::thread::sleep(Duration::from_secs(1));
         if let Some(s) = peer.snapshot() {
+            let relaxed = std::sync::atomic::Ordering::Relaxed;
+            let camera = peer.camera_stats().map_or(String::new(), |c| {
+                format!(
+                    "  frames {} (dropped {}, {:.1} ms)",
+                    c.frames.load(relaxed),
+                    c.dropped.load(relaxed),
+                    c.last_frame_us.load(relaxed) as f64 / 1000.0
+                )
+            });
             eprintln!(
-                "t {:6.1} s  oracle {}  door {:+.2} rad  handle {:+.2} rad  latched {}  commands {}  late steps {}",
+                "t {:6.1} s  oracle {}  door {:+.2} rad  handle {:+.2} rad  latched {}  commands {}  late steps {}{camera}",
                 s.time,
                 s.oracle_stage,
                 s.door_angle,
                 s.handle_angle,
                 s.latched,
-                peer.stats().commands.load(std::sync::atomic::Ordering::Relaxed),
-                peer.stats().late_steps.load(std::sync::atomic::Ordering::Relaxed),
+                peer.stats().commands.load(relaxed),
+                peer.stats().late_steps.load(relaxed),
             );
         }
         if limit.is_some_and(|l| start.elapsed() >= l) {
@@ -138,10 +179,34 @@ struct Summary {
 fn episodes(args: &EpisodesArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.expert, "--expert is the only driver for headless episodes today");
     anyhow::ensure!(args.n > 0, "--n {}: expected at least one episode", args.n);
+    let mut camera = match &args.save_frames {
+        Some(dir) => {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating --save-frames {}", dir.display()))?;
+            let camera = HeadCamera::new()?;
+            eprintln!("rendering the head camera with {}", camera.adapter());
+            Some((camera, dir))
+        }
+        None => None,
+    };
     let mut results = Vec::new();
     let mut truths: Vec<GroundTruth> = Vec::new();
     for seed in args.seed..args.seed + args.n {
-        let (truth, _) = run_expert(EpisodeParams::from_seed(seed, args.variant), 30.0, args.timeout);
+        let params = EpisodeParams::from_seed(seed, args.variant);
+        let mut tick = 0u64;
+        let (truth, _) = run_observed(params, Expert::default(), 30.0, args.timeout, |sim, stage| {
+            if let Some((camera, dir)) = camera.as_mut()
+                && tick.is_multiple_of(args.frame_every)
+            {
+                let episode_dir = dir.join(format!("seed-{seed:04}"));
+                let path = episode_dir.join(format!("tick-{tick:05}-{}.jpg", stage.name()));
+                let jpeg = camera.jpeg(sim, &[]).with_context(|| format!("rendering seed {seed} tick {tick}"))?;
+                std::fs::create_dir_all(&episode_dir)
+                    .and_then(|()| std::fs::write(&path, jpeg))
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+            tick += 1;
+            anyhow::Ok(())
+        })?;
         if !args.json {
             println!(
                 "seed {seed:>4}: {}{}",
@@ -181,6 +246,94 @@ fn episodes(args: &EpisodesArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&summary).context("printing the summary")?);
     } else {
         println!("{ok}/{n} succeeded ({:.0} %)", summary.success_rate * 100.0);
+    }
+    Ok(())
+}
+
+#[derive(Debug, Serialize)]
+struct BenchReport {
+    ticks: usize,
+    adapter: Option<String>,
+    /// Medians per 30 Hz control tick, ms.
+    physics_ms: f64,
+    render_ms: Option<f64>,
+    jpeg_ms: Option<f64>,
+    total_ms: f64,
+    /// Simulated time per wall time at the median tick.
+    realtime_physics: f64,
+    realtime_total: f64,
+    jpeg_bytes_median: Option<usize>,
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+fn bench(args: &BenchArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.ticks > 0, "--ticks {}: expected at least one tick", args.ticks);
+    const DT: f32 = 1.0 / 30.0;
+    let mut renderer = match args.no_render {
+        true => None,
+        false => Some((crate::sim::render::Renderer::new()?, crate::sim::render::JpegWriter::default())),
+    };
+    let mut scene = crate::sim::render::Scene::default();
+    let mut seed = args.seed;
+    let mut sim = Sim::new(EpisodeParams::from_seed(seed, DoorVariant::Latched));
+    let mut expert = Expert::default();
+    let (mut physics, mut render, mut jpeg, mut total, mut sizes) = (vec![], vec![], vec![], vec![], vec![]);
+    for _ in 0..args.ticks {
+        if expert.done() || sim.time() > 30.0 {
+            seed += 1;
+            sim = Sim::new(EpisodeParams::from_seed(seed, DoorVariant::Latched));
+            expert = Expert::default();
+        }
+        let t0 = Instant::now();
+        let cmd = expert.act(&sim.privileged(), DT);
+        sim.apply_command(&cmd, 0.3);
+        sim.advance(DT);
+        let t1 = Instant::now();
+        physics.push((t1 - t0).as_secs_f64() * 1e3);
+        if let Some((r, j)) = renderer.as_mut() {
+            sim.scene(&mut scene);
+            let rgba = r.render(&scene)?;
+            let t2 = Instant::now();
+            let bytes = j.encode(&[], rgba)?.len();
+            let t3 = Instant::now();
+            render.push((t2 - t1).as_secs_f64() * 1e3);
+            jpeg.push((t3 - t2).as_secs_f64() * 1e3);
+            sizes.push(bytes as f64);
+            total.push((t3 - t0).as_secs_f64() * 1e3);
+        } else {
+            total.push((t1 - t0).as_secs_f64() * 1e3);
+        }
+    }
+    let physics_ms = median(&mut physics);
+    let total_ms = median(&mut total);
+    let tick_ms = f64::from(DT) * 1e3;
+    let rendered = renderer.is_some();
+    let report = BenchReport {
+        ticks: args.ticks,
+        adapter: renderer.as_ref().map(|(r, _)| r.adapter().to_owned()),
+        physics_ms,
+        render_ms: rendered.then(|| median(&mut render)),
+        jpeg_ms: rendered.then(|| median(&mut jpeg)),
+        total_ms,
+        realtime_physics: tick_ms / physics_ms,
+        realtime_total: tick_ms / total_ms,
+        jpeg_bytes_median: rendered.then(|| median(&mut sizes) as usize),
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report).context("printing the report")?);
+    } else {
+        let profile = if cfg!(debug_assertions) { "debug build (our code unoptimised)" } else { "release build" };
+        println!("{} ticks of 33.3 ms, medians, {profile}:", report.ticks);
+        println!("  physics + expert  {:7.3} ms  ({:.1}x real time)", report.physics_ms, report.realtime_physics);
+        if let (Some(r), Some(j), Some(a)) = (report.render_ms, report.jpeg_ms, &report.adapter) {
+            println!("  render 640x480    {r:7.3} ms  on {a}");
+            println!("  JPEG q95          {j:7.3} ms  ({} bytes)", report.jpeg_bytes_median.unwrap_or(0));
+            println!("  total             {:7.3} ms  ({:.1}x real time)", report.total_ms, report.realtime_total);
+        }
     }
     Ok(())
 }

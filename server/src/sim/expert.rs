@@ -80,11 +80,13 @@ pub struct Expert {
     press_depth: f32,
     settle: f32,
     skip_press: bool,
+    /// S4: the right fist has reached the pre-push point in front of the door.
+    push_ready: bool,
 }
 
 impl Default for Expert {
     fn default() -> Self {
-        Expert { stage: Stage::S1, press_depth: 0.0, settle: 0.0, skip_press: false }
+        Expert { stage: Stage::S1, press_depth: 0.0, settle: 0.0, skip_press: false, push_ready: false }
     }
 }
 
@@ -163,8 +165,13 @@ impl Expert {
                     let target = p.handle_tip + Vec3::new(-0.02, 0.0, -0.06);
                     kinematics::reach(&base, &mut q, Side::Left, target, 40);
                 }
-                let push = p.push_point + p.door_normal * -0.06;
+                // Bring the right fist up in front of the door first, then push: rising straight to
+                // the push point would catch the lever from below.
+                let pre_push = p.push_point + p.door_normal * 0.12;
+                let push = if self.push_ready { p.push_point + p.door_normal * -0.06 } else { pre_push };
                 kinematics::reach(&base, &mut q, Side::Right, push, 40);
+                let fist = kinematics::arm_pose(&base, &p.q, Side::Right).fist;
+                self.push_ready |= (fist - pre_push).length() < 0.04;
                 let walk = if p.door.door_angle > 0.12 { 0.3 } else { 0.05 };
                 v = [walk, clamp(-base.y, 0.3), face_door];
                 if base.x > 0.5 {

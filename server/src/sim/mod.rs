@@ -9,24 +9,31 @@
 //! | [`kinematics`] | the arms' forward kinematics, head camera pose, the expert's IK |
 //! | [`robot`] | the simulated G1's actuation (arm_sdk weight blending, joint tracking, base velocity with dead-man) and its `LowState_` / `HandState_` |
 //! | [`episode`] | seeded randomisation and the per-episode ground truth |
+//! | [`scene`] | what the head camera sees, as boxes (room, door, handle, the robot's arms) |
+//! | [`render`] | the wgpu offscreen renderer for those boxes and the JPEG encoder |
+//! | [`camera`] | the head camera in lockstep ([`camera::HeadCamera`]) and on the peer's `sim-camera` thread |
 //! | [`peer`] | the simulator as a real-time Zenoh peer on the robot's keys (`stageact sim`) |
 //! | [`expert`] | the stage oracle and the scripted expert (privileged state) |
 //!
 //! [`Sim`] ties them together and steps physics at 200 Hz; callers feed it commands and read
 //! states between steps, in lockstep (tests, evaluation) or in real time behind Zenoh.
 
+pub mod camera;
 pub mod episode;
 pub mod expert;
 pub mod kinematics;
 pub mod peer;
+pub mod render;
 pub mod robot;
+pub mod scene;
 pub mod world;
 
 use rapier3d::glamx::{Quat, Vec3};
 
+pub use camera::HeadCamera;
 pub use episode::{DoorVariant, EpisodeParams, GroundTruth};
 pub use expert::{Expert, Privileged, oracle};
-pub use peer::SimPeer;
+pub use peer::{PeerOptions, SimPeer};
 pub use robot::SimRobot;
 pub use world::{DoorState, World};
 
@@ -59,6 +66,16 @@ impl Sim {
         let mut sim = Sim { params, world, robot, truth: GroundTruth::default(), oracle_stage: Stage::S1 };
         sim.truth.stage_entered[0] = Some(0.0);
         sim
+    }
+
+    /// Contact forces on the robot's links during the last physics step.
+    pub fn link_forces(&self) -> world::LinkForces {
+        self.world.link_forces()
+    }
+
+    /// Where the physical fists are (world).
+    pub fn fists(&self) -> [Vec3; 2] {
+        self.world.fist_positions()
     }
 
     /// The episode's parameters.
@@ -198,17 +215,31 @@ pub fn run_expert(params: EpisodeParams, control_hz: f32, timeout: f32) -> (Grou
 }
 
 /// [`run_expert`] with a given expert.
-pub fn run_with(params: EpisodeParams, mut expert: Expert, control_hz: f32, timeout: f32) -> (GroundTruth, Vec<Stage>) {
+pub fn run_with(params: EpisodeParams, expert: Expert, control_hz: f32, timeout: f32) -> (GroundTruth, Vec<Stage>) {
+    run_observed(params, expert, control_hz, timeout, |_, _| Ok::<(), std::convert::Infallible>(()))
+        .unwrap_or_else(|never| match never {})
+}
+
+/// [`run_with`], calling `observe(sim, expert_stage)` at every control tick before the expert
+/// acts (to render frames, record, …); an error from it ends the episode and is returned.
+pub fn run_observed<E>(
+    params: EpisodeParams,
+    mut expert: Expert,
+    control_hz: f32,
+    timeout: f32,
+    mut observe: impl FnMut(&Sim, Stage) -> Result<(), E>,
+) -> Result<(GroundTruth, Vec<Stage>), E> {
     let mut sim = Sim::new(params);
     let dt = 1.0 / control_hz;
     let mut labels = Vec::new();
     while sim.time() < f64::from(timeout) && !expert.done() {
+        observe(&sim, expert.stage())?;
         let cmd = expert.act(&sim.privileged(), dt);
         labels.push(expert.stage());
         sim.apply_command(&cmd, 0.3);
         sim.advance(dt);
     }
-    (sim.finish(), labels)
+    Ok((sim.finish(), labels))
 }
 
 #[cfg(test)]
@@ -265,10 +296,8 @@ mod tests {
     }
 
     #[test]
-    #[ignore = "known issue: a kinematic fist forcing the latched door violates the handle joint, \
-                which reads as pressed and unlatches it; the latch needs a force limit (next session)"]
     fn skipping_the_press_on_a_latched_door_fails_the_door_open_check() {
-        for seed in 0..3 {
+        for seed in 0..6 {
             let params = EpisodeParams::from_seed(seed, DoorVariant::Latched);
             let (truth, labels) = run_with(params, Expert::skipping_the_press(), 30.0, 25.0);
             assert!(!truth.success, "seed {seed}: {truth:?}");

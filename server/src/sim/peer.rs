@@ -7,7 +7,9 @@
 //! applied and answered on `rt/api/sport/response` with the request's identity and code 0; other
 //! api ids are answered with code 3104, "not supported here"). Incoming samples are queued by the
 //! Zenoh callbacks and applied by the `sim` thread at the start of the next step, so physics runs
-//! on one thread.
+//! on one thread. With the camera on, the head view goes out at 30 Hz on the camera key as JPEG
+//! with the image server's 12-byte header, rendered on a `sim-camera` thread
+//! ([`super::camera`]).
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -18,6 +20,8 @@ use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
 use zenoh::{Session, Wait};
 
+use super::camera::{CameraPublisher, CameraPublisherStats};
+use super::render::RenderError;
 use super::{PHYSICS_DT, PHYSICS_PERIOD, Sim};
 use crate::bridge::rpc::{API_SET_VELOCITY, parse_set_velocity};
 use crate::bridge::{BridgeError, Keys};
@@ -69,11 +73,36 @@ pub struct SimSnapshot {
     pub truth: super::GroundTruth,
 }
 
+/// How the peer runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PeerOptions {
+    /// Render and publish the head camera.
+    pub camera: bool,
+}
+
+impl Default for PeerOptions {
+    fn default() -> PeerOptions {
+        PeerOptions { camera: true }
+    }
+}
+
+/// Why the peer did not start.
+#[derive(Debug, thiserror::Error)]
+pub enum PeerError {
+    /// Zenoh declarations or the thread.
+    #[error(transparent)]
+    Bridge(#[from] BridgeError),
+    /// The camera's renderer.
+    #[error("the simulated head camera: {0}")]
+    Camera(#[from] RenderError),
+}
+
 /// A running simulator peer. Dropping it stops the `sim` thread.
 pub struct SimPeer {
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
     stats: Arc<PeerStats>,
+    camera_stats: Option<Arc<CameraPublisherStats>>,
     snapshot: Arc<Mutex<Option<SimSnapshot>>>,
     _subs: Vec<Subscriber<()>>,
 }
@@ -86,7 +115,7 @@ impl std::fmt::Debug for SimPeer {
 
 impl SimPeer {
     /// Starts the simulator on `session` under `keys`, in real time.
-    pub fn start(session: &Session, keys: &Keys, sim: Sim) -> Result<SimPeer, BridgeError> {
+    pub fn start(session: &Session, keys: &Keys, sim: Sim, options: PeerOptions) -> Result<SimPeer, PeerError> {
         let zerr = |what: String| move |source| BridgeError::Zenoh { what, source };
         let inbox = Arc::new(Mutex::new(Inbox::default()));
         let stats = Arc::new(PeerStats::default());
@@ -96,6 +125,11 @@ impl SimPeer {
         let hand_pubs = [pub_(&keys.hand_state[0])?, pub_(&keys.hand_state[1])?];
         let sport_state_pub = pub_(&keys.sport_state)?;
         let response_pub = pub_(&keys.sport_response)?;
+        let mut camera = match options.camera {
+            true => Some(CameraPublisher::start(pub_(&keys.camera)?, std::time::Duration::from_secs(20))?),
+            false => None,
+        };
+        let camera_stats = camera.as_ref().map(CameraPublisher::stats);
 
         let mut subs = Vec::new();
         {
@@ -192,6 +226,9 @@ impl SimPeer {
                             stats.commands.fetch_add(1, Ordering::Relaxed);
                         }
                         sim.advance(PHYSICS_DT);
+                        if let Some(c) = camera.as_mut() {
+                            c.offer(&sim);
+                        }
                         step += 1;
                         stats.steps.fetch_add(1, Ordering::Relaxed);
                         sim.lowstate(&mut state);
@@ -228,12 +265,17 @@ impl SimPeer {
                 })
                 .map_err(|source| BridgeError::Thread { name: "sim", source })?
         };
-        Ok(SimPeer { stop, thread: Some(thread), stats, snapshot, _subs: subs })
+        Ok(SimPeer { stop, thread: Some(thread), stats, camera_stats, snapshot, _subs: subs })
     }
 
     /// The counters.
     pub fn stats(&self) -> &PeerStats {
         &self.stats
+    }
+
+    /// The camera's counters, when the camera is on.
+    pub fn camera_stats(&self) -> Option<&CameraPublisherStats> {
+        self.camera_stats.as_deref()
     }
 
     /// The latest ground-truth snapshot (10 Hz).

@@ -11,9 +11,14 @@
 //! locked; once unlatched it stays free until the door is back in the frame with the handle up,
 //! which re-engages it — so releasing the handle before the door has left the frame relatches.
 //!
-//! The robot is kinematic: its colliders follow the joint state the robot model computes, and push
-//! the dynamic door and handle through contacts. Contact impulses on the arm colliders are
-//! reported per link so the robot model can turn them into `tau_est` spikes.
+//! The robot's torso and forearms are kinematic: their colliders follow the joint state the robot
+//! model computes. The fists, which do the pressing and pushing, are force-limited: each is a
+//! dynamic ball pulled towards its kinematic target (the arm's forward kinematics) by a stiff
+//! spring whose force saturates at [`FIST_MAX_FORCE`] per axis, as an arm under PD control can
+//! only push so hard. Without the limit an infinitely strong kinematic fist drives a latched door
+//! through its hinge lock. Forearms do not touch the door or the handle (the hand does the work);
+//! robot links do not collide with each other. Contact impulses on the arm colliders are reported
+//! per link so the robot model can turn them into `tau_est` spikes.
 
 use rapier3d::glamx::{Quat, Vec3};
 use rapier3d::prelude::*;
@@ -42,6 +47,18 @@ pub const DOOR_MAX: f32 = 1.75;
 pub const HANDLE_PRELOAD: f32 = 0.3;
 /// Maximum handle travel, rad.
 pub const HANDLE_MAX: f32 = 0.8;
+/// The most force a fist exerts along each axis, N (a G1 arm pushes a few tens of newtons).
+pub const FIST_MAX_FORCE: f32 = 60.0;
+/// Stiffness of the fist's pull towards its target, N/m, and the fist's mass, kg.
+const FIST_STIFFNESS: f32 = 3000.0;
+const FIST_MASS: f32 = 0.5;
+
+/// Collision groups: the robot's links, the door with its handle, and the wall around the opening
+/// (the door's stops are its hinge limits, so door and wall need not touch; letting them would
+/// jam the hinge edge against the jamb as it turns).
+const ROBOT: Group = Group::GROUP_1;
+const DOOR: Group = Group::GROUP_2;
+const WALL: Group = Group::GROUP_3;
 
 /// What the world reports after a step.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -74,11 +91,13 @@ pub struct World {
     torso: RigidBodyHandle,
     torso_collider: ColliderHandle,
     forearm: [RigidBodyHandle; 2],
+    fist_target: [RigidBodyHandle; 2],
     fist: [RigidBodyHandle; 2],
     link_colliders: [[ColliderHandle; 2]; 2],
     unlatch_angle: f32,
     latch_enabled: bool,
     latched: bool,
+    robot_placed: bool,
     time: f64,
 }
 
@@ -92,6 +111,11 @@ fn kinematic(physics: &mut PhysicsWorld, collider: ColliderBuilder) -> (RigidBod
     physics.insert(RigidBodyBuilder::kinematic_position_based(), collider.friction(0.8))
 }
 
+/// Robot links collide with the world but not with each other.
+fn robot_groups() -> InteractionGroups {
+    InteractionGroups::new(ROBOT, Group::ALL ^ ROBOT, InteractionTestMode::And)
+}
+
 impl World {
     /// Builds the room and door for an episode; the robot's colliders start at `base`.
     pub fn new(params: &EpisodeParams, dt: f32) -> World {
@@ -101,14 +125,17 @@ impl World {
         // Floor and the wall on both sides of the opening, plus the lintel.
         physics
             .insert_collider(ColliderBuilder::cuboid(10.0, 10.0, 0.05).translation(Vector::new(0.0, 0.0, -0.05)), None);
+        let wall = InteractionGroups::new(WALL, Group::ALL ^ DOOR, InteractionTestMode::And);
         for y in [2.95, -2.95] {
             physics.insert_collider(
-                ColliderBuilder::cuboid(0.05, 2.5, 1.25).translation(Vector::new(0.05 + 0.0, y, 1.25)),
+                ColliderBuilder::cuboid(0.05, 2.5, 1.25).translation(Vector::new(0.05, y, 1.25)).collision_groups(wall),
                 None,
             );
         }
-        physics
-            .insert_collider(ColliderBuilder::cuboid(0.05, 0.45, 0.25).translation(Vector::new(0.05, 0.0, 2.25)), None);
+        physics.insert_collider(
+            ColliderBuilder::cuboid(0.05, 0.45, 0.25).translation(Vector::new(0.05, 0.0, 2.25)).collision_groups(wall),
+            None,
+        );
 
         // The door: a 0.9 m × 2 m × 4 cm slab hinged on its +y edge.
         let door_volume = 8.0 * DOOR_HALF_WIDTH * DOOR_HALF_THICK * DOOR_HALF_HEIGHT;
@@ -119,7 +146,8 @@ impl World {
                 .can_sleep(false),
             ColliderBuilder::cuboid(DOOR_HALF_THICK, DOOR_HALF_WIDTH, DOOR_HALF_HEIGHT)
                 .density(params.door_mass / door_volume)
-                .friction(0.6),
+                .friction(0.6)
+                .collision_groups(InteractionGroups::new(DOOR, Group::ALL ^ WALL, InteractionTestMode::And)),
         );
         let frame = physics.insert_body(RigidBodyBuilder::fixed());
         let hinge_joint = RevoluteJointBuilder::new(Vector::Z)
@@ -142,7 +170,8 @@ impl World {
             ColliderBuilder::cuboid(0.015, LEVER_LENGTH / 2.0, 0.012)
                 .translation(Vector::new(0.0, LEVER_LENGTH / 2.0, 0.0))
                 .mass(0.2)
-                .friction(0.9),
+                .friction(0.9)
+                .collision_groups(InteractionGroups::new(DOOR, Group::ALL ^ WALL, InteractionTestMode::And)),
         );
         let handle_joint = RevoluteJointBuilder::new(Vector::X)
             .local_anchor1(HANDLE_PIVOT_LOCAL)
@@ -154,17 +183,43 @@ impl World {
             .contacts_enabled(false);
         physics.impulse_joints.insert(door, handle, handle_joint, true);
 
-        // The robot: torso + legs as one box, forearms as capsules, fists as balls.
-        let (torso, torso_collider) =
-            kinematic(&mut physics, ColliderBuilder::cuboid(0.11, 0.17, 0.62).translation(Vector::new(0.0, 0.0, 0.62)));
+        // The robot: torso + legs as one box, forearms as capsules, fists as force-limited balls.
+        let (torso, torso_collider) = kinematic(
+            &mut physics,
+            ColliderBuilder::cuboid(0.11, 0.17, 0.62)
+                .translation(Vector::new(0.0, 0.0, 0.62))
+                .collision_groups(robot_groups()),
+        );
         let mut forearm = [RigidBodyHandle::invalid(); 2];
+        let mut fist_target = [RigidBodyHandle::invalid(); 2];
         let mut fist = [RigidBodyHandle::invalid(); 2];
         let mut link_colliders = [[ColliderHandle::invalid(); 2]; 2];
         for side in Side::BOTH {
             let i = side.index();
-            let (f, fc) = kinematic(&mut physics, ColliderBuilder::capsule_z(0.09, 0.035));
-            let (h, hc) = kinematic(&mut physics, ColliderBuilder::ball(FIST_RADIUS));
+            let (f, fc) = kinematic(
+                &mut physics,
+                ColliderBuilder::capsule_z(0.09, 0.035).collision_groups(InteractionGroups::new(
+                    ROBOT,
+                    Group::ALL ^ ROBOT ^ DOOR,
+                    InteractionTestMode::And,
+                )),
+            );
+            let target = physics.insert_body(RigidBodyBuilder::kinematic_position_based());
+            let (h, hc) = physics.insert(
+                RigidBodyBuilder::dynamic().gravity_scale(0.0).linear_damping(2.0).can_sleep(false),
+                ColliderBuilder::ball(FIST_RADIUS).mass(FIST_MASS).friction(0.8).collision_groups(robot_groups()),
+            );
+            let damping = 2.0 * (FIST_STIFFNESS * FIST_MASS).sqrt();
+            let mut spring = GenericJointBuilder::new(JointAxesMask::ANG_AXES).contacts_enabled(false);
+            for axis in [JointAxis::LinX, JointAxis::LinY, JointAxis::LinZ] {
+                spring = spring
+                    .motor_model(axis, MotorModel::ForceBased)
+                    .motor_position(axis, 0.0, FIST_STIFFNESS, damping)
+                    .motor_max_force(axis, FIST_MAX_FORCE);
+            }
+            physics.impulse_joints.insert(target, h, spring, true);
             forearm[i] = f;
+            fist_target[i] = target;
             fist[i] = h;
             link_colliders[i] = [fc, hc];
         }
@@ -176,11 +231,13 @@ impl World {
             torso,
             torso_collider,
             forearm,
+            fist_target,
             fist,
             link_colliders,
             unlatch_angle: params.unlatch_angle,
             latch_enabled: params.latch_enabled,
             latched: params.latch_enabled,
+            robot_placed: false,
             time: 0.0,
         }
     }
@@ -204,10 +261,23 @@ impl World {
             if let Some(b) = bodies.get_mut(self.forearm[i]) {
                 b.set_next_kinematic_position(Pose::from_parts(mid, a.forearm_rot));
             }
-            if let Some(b) = bodies.get_mut(self.fist[i]) {
+            if let Some(b) = bodies.get_mut(self.fist_target[i]) {
                 b.set_next_kinematic_position(Pose::from_parts(a.fist, Quat::IDENTITY));
             }
+            // The first placement puts the dynamic fists on their targets; after that the
+            // springs pull them along.
+            if !self.robot_placed
+                && let Some(b) = bodies.get_mut(self.fist[i])
+            {
+                b.set_position(Pose::from_parts(a.fist, Quat::IDENTITY), true);
+            }
         }
+        self.robot_placed = true;
+    }
+
+    /// Where the fists are (they stop at what they push against; their targets do not).
+    pub fn fist_positions(&self) -> [Vec3; 2] {
+        self.fist.map(|h| self.physics.bodies.get(h).map_or(Vec3::ZERO, RigidBody::translation))
     }
 
     /// Advances one physics step and updates the latch.
@@ -243,6 +313,14 @@ impl World {
             handle_angle: -2.0 * rel.x.atan2(rel.w),
             latched: self.latched,
         }
+    }
+
+    /// The door's and the handle's body poses (position, orientation) in the world, for drawing.
+    /// The door body sits at the slab's centre; the handle body at the lever's pivot.
+    pub fn door_and_handle_poses(&self) -> [(Vec3, Quat); 2] {
+        [self.door, self.handle].map(|h| {
+            self.physics.bodies.get(h).map_or((Vec3::ZERO, Quat::IDENTITY), |b| (b.translation(), *b.rotation()))
+        })
     }
 
     /// The handle's lever tip (where a fist presses) in world coordinates.
