@@ -1,11 +1,14 @@
-//! `stageact-server`: the StageACT console — command line today; the HTTP/WebSocket server, the
-//! 30 Hz control loop, the G1 bridge, the simulator and the recorder join it as they land.
+//! `stageact-server`: the StageACT console — the 30 Hz control loop, the HTTP/WebSocket server,
+//! the G1 bridge, camera input, the simulator and the command line; the recorder joins it next.
 //!
 //! | module | owns |
 //! | --- | --- |
 //! | [`bridge`] | the G1 bridge at run time: the [`bridge::Robot`] trait, the Zenoh session and keys, arm_sdk / Dex-3 / LocoClient command streams |
 //! | [`camera`] | camera input: the Unitree image server (ZeroMQ) or a Zenoh key, JPEG decoding off the control thread, the latest frame |
 //! | [`cli`] | the `stageact` command line (clap derive) and its subcommands |
+//! | [`control`] | the control loop thread: run controller, stage sources, inference thread, safety filter, watchdogs |
+//! | [`http`] | the axum server: `/ws`, REST, `/metrics`, `/healthz`, token auth, Origin check |
+//! | [`protocol`] | the v1 client/server messages (DESIGN §10) |
 //! | [`sim`] | the built-in simulated G1 and spring-latched door (feature `sim`, on by default): rapier3d world, robot model, episodes, oracle, scripted expert |
 //! | [`sync`] | the poison-tolerant `lock` helper the threads share |
 //! | [`stage`] | the task's stages S1–S5 |
@@ -14,6 +17,9 @@
 pub mod bridge;
 pub mod camera;
 pub mod cli;
+pub mod control;
+pub mod http;
+pub mod protocol;
 pub mod robot;
 #[cfg(feature = "sim")]
 pub mod sim;

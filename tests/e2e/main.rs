@@ -3,4 +3,5 @@
 
 #![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
 
+mod console;
 mod policy_loop;

@@ -14,3 +14,164 @@ pub fn scratch_dir(name: &str) -> PathBuf {
 pub fn textured_frame(h: usize, w: usize, seed: usize) -> Vec<u8> {
     (0..h * w * 3).map(|i| (((i + seed * 7919) * 2_654_435_761usize) >> 13) as u8).collect()
 }
+
+/// The console as the end-to-end tests run it: in-process, on `127.0.0.1:<free port>`, with the
+/// built-in simulator over Zenoh, and clients that speak to it as a browser or a script would.
+pub mod console {
+    use std::io::{Read, Write};
+    use std::net::TcpStream;
+    use std::sync::{Mutex, MutexGuard};
+    use std::time::{Duration, Instant};
+
+    use clap::Parser;
+    use serde_json::Value;
+    use stageact_server::cli::serve::Console;
+    use stageact_server::cli::{Cli, Command};
+    use tungstenite::Message;
+    use tungstenite::stream::MaybeTlsStream;
+
+    /// One console at a time: each runs a simulator with a rendering camera, and two cores do
+    /// not hold several at 30 Hz.
+    static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+    /// A running console; the next test's console waits until this one is dropped.
+    pub struct Running {
+        console: Option<Console>,
+        _turn: MutexGuard<'static, ()>,
+    }
+
+    impl std::ops::Deref for Running {
+        type Target = Console;
+        fn deref(&self) -> &Console {
+            self.console.as_ref().expect("running")
+        }
+    }
+
+    impl Drop for Running {
+        fn drop(&mut self) {
+            drop(self.console.take());
+        }
+    }
+
+    /// Starts a console with `extra` flags after `serve --bind 127.0.0.1:0`.
+    pub fn start(extra: &[&str]) -> Running {
+        let turn = ONE_AT_A_TIME.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let mut argv = vec!["stageact", "serve", "--bind", "127.0.0.1:0"];
+        argv.extend_from_slice(extra);
+        let cli = Cli::parse_from(argv);
+        let Command::Serve(args) = cli.command else { panic!("parsed as serve") };
+        let console = Console::start(&args).unwrap_or_else(|e| panic!("starting the console: {e:#}"));
+        console.wait_ready(Duration::from_secs(20)).unwrap_or_else(|e| panic!("{e:#}"));
+        Running { console: Some(console), _turn: turn }
+    }
+
+    /// Writes a `--config` TOML file into a scratch directory and returns its path.
+    pub fn config(name: &str, toml: &str) -> String {
+        let dir = super::scratch_dir(name);
+        let path = dir.join("console.toml");
+        std::fs::write(&path, toml).unwrap();
+        path.display().to_string()
+    }
+
+    /// A WebSocket client.
+    pub struct Ws {
+        socket: tungstenite::WebSocket<MaybeTlsStream<TcpStream>>,
+        /// Binary camera frames received so far.
+        pub frames: Vec<Vec<u8>>,
+        last_heartbeat: Instant,
+    }
+
+    /// Connects to `/ws` with the token in the query, as the page does.
+    pub fn ws(console: &Console, name: &str) -> Ws {
+        // (A `Running` derefs to the console.)
+        let url = format!("ws://{}/ws?token={}&name={name}", console.addr(), console.token());
+        let (socket, _) = tungstenite::connect(url).unwrap_or_else(|e| panic!("connecting the WebSocket: {e}"));
+        if let MaybeTlsStream::Plain(s) = socket.get_ref() {
+            s.set_read_timeout(Some(Duration::from_millis(50))).unwrap();
+        }
+        Ws { socket, frames: Vec::new(), last_heartbeat: Instant::now() }
+    }
+
+    impl Ws {
+        /// Sends a JSON text message.
+        pub fn send(&mut self, v: &Value) {
+            self.socket.send(Message::text(v.to_string())).unwrap();
+        }
+
+        /// The next JSON message within `timeout` (binary frames are kept in `frames`).
+        pub fn next(&mut self, timeout: Duration) -> Option<Value> {
+            let end = Instant::now() + timeout;
+            while Instant::now() < end {
+                match self.socket.read() {
+                    Ok(Message::Text(t)) => return Some(serde_json::from_str(t.as_str()).unwrap()),
+                    Ok(Message::Binary(b)) => self.frames.push(b.to_vec()),
+                    Ok(_) => {}
+                    Err(tungstenite::Error::Io(e))
+                        if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {}
+                    Err(e) => panic!("WebSocket read: {e}"),
+                }
+            }
+            None
+        }
+
+        /// Reads until `pred` holds for a message (sending a heartbeat every 200 ms), or panics
+        /// after `timeout` naming `what`.
+        pub fn until(&mut self, what: &str, timeout: Duration, mut pred: impl FnMut(&Value) -> bool) -> Value {
+            let end = Instant::now() + timeout;
+            let mut recent: Vec<String> = Vec::new();
+            while Instant::now() < end {
+                if self.last_heartbeat.elapsed() > Duration::from_millis(200) {
+                    self.send(&serde_json::json!({"type": "heartbeat"}));
+                    self.last_heartbeat = Instant::now();
+                }
+                if let Some(v) = self.next(Duration::from_millis(50)) {
+                    if pred(&v) {
+                        return v;
+                    }
+                    if v["type"] == "status" {
+                        recent.retain(|r| !r.starts_with("status"));
+                        recent.push(format!("status run={} streams={}", v["run"], v["streams"]));
+                    } else if v["type"] != "tick" || recent.iter().all(|r| !r.contains("\"tick\"")) {
+                        recent.push(v.to_string().chars().take(400).collect());
+                        if recent.len() > 6 {
+                            recent.remove(0);
+                        }
+                    }
+                }
+            }
+            panic!("timed out after {timeout:?} waiting for {what}; last messages:\n{}", recent.join("\n"));
+        }
+    }
+
+    /// A plain HTTP/1.1 request; returns the status code and the body.
+    pub fn http(console: &Console, method: &str, path: &str, headers: &[(&str, &str)], body: &str) -> (u16, String) {
+        let mut s = TcpStream::connect(console.addr()).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let mut req = format!("{method} {path} HTTP/1.1\r\nHost: {}\r\n", console.addr());
+        if !headers.iter().any(|(k, _)| k.eq_ignore_ascii_case("connection")) {
+            req.push_str("Connection: close\r\n");
+        }
+        for (k, v) in headers {
+            req.push_str(&format!("{k}: {v}\r\n"));
+        }
+        req.push_str(&format!("Content-Length: {}\r\nContent-Type: application/json\r\n\r\n{body}", body.len()));
+        s.write_all(req.as_bytes()).unwrap();
+        // Read until the server closes or goes quiet (an upgrade refusal may keep the connection).
+        let mut raw = Vec::new();
+        let mut buf = [0u8; 4096];
+        loop {
+            match s.read(&mut buf) {
+                Ok(0) | Err(_) => break,
+                Ok(n) => raw.extend_from_slice(&buf[..n]),
+            }
+            if raw.windows(4).any(|w| w == b"\r\n\r\n") && s.set_read_timeout(Some(Duration::from_millis(300))).is_err()
+            {
+                break;
+            }
+        }
+        let out = String::from_utf8_lossy(&raw).into_owned();
+        let code = out.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+        let body = out.split_once("\r\n\r\n").map(|(_, b)| b.to_owned()).unwrap_or_default();
+        (code, body)
+    }
+}

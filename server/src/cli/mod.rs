@@ -6,6 +6,8 @@
 pub mod bridge;
 pub mod model;
 #[cfg(feature = "sim")]
+pub mod serve;
+#[cfg(feature = "sim")]
 pub mod sim;
 
 use clap::{Parser, Subcommand};
@@ -22,6 +24,10 @@ pub struct Cli {
 /// Top-level subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Run the console: the control loop, the robot bridge and the web UI/API. With no flags:
+    /// the built-in simulator, the bundled model, http://127.0.0.1:8080.
+    #[cfg(feature = "sim")]
+    Serve(Box<serve::ServeArgs>),
     /// Inspect, run or benchmark a StageACT ONNX model.
     #[command(subcommand)]
     Model(model::ModelCommand),
@@ -37,6 +43,8 @@ pub enum Command {
 /// Runs the parsed command line.
 pub fn run(cli: &Cli) -> anyhow::Result<()> {
     match &cli.command {
+        #[cfg(feature = "sim")]
+        Command::Serve(args) => serve::run(args),
         Command::Model(cmd) => model::run(cmd),
         Command::Bridge(cmd) => bridge::run(cmd),
         #[cfg(feature = "sim")]

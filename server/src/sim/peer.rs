@@ -100,6 +100,7 @@ pub enum PeerError {
 /// A running simulator peer. Dropping it stops the `sim` thread.
 pub struct SimPeer {
     stop: Arc<AtomicBool>,
+    link_down: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
     stats: Arc<PeerStats>,
     camera_stats: Option<Arc<CameraPublisherStats>>,
@@ -198,9 +199,11 @@ impl SimPeer {
         }
 
         let stop = Arc::new(AtomicBool::new(false));
+        let link_down = Arc::new(AtomicBool::new(false));
         let snapshot = Arc::new(Mutex::new(None));
         let thread = {
             let (stop, stats, snapshot) = (Arc::clone(&stop), Arc::clone(&stats), Arc::clone(&snapshot));
+            let link_down = Arc::clone(&link_down);
             std::thread::Builder::new()
                 .name("sim".into())
                 .spawn(move || {
@@ -226,16 +229,19 @@ impl SimPeer {
                             stats.commands.fetch_add(1, Ordering::Relaxed);
                         }
                         sim.advance(PHYSICS_DT);
-                        if let Some(c) = camera.as_mut() {
-                            c.offer(&sim);
-                        }
                         step += 1;
                         stats.steps.fetch_add(1, Ordering::Relaxed);
+                        let down = link_down.load(Ordering::Relaxed);
+                        if let Some(c) = camera.as_mut().filter(|_| !down) {
+                            c.offer(&sim);
+                        }
                         sim.lowstate(&mut state);
                         buf.clear();
                         state.encode(&mut buf);
-                        let _ = low_pub.put(buf.as_slice()).wait();
-                        if step.is_multiple_of(2) {
+                        if !down {
+                            let _ = low_pub.put(buf.as_slice()).wait();
+                        }
+                        if step.is_multiple_of(2) && !down {
                             for side in Side::BOTH {
                                 let _ = hand_pubs[side.index()].put(sim.hand_state(side).to_bytes()).wait();
                             }
@@ -265,7 +271,13 @@ impl SimPeer {
                 })
                 .map_err(|source| BridgeError::Thread { name: "sim", source })?
         };
-        Ok(SimPeer { stop, thread: Some(thread), stats, camera_stats, snapshot, _subs: subs })
+        Ok(SimPeer { stop, link_down, thread: Some(thread), stats, camera_stats, snapshot, _subs: subs })
+    }
+
+    /// Simulates a lost link: while `down`, nothing is published (physics keeps running and
+    /// commands are still applied). For testing the console's watchdogs.
+    pub fn set_link_down(&self, down: bool) {
+        self.link_down.store(down, Ordering::Relaxed);
     }
 
     /// The counters.
@@ -276,6 +288,11 @@ impl SimPeer {
     /// The camera's counters, when the camera is on.
     pub fn camera_stats(&self) -> Option<&CameraPublisherStats> {
         self.camera_stats.as_deref()
+    }
+
+    /// The snapshot slot itself, for a reader on another thread (the console's stage oracle).
+    pub fn snapshot_handle(&self) -> Arc<Mutex<Option<SimSnapshot>>> {
+        Arc::clone(&self.snapshot)
     }
 
     /// The latest ground-truth snapshot (10 Hz).

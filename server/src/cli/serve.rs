@@ -1,0 +1,344 @@
+//! `stageact serve`: the console. With no arguments it is the embedded default: the built-in
+//! simulator runs as a Zenoh peer on loopback, the G1 bridge connects to it through Zenoh (the code
+//! path a real robot uses), the camera comes from the simulator's Zenoh key, the bundled model
+//! runs, and the console listens on `127.0.0.1:8080` with a fresh access token.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicU64;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use stageact_policy::{LoadOptions, ModelFile, Policy, Sidecar};
+
+use super::bridge::ZenohArgs;
+use crate::bridge::{BridgeConfig, Keys, Robot, SessionOptions, ZenohRobot};
+use crate::camera::{Camera, CameraLayout, CameraSpec};
+use crate::control::safety::SafetyConfig;
+use crate::control::{self, LoopConfig, Oracle};
+use crate::http::{self, AppState, ServerStats, auth};
+
+/// The bundled model, compiled into the binary so `stageact serve` works from anywhere.
+pub const BUNDLED_MODEL: &[u8] = include_bytes!("../../../policy/models/stageact_tiny.onnx");
+/// The name it goes by.
+pub const BUNDLED_MODEL_NAME: &str = "bundled:stageact_tiny.onnx";
+
+/// Which robot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RobotKind {
+    /// The built-in simulated G1 and door, over Zenoh on loopback.
+    Sim,
+    /// A G1 through zenoh-bridge-dds (give --connect and --camera).
+    Zenoh,
+}
+
+/// `stageact serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// The robot: the built-in simulator (default) or a real G1 over Zenoh.
+    #[arg(long, value_enum, default_value_t = RobotKind::Sim)]
+    pub robot: RobotKind,
+    /// Zenoh options for the robot (with --robot zenoh: where zenoh-bridge-dds listens).
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+    /// Camera: zmq://HOST:5555 (Unitree's image server) or zenoh:KEY. Default with the simulator:
+    /// its head camera.
+    #[arg(long, value_name = "SPEC")]
+    pub camera: Option<CameraSpec>,
+    /// Which eye to keep from a binocular head camera.
+    #[arg(long, value_enum, default_value_t = crate::camera::Eye::Left)]
+    pub eye: crate::camera::Eye,
+    /// The StageACT ONNX model (default: the bundled reference model).
+    #[arg(long, value_name = "FILE")]
+    pub model: Option<PathBuf>,
+    /// Address for the web console. A non-loopback address requires --token.
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8080")]
+    pub bind: SocketAddr,
+    /// Access token (default: $STAGEACT_TOKEN, else generated and printed).
+    #[arg(long)]
+    pub token: Option<String>,
+    /// A TOML file with a `[safety]` table (max_step, max_linear, max_yaw_rate, state_timeout,
+    /// camera_timeout, heartbeat_timeout, arming_timeout in ms).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Simulator episode seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Simulator door variant.
+    #[arg(long, value_enum, default_value_t = crate::sim::DoorVariant::Latched)]
+    pub variant: crate::sim::DoorVariant,
+    /// Exit after this many seconds (demos, tests).
+    #[arg(long, value_name = "S")]
+    pub duration: Option<f64>,
+}
+
+/// The `[safety]` table and friends.
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FileConfig {
+    #[serde(default)]
+    safety: Option<SafetyConfig>,
+}
+
+fn load_config(path: &std::path::Path) -> anyhow::Result<FileConfig> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading --config {}", path.display()))?;
+    toml::from_str(&text).map_err(|e| anyhow::anyhow!("--config {}: {e}", path.display()))
+}
+
+/// A running console: simulator (if any), bridge, camera, control loop and web server.
+pub struct Console {
+    runtime: Option<tokio::runtime::Runtime>,
+    server: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
+    shutdown: Option<tokio::sync::oneshot::Sender<()>>,
+    addr: SocketAddr,
+    token: String,
+    state: Arc<AppState>,
+    camera: Option<Camera>,
+    robot: Option<Arc<dyn Robot>>,
+    sim: Option<crate::sim::SimPeer>,
+    sim_endpoint: Option<String>,
+    _sessions: Vec<zenoh::Session>,
+}
+
+impl std::fmt::Debug for Console {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Console").field("addr", &self.addr).finish_non_exhaustive()
+    }
+}
+
+impl Console {
+    /// Starts everything `args` describe and binds the web server.
+    pub fn start(args: &ServeArgs) -> anyhow::Result<Console> {
+        let file = match &args.config {
+            Some(p) => load_config(p)?,
+            None => FileConfig::default(),
+        };
+        let safety = file.safety.unwrap_or_default();
+        safety.validate().map_err(|e| anyhow::anyhow!("--config: {e}"))?;
+        let given = args.token.clone().or_else(|| std::env::var("STAGEACT_TOKEN").ok().filter(|t| !t.is_empty()));
+        if !args.bind.ip().is_loopback() && given.is_none() {
+            anyhow::bail!("--bind {}: a non-loopback address needs --token (or STAGEACT_TOKEN)", args.bind);
+        }
+        let token = match &given {
+            Some(t) if t.len() < 16 => anyhow::bail!("--token: expected at least 16 characters, found {}", t.len()),
+            Some(t) => t.clone(),
+            None => auth::generate_token().map_err(anyhow::Error::msg)?,
+        };
+
+        let (policy, model_path) = match &args.model {
+            Some(p) => (Policy::load(p, &LoadOptions::default())?, p.display().to_string()),
+            None => {
+                let file =
+                    ModelFile::from_bytes(BUNDLED_MODEL, std::path::Path::new(BUNDLED_MODEL_NAME), &Sidecar::Ignore)?;
+                (Policy::from_file(file, LoadOptions::default().threads)?, BUNDLED_MODEL_NAME.to_owned())
+            }
+        };
+        let contract = policy.contract().clone();
+
+        let keys = Keys::new(args.zenoh.scope.as_deref())?;
+        let mut sessions = Vec::new();
+        let mut sim = None;
+        let mut sim_endpoint = None;
+        let (opts, camera_spec, robot_desc) = match args.robot {
+            RobotKind::Sim => {
+                // The simulator is "the robot" on its own session; the console connects to it.
+                let port = std::net::TcpListener::bind("127.0.0.1:0")
+                    .and_then(|l| l.local_addr())
+                    .context("finding a free loopback port for the simulator")?
+                    .port();
+                let endpoint = format!("tcp/127.0.0.1:{port}");
+                let session = SessionOptions::listen_on(&endpoint).open()?;
+                let params = crate::sim::EpisodeParams::from_seed(args.seed, args.variant);
+                let peer = crate::sim::SimPeer::start(
+                    &session,
+                    &keys,
+                    crate::sim::Sim::new(params),
+                    crate::sim::PeerOptions { camera: args.camera.is_none() },
+                )
+                .context("starting the built-in simulator")?;
+                sessions.push(session);
+                sim = Some(peer);
+                sim_endpoint = Some(endpoint.clone());
+                let camera = args.camera.clone().unwrap_or(CameraSpec::Zenoh(keys.camera.clone()));
+                let desc = format!("simulator (seed {}, {:?}) on {endpoint}", args.seed, args.variant);
+                (SessionOptions::connect_to(&endpoint), camera, desc)
+            }
+            RobotKind::Zenoh => {
+                let opts = args.zenoh.session_options();
+                anyhow::ensure!(
+                    !opts.connect.is_empty() || !opts.listen.is_empty() || opts.config_file.is_some(),
+                    "--robot zenoh: give --connect tcp/ROBOT:7447 (where zenoh-bridge-dds listens)"
+                );
+                let camera =
+                    args.camera.clone().context("--robot zenoh: give --camera zmq://ROBOT:5555 or zenoh:KEY")?;
+                let desc = format!("G1 over zenoh ({})", opts.describe());
+                (opts, camera, desc)
+            }
+        };
+        let session = opts.open()?;
+        let robot: Arc<dyn Robot> = Arc::new(ZenohRobot::start(&session, &keys, BridgeConfig::default())?);
+        let camera =
+            Camera::start(&camera_spec, CameraLayout { eye: args.eye, ..CameraLayout::default() }, Some(&session))?;
+        sessions.push(session);
+        let oracle: Option<Oracle> = sim.as_ref().map(|p: &crate::sim::SimPeer| {
+            let snap = p.snapshot_handle();
+            Box::new(move || crate::sync::lock(&snap).as_ref().map(|s| s.oracle_stage)) as Oracle
+        });
+
+        let cfg = LoopConfig { safety, ..LoopConfig::for_contract(&contract) };
+        let handle = control::start(cfg, policy, Arc::clone(&robot), Some(Arc::clone(camera.feed())), oracle)
+            .map_err(anyhow::Error::msg)?;
+
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .thread_name("http")
+            .enable_all()
+            .build()
+            .context("starting the async runtime")?;
+        let feed = Arc::clone(camera.feed());
+        let listener = runtime
+            .block_on(tokio::net::TcpListener::bind(args.bind))
+            .with_context(|| format!("binding the web console to {}", args.bind))?;
+        let addr = listener.local_addr()?;
+        let state = Arc::new(AppState {
+            control: handle,
+            contract,
+            model_path,
+            token: token.clone(),
+            camera: runtime.block_on(async { http::forward_camera(feed) }),
+            stats: ServerStats::default(),
+            next_client: AtomicU64::new(1),
+            robot: format!("{robot_desc}; camera {camera_spec}"),
+        });
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let server = runtime.spawn({
+            let state = Arc::clone(&state);
+            async move {
+                http::serve_on(state, listener, async move {
+                    let _ = rx.await;
+                })
+                .await
+                .context("serving the web console")
+            }
+        });
+        Ok(Console {
+            runtime: Some(runtime),
+            server: Some(server),
+            shutdown: Some(tx),
+            addr,
+            token,
+            state,
+            camera: Some(camera),
+            robot: Some(robot),
+            sim,
+            sim_endpoint,
+            _sessions: sessions,
+        })
+    }
+
+    /// Where the web server listens.
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// The access token.
+    pub fn token(&self) -> &str {
+        &self.token
+    }
+
+    /// The server's shared state (counters, the control handle).
+    pub fn state(&self) -> &Arc<AppState> {
+        &self.state
+    }
+
+    /// The built-in simulator, when it is the robot.
+    pub fn sim(&self) -> Option<&crate::sim::SimPeer> {
+        self.sim.as_ref()
+    }
+
+    /// Waits until the robot state and the camera are arriving (what `start` needs), up to
+    /// `timeout`; says which stream is missing otherwise.
+    pub fn wait_ready(&self, timeout: Duration) -> anyhow::Result<()> {
+        let end = std::time::Instant::now() + timeout;
+        loop {
+            let s = control::status(self.state.control.outputs());
+            let fresh = |age: Option<f64>, limit: Duration| age.is_some_and(|a| a <= limit.as_secs_f64() * 1e3);
+            let state_ok = fresh(s.streams.lowstate_age_ms, Duration::from_millis(100));
+            let camera_ok = fresh(s.streams.camera_age_ms, Duration::from_millis(200));
+            if state_ok && camera_ok {
+                return Ok(());
+            }
+            if std::time::Instant::now() > end {
+                anyhow::bail!(
+                    "not ready after {timeout:?}: robot state {}, camera {}",
+                    if state_ok { "ok" } else { "missing" },
+                    if camera_ok { "ok" } else { "missing" }
+                );
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    /// The Zenoh endpoint the built-in simulator listens on (for tools that watch the robot side).
+    pub fn sim_endpoint(&self) -> Option<&str> {
+        self.sim_endpoint.as_deref()
+    }
+
+    /// Blocks until Ctrl-C or `duration` has passed.
+    pub fn wait(&self, duration: Option<Duration>) {
+        let Some(rt) = &self.runtime else { return };
+        rt.block_on(async move {
+            match duration {
+                Some(d) => {
+                    tokio::select! {
+                        _ = tokio::time::sleep(d) => {}
+                        _ = tokio::signal::ctrl_c() => {}
+                    }
+                }
+                None => {
+                    let _ = tokio::signal::ctrl_c().await;
+                }
+            }
+        });
+    }
+}
+
+impl Drop for Console {
+    fn drop(&mut self) {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+        if let (Some(rt), Some(server)) = (&self.runtime, self.server.take()) {
+            let _ = rt.block_on(async { tokio::time::timeout(Duration::from_secs(2), server).await });
+        }
+        // The runtime's tasks hold the state; dropping it drops the control handle, which stops
+        // the loop and holds the robot.
+        drop(self.runtime.take());
+        drop(self.camera.take());
+        if let Some(r) = self.robot.take() {
+            r.stop();
+        }
+        drop(self.sim.take());
+    }
+}
+
+/// Runs `stageact serve`.
+pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
+    let console = Console::start(args)?;
+    let addr = console.addr();
+    println!("StageACT console: http://{addr}/?token={}", console.token());
+    println!("  robot:  {}", console.state().robot);
+    println!("  model:  {}", console.state().model_path);
+    println!("  Ctrl-C stops (the robot is stopped and held first).");
+    let duration = match args.duration {
+        Some(s) => {
+            Some(Duration::try_from_secs_f64(s).map_err(|_| anyhow::anyhow!("--duration {s}: expected seconds ≥ 0"))?)
+        }
+        None => None,
+    };
+    console.wait(duration);
+    drop(console);
+    Ok(())
+}

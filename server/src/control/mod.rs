@@ -1,0 +1,898 @@
+//! The 30 Hz control loop and the run controller, on their own named `control` thread.
+//!
+//! | module | owns |
+//! | --- | --- |
+//! | [`safety`] | the safety filter (limits, step and velocity bounds) and the watchdog timeouts |
+//! | [`actions`] | model state/action names ⇄ the bridge's observation and command |
+//! | [`inference`] | the `inference` thread that runs the policy off the control thread |
+//! | [`run`] | stage sources: operator, sequence programs, oracle, constant, random |
+//!
+//! Each tick: drain client inputs (bounded, non-blocking), observe the robot and the camera, run
+//! the watchdogs, step the run state machine (idle → arming → running ⇄ paused → finished →
+//! releasing → idle), hand a new observation to the inference thread when the scheduler wants a
+//! chunk and the worker is free, take this tick's action from the scheduler, pass it through the
+//! safety filter and command the bridge; then publish telemetry into bounded broadcast channels
+//! (a slow consumer loses messages, counted on its side) and, at 5 Hz, the status snapshot.
+//! Nothing here waits on a socket, a browser or the disk. Abort does not even wait for the tick:
+//! [`ControlHandle::abort`] stops the robot from the caller's thread (non-blocking) and the loop
+//! ends the run on its next tick.
+
+pub mod actions;
+pub mod inference;
+pub mod run;
+pub mod safety;
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use stageact_policy::{ActionScheduler, Contract, Inserted, Policy, SchedulerConfig};
+use tokio::sync::{broadcast, oneshot};
+
+use self::actions::{ActionMap, hold_measured};
+use self::inference::Inference;
+use self::run::StageSource;
+use self::safety::{SafetyConfig, SafetyFilter};
+use crate::bridge::{ArmPhase, BridgeStats, Command, Observation, Robot};
+use crate::camera::CameraFeed;
+use crate::protocol::{ClientMessage, Event, EventKind, RunEnd, RunState, StageSourceKind};
+use crate::robot::joints::BODY_JOINTS;
+use crate::stage::Stage;
+use crate::sync::lock;
+
+/// Client identity, assigned by the server.
+pub type ClientId = u64;
+
+/// The most action dimensions telemetry carries.
+pub const MAX_ACTION: usize = 64;
+
+/// A stage oracle (the simulator's): the stage a human would prompt now.
+pub type Oracle = Box<dyn Fn() -> Option<Stage> + Send>;
+
+/// What the loop needs to know at start.
+#[derive(Debug, Clone)]
+pub struct LoopConfig {
+    /// Control rate, Hz (the model's).
+    pub hz: f64,
+    /// Limits and watchdogs.
+    pub safety: SafetyConfig,
+    /// How chunks become actions.
+    pub scheduler: SchedulerConfig,
+    /// Input queue capacity.
+    pub queue: usize,
+}
+
+impl LoopConfig {
+    /// Defaults for a model's contract.
+    pub fn for_contract(c: &Contract) -> LoopConfig {
+        LoopConfig {
+            hz: c.control_hz,
+            safety: SafetyConfig::default(),
+            scheduler: SchedulerConfig::default(),
+            queue: 256,
+        }
+    }
+}
+
+/// One client input for the loop.
+#[derive(Debug)]
+pub enum Input {
+    /// A protocol message.
+    Message {
+        /// Who sent it.
+        client: ClientId,
+        /// Their display name.
+        name: String,
+        /// The message.
+        msg: ClientMessage,
+        /// Where to say whether it was accepted.
+        reply: Option<oneshot::Sender<Result<(), String>>>,
+    },
+    /// A client went away (its lease, if any, is released).
+    Disconnected(ClientId),
+}
+
+/// Per-tick telemetry (`type: "tick"`). `Copy`, so broadcasting it never allocates.
+#[derive(Debug, Clone, Copy)]
+pub struct Tick {
+    /// Control tick.
+    pub tick: u64,
+    /// Seconds since the server started.
+    pub t: f64,
+    /// The run, if any.
+    pub run: Option<u64>,
+    /// Run state.
+    pub state: RunState,
+    /// Current stage, while a run is active.
+    pub stage: Option<Stage>,
+    /// Measured body joints (slot order).
+    pub q: [f32; BODY_JOINTS],
+    /// The scheduler's action this tick (the model's order), `action_len` values.
+    pub action: [f32; MAX_ACTION],
+    /// How many of `action` are used (0: no action this tick).
+    pub action_len: usize,
+    /// Velocity sent after the safety filter.
+    pub velocity: [f32; 3],
+    /// The last inference's duration, ms.
+    pub inference_ms: f64,
+    /// How late this tick started, ms.
+    pub lateness_ms: f64,
+}
+
+impl Serialize for Tick {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeStruct;
+        let mut m = s.serialize_struct("Tick", 11)?;
+        m.serialize_field("type", "tick")?;
+        m.serialize_field("tick", &self.tick)?;
+        m.serialize_field("t", &self.t)?;
+        m.serialize_field("run", &self.run)?;
+        m.serialize_field("state", &self.state)?;
+        m.serialize_field("stage", &self.stage)?;
+        m.serialize_field("q", &self.q[..])?;
+        m.serialize_field("action", &self.action[..self.action_len])?;
+        m.serialize_field("velocity", &self.velocity)?;
+        m.serialize_field("inference_ms", &self.inference_ms)?;
+        m.serialize_field("lateness_ms", &self.lateness_ms)?;
+        m.end()
+    }
+}
+
+/// The run part of the status.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunStatus {
+    /// Run id.
+    pub id: u64,
+    /// State.
+    pub state: RunState,
+    /// Stage.
+    pub stage: Stage,
+    /// Seconds since start.
+    pub elapsed_s: f64,
+    /// The stage source.
+    pub stage_source: StageSourceKind,
+    /// How it ended, once it has.
+    pub end: Option<RunEnd>,
+    /// The operator's mark, if given.
+    pub outcome: Option<Outcome>,
+}
+
+/// The operator's mark.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Outcome {
+    /// Success as marked.
+    pub success: bool,
+    /// Failed stage as marked.
+    pub failed_stage: Option<Stage>,
+    /// Note.
+    pub note: String,
+    /// Who marked it.
+    pub by: String,
+}
+
+/// Loop health.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct LoopHealth {
+    /// Control rate, Hz.
+    pub hz: f64,
+    /// Ticks run.
+    pub ticks: u64,
+    /// Ticks skipped because the loop woke more than a period late.
+    pub overruns: u64,
+    /// Largest lateness seen, ms.
+    pub max_lateness_ms: f64,
+    /// Work per tick (everything but waiting), last and max, ms.
+    pub tick_ms: f64,
+    /// The largest tick work so far, ms.
+    pub max_tick_ms: f64,
+    /// Last inference, ms.
+    pub inference_ms: f64,
+    /// Ticks with no action from the scheduler while running.
+    pub starved: u64,
+    /// Chunks refused (stale or computed for another stage).
+    pub chunks_refused: u64,
+    /// Inputs refused because the queue was full.
+    pub inputs_dropped: u64,
+}
+
+/// Stream ages.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct StreamHealth {
+    /// `rt/lowstate` age, ms (None: never received).
+    pub lowstate_age_ms: Option<f64>,
+    /// Camera frame age, ms.
+    pub camera_age_ms: Option<f64>,
+    /// arm_sdk phase.
+    pub arm_phase: ArmPhase,
+    /// arm_sdk weight.
+    pub arm_weight: f32,
+}
+
+/// What `status` carries (the server adds `you` and `viewers`).
+#[derive(Debug, Clone, Serialize)]
+pub struct Status {
+    /// The current or last run.
+    pub run: Option<RunStatus>,
+    /// Who holds the control lease: (client id, name).
+    pub holder: Option<(ClientId, String)>,
+    /// The loop.
+    pub control_loop: LoopHealth,
+    /// The streams.
+    pub streams: StreamHealth,
+    /// The bridge's counters.
+    pub bridge: BridgeStats,
+}
+
+/// The loop's outputs other threads read.
+#[derive(Debug)]
+pub struct Outputs {
+    /// Tick telemetry (30 Hz).
+    pub ticks: broadcast::Sender<Tick>,
+    /// Events.
+    pub events: broadcast::Sender<Event>,
+    /// The status snapshot (refreshed at 5 Hz).
+    pub status: Mutex<Status>,
+    /// Inputs dropped because the queue was full.
+    pub inputs_dropped: AtomicU64,
+    /// When the server started (the `t` origin).
+    pub epoch: Instant,
+}
+
+/// The handle the server holds.
+pub struct ControlHandle {
+    tx: SyncSender<Input>,
+    robot: Arc<dyn Robot>,
+    outputs: Arc<Outputs>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl std::fmt::Debug for ControlHandle {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ControlHandle").finish_non_exhaustive()
+    }
+}
+
+impl ControlHandle {
+    /// Hands an input to the loop without waiting; a full queue refuses it (counted).
+    pub fn send(&self, input: Input) -> Result<(), String> {
+        match self.tx.try_send(input) {
+            Ok(()) => Ok(()),
+            Err(TrySendError::Full(_)) => {
+                self.outputs.inputs_dropped.fetch_add(1, Ordering::Relaxed);
+                Err("the control loop's input queue is full; try again".into())
+            }
+            Err(TrySendError::Disconnected(_)) => Err("the control loop has stopped".into()),
+        }
+    }
+
+    /// Abort from any client: stops the robot at once from this thread (non-blocking: velocity 0 +
+    /// StopMove, arms hold their measured position), then lets the loop end the run.
+    pub fn abort(&self, client: ClientId, name: &str) -> Result<(), String> {
+        self.robot.stop();
+        self.send(Input::Message { client, name: name.to_owned(), msg: ClientMessage::Abort, reply: None })
+    }
+
+    /// The outputs.
+    pub fn outputs(&self) -> &Arc<Outputs> {
+        &self.outputs
+    }
+}
+
+impl Drop for ControlHandle {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Release);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        self.robot.stop();
+    }
+}
+
+struct ActiveRun {
+    id: u64,
+    state: RunState,
+    stage: Stage,
+    source: StageSource,
+    started: Instant,
+    end: Option<RunEnd>,
+    outcome: Option<Outcome>,
+    arming_since: Instant,
+    needs_reset: bool,
+}
+
+struct Loop {
+    cfg: LoopConfig,
+    robot: Arc<dyn Robot>,
+    camera: Option<Arc<CameraFeed>>,
+    oracle: Option<Oracle>,
+    outputs: Arc<Outputs>,
+    rx: Receiver<Input>,
+    contract: Contract,
+    map: ActionMap,
+    inference: Inference,
+    scheduler: ActionScheduler,
+    safety: SafetyFilter,
+    obs: Observation,
+    qpos: Vec<f32>,
+    stage_vec: Vec<f32>,
+    run: Option<ActiveRun>,
+    next_run_id: u64,
+    holder: Option<(ClientId, String)>,
+    heartbeat: Instant,
+    tick: u64,
+    health: LoopHealth,
+    last_velocity: [f32; 3],
+}
+
+/// Starts the control loop on its `control` thread.
+pub fn start(
+    cfg: LoopConfig,
+    policy: Policy,
+    robot: Arc<dyn Robot>,
+    camera: Option<Arc<CameraFeed>>,
+    oracle: Option<Oracle>,
+) -> Result<ControlHandle, String> {
+    cfg.safety.validate()?;
+    if !(cfg.hz > 0.0 && cfg.hz <= 1000.0) {
+        return Err(format!("control rate: expected 0 < Hz ≤ 1000, found {}", cfg.hz));
+    }
+    let contract = policy.contract().clone();
+    if contract.action_dim > MAX_ACTION {
+        return Err(format!("model action_dim {}: at most {MAX_ACTION} supported", contract.action_dim));
+    }
+    let map = ActionMap::new(&contract).map_err(|e| format!("model {}: {e}", policy.path().display()))?;
+    let scheduler =
+        ActionScheduler::new(cfg.scheduler, contract.chunk_size, contract.action_dim).map_err(|e| e.to_string())?;
+    let inference = Inference::start(policy).map_err(|e| format!("starting the inference thread: {e}"))?;
+    let (tx, rx) = std::sync::mpsc::sync_channel(cfg.queue);
+    let outputs = Arc::new(Outputs {
+        ticks: broadcast::channel(64).0,
+        events: broadcast::channel(256).0,
+        status: Mutex::new(Status {
+            run: None,
+            holder: None,
+            control_loop: LoopHealth { hz: cfg.hz, ..LoopHealth::default() },
+            streams: StreamHealth::default(),
+            bridge: robot.stats(),
+        }),
+        inputs_dropped: AtomicU64::new(0),
+        epoch: Instant::now(),
+    });
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut l = Loop {
+        safety: SafetyFilter::new(cfg.safety, Command::default()),
+        health: LoopHealth { hz: cfg.hz, ..LoopHealth::default() },
+        cfg,
+        robot: Arc::clone(&robot),
+        camera,
+        oracle,
+        outputs: Arc::clone(&outputs),
+        rx,
+        qpos: vec![0.0; contract.state_dim],
+        stage_vec: vec![0.0; contract.num_stages],
+        contract,
+        map,
+        inference,
+        scheduler,
+        obs: Observation::default(),
+        run: None,
+        next_run_id: 1,
+        holder: None,
+        heartbeat: Instant::now(),
+        tick: 0,
+        last_velocity: [0.0; 3],
+    };
+    let thread = {
+        let stop = Arc::clone(&stop);
+        std::thread::Builder::new()
+            .name("control".into())
+            .spawn(move || l.run_realtime(&stop))
+            .map_err(|e| format!("starting the control thread: {e}"))?
+    };
+    Ok(ControlHandle { tx, robot, outputs, stop, thread: Some(thread) })
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+impl Loop {
+    fn run_realtime(&mut self, stop: &AtomicBool) {
+        let period = Duration::from_secs_f64(1.0 / self.cfg.hz);
+        let mut next = Instant::now();
+        while !stop.load(Ordering::Acquire) {
+            let now = Instant::now();
+            if now < next {
+                std::thread::sleep(next - now);
+            }
+            let woke = Instant::now();
+            let lateness = woke.saturating_duration_since(next);
+            if lateness > period {
+                // Too late for this slot: skip to the next one instead of bursting.
+                let missed = (lateness.as_secs_f64() / period.as_secs_f64()) as u64;
+                self.health.overruns += missed;
+                next += period * missed as u32;
+            }
+            self.health.max_lateness_ms = self.health.max_lateness_ms.max(ms(lateness));
+            self.step(woke, ms(lateness.min(period)));
+            let work = woke.elapsed();
+            self.health.tick_ms = ms(work);
+            self.health.max_tick_ms = self.health.max_tick_ms.max(ms(work));
+            next += period;
+        }
+        if self.run.as_ref().is_some_and(|r| matches!(r.state, RunState::Arming | RunState::Running | RunState::Paused))
+        {
+            self.robot.stop();
+        }
+    }
+
+    /// The last inference's duration in ticks (at least 1): how far ahead to ask for a chunk.
+    fn latency_ticks(&self) -> usize {
+        (self.health.inference_ms * self.cfg.hz / 1000.0).ceil().max(1.0) as usize
+    }
+
+    fn t(&self, now: Instant) -> f64 {
+        now.saturating_duration_since(self.outputs.epoch).as_secs_f64()
+    }
+
+    fn event(&self, now: Instant, kind: EventKind, previous: Option<Stage>, source: &str, detail: String) {
+        let e = Event {
+            kind,
+            t: self.t(now),
+            tick: self.tick,
+            run: self.run.as_ref().map(|r| r.id),
+            stage: self.run.as_ref().map(|r| r.stage),
+            previous,
+            source: source.to_owned(),
+            detail,
+        };
+        let _ = self.outputs.events.send(e);
+    }
+
+    /// One control tick at `now`.
+    fn step(&mut self, now: Instant, lateness_ms: f64) {
+        self.tick += 1;
+        self.health.ticks += 1;
+        for _ in 0..64 {
+            match self.rx.try_recv() {
+                Ok(input) => self.input(now, input),
+                Err(_) => break,
+            }
+        }
+        self.robot.observe(&mut self.obs);
+        let frame = self.camera.as_ref().and_then(|c| c.latest());
+        let camera_age = self.camera.as_ref().and_then(|c| c.age());
+        self.watchdogs(now, camera_age);
+        self.advance_state(now);
+
+        let mut action_len = 0;
+        let mut action = [0.0f32; MAX_ACTION];
+        if let Some(run) = &self.run
+            && run.state == RunState::Running
+        {
+            self.take_inference(now);
+            if let Some(f) = &frame
+                && !self.inference.busy()
+                && self.scheduler.wants_chunk(self.tick, self.latency_ticks())
+            {
+                self.map.fill_state(&self.obs, &mut self.qpos);
+                let reset = self.run.as_mut().is_some_and(|r| std::mem::take(&mut r.needs_reset));
+                let ticket = self.scheduler.ticket(self.tick);
+                self.inference.submit(Some(ticket), self.tick, f, &self.qpos, &self.stage_vec, reset);
+            }
+            match self.scheduler.next(self.tick) {
+                Some(a) => {
+                    action_len = a.len();
+                    action[..action_len].copy_from_slice(a);
+                    let mut cmd = self.safety.hold();
+                    self.map.apply(a, &mut cmd);
+                    match self.safety.apply(&mut cmd) {
+                        Ok(_) => {
+                            self.robot.command(&cmd);
+                            self.last_velocity = cmd.velocity;
+                        }
+                        Err(e) => self.abort(now, "safety", format!("the policy's action: {e}")),
+                    }
+                }
+                None => {
+                    self.health.starved += 1;
+                    let hold = self.safety.hold();
+                    self.robot.command(&hold);
+                    self.last_velocity = hold.velocity;
+                }
+            }
+        } else if let Some(run) = &self.run
+            && matches!(run.state, RunState::Paused | RunState::Arming)
+        {
+            let hold = self.safety.hold();
+            self.robot.command(&hold);
+            self.last_velocity = [0.0; 3];
+            // Results arriving while paused are stale by resume; drain them.
+            let _ = self.inference.poll();
+        } else {
+            self.last_velocity = [0.0; 3];
+        }
+
+        let active = self.run.as_ref().filter(|r| r.state != RunState::Idle);
+        let tick = Tick {
+            tick: self.tick,
+            t: self.t(now),
+            run: active.map(|r| r.id),
+            state: active.map_or(RunState::Idle, |r| r.state),
+            stage: active.map(|r| r.stage),
+            q: self.obs.body_q,
+            action,
+            action_len,
+            velocity: self.last_velocity,
+            inference_ms: self.health.inference_ms,
+            lateness_ms,
+        };
+        let _ = self.outputs.ticks.send(tick);
+        if self.tick.is_multiple_of((self.cfg.hz / 5.0).round().max(1.0) as u64) {
+            self.publish_status(now, camera_age);
+        }
+    }
+
+    fn publish_status(&mut self, now: Instant, camera_age: Option<Duration>) {
+        let stats = self.scheduler.stats();
+        self.health.chunks_refused = stats.chunks_stale + stats.chunks_other_stage;
+        self.health.inputs_dropped = self.outputs.inputs_dropped.load(Ordering::Relaxed);
+        let run = self.run.as_ref().map(|r| RunStatus {
+            id: r.id,
+            state: r.state,
+            stage: r.stage,
+            elapsed_s: now.saturating_duration_since(r.started).as_secs_f64(),
+            stage_source: r.source.kind(),
+            end: r.end.clone(),
+            outcome: r.outcome.clone(),
+        });
+        let streams = StreamHealth {
+            lowstate_age_ms: self.obs.lowstate_age.map(ms),
+            camera_age_ms: camera_age.map(ms),
+            arm_phase: self.obs.arm_phase,
+            arm_weight: self.obs.arm_weight,
+        };
+        // Never wait for a reader: skip this refresh if the snapshot is being copied.
+        if let Ok(mut s) = self.outputs.status.try_lock() {
+            s.run = run;
+            s.holder.clone_from(&self.holder);
+            s.control_loop = self.health;
+            s.streams = streams;
+            s.bridge = self.robot.stats();
+        }
+    }
+
+    fn take_inference(&mut self, now: Instant) {
+        let Some(o) = self.inference.poll() else { return };
+        self.health.inference_ms = ms(o.elapsed);
+        match &o.error {
+            Some((msg, true)) => {
+                let msg = msg.clone();
+                self.abort(now, "safety", format!("the model's output: {msg}"));
+            }
+            Some((msg, false)) => {
+                let msg = msg.clone();
+                self.fault(now, format!("inference failed: {msg}"));
+            }
+            None => {
+                if let Some(ticket) = o.ticket {
+                    let inserted = self.scheduler.insert(&o.chunk, ticket, self.tick);
+                    if !matches!(inserted, Inserted::Accepted { .. }) {
+                        self.health.chunks_refused += 1;
+                    }
+                }
+            }
+        }
+    }
+
+    fn watchdogs(&mut self, now: Instant, camera_age: Option<Duration>) {
+        let Some(state) = self.run.as_ref().map(|r| r.state) else { return };
+        if !matches!(state, RunState::Arming | RunState::Running | RunState::Paused) {
+            return;
+        }
+        let s = self.cfg.safety;
+        match self.obs.lowstate_age {
+            None => return self.fault(now, "no robot state".into()),
+            Some(a) if a > s.state_timeout => {
+                return self
+                    .fault(now, format!("robot state is {:.0} ms old (limit {:.0} ms)", ms(a), ms(s.state_timeout)));
+            }
+            _ => {}
+        }
+        if self.camera.is_some() {
+            match camera_age {
+                None => return self.fault(now, "no camera frame".into()),
+                Some(a) if a > s.camera_timeout => {
+                    return self.fault(
+                        now,
+                        format!("camera frame is {:.0} ms old (limit {:.0} ms)", ms(a), ms(s.camera_timeout)),
+                    );
+                }
+                _ => {}
+            }
+        }
+        if state == RunState::Running && now.saturating_duration_since(self.heartbeat) > s.heartbeat_timeout {
+            let who = self.holder.as_ref().map_or("nobody holds control".to_owned(), |h| format!("{} ({})", h.1, h.0));
+            if let Some(r) = self.run.as_mut() {
+                r.state = RunState::Paused;
+            }
+            self.event(now, EventKind::Pause, None, "watchdog", format!("operator heartbeat lost: {who}"));
+        }
+    }
+
+    fn advance_state(&mut self, now: Instant) {
+        let oracle = self.oracle.as_ref().and_then(|o| o());
+        let Some(run) = self.run.as_mut() else { return };
+        match run.state {
+            RunState::Arming => {
+                if self.obs.arm_phase == ArmPhase::Engaged {
+                    run.state = RunState::Running;
+                    let stage = run.stage;
+                    self.scheduler.reset();
+                    self.set_stage_vec(stage);
+                } else if now.saturating_duration_since(run.arming_since) > self.cfg.safety.arming_timeout {
+                    self.fault(now, format!("arming: weight not at 1 after {:?}", self.cfg.safety.arming_timeout));
+                }
+            }
+            RunState::Running => {
+                let current = run.stage;
+                if let Some((stage, source)) = run.source.on_tick(self.tick, current, oracle) {
+                    self.change_stage(now, stage, source);
+                }
+            }
+            RunState::Releasing => {
+                if self.obs.arm_phase == ArmPhase::Released {
+                    run.state = RunState::Idle;
+                    self.event(now, EventKind::Released, None, "bridge", "arms back with Unitree's controller".into());
+                }
+            }
+            _ => {}
+        }
+    }
+
+    fn set_stage_vec(&mut self, stage: Stage) {
+        let i = self.contract.stage_names.iter().position(|n| n == stage.name()).unwrap_or(stage.index());
+        if self.contract.num_stages > 0 {
+            self.contract.one_hot(i.min(self.contract.num_stages - 1), &mut self.stage_vec);
+        }
+    }
+
+    fn change_stage(&mut self, now: Instant, stage: Stage, source: &str) {
+        let Some(run) = self.run.as_mut() else { return };
+        let previous = run.stage;
+        if previous == stage {
+            return;
+        }
+        run.stage = stage;
+        self.scheduler.stage_changed();
+        self.set_stage_vec(stage);
+        self.event(now, EventKind::StageChange, Some(previous), source, String::new());
+    }
+
+    fn finish(&mut self, now: Instant, end: RunEnd, kind: EventKind, source: &str, detail: String) {
+        let Some(run) = self.run.as_mut() else { return };
+        if !matches!(run.state, RunState::Arming | RunState::Running | RunState::Paused) {
+            return;
+        }
+        self.robot.stop();
+        run.state = RunState::Finished;
+        run.end = Some(end);
+        self.event(now, kind, None, source, detail.clone());
+        self.event(now, EventKind::RunFinished, None, source, detail);
+    }
+
+    fn abort(&mut self, now: Instant, source: &str, reason: String) {
+        self.finish(now, RunEnd::Aborted { reason: reason.clone() }, EventKind::Abort, source, reason);
+    }
+
+    fn fault(&mut self, now: Instant, reason: String) {
+        self.finish(now, RunEnd::Faulted { reason: reason.clone() }, EventKind::Fault, "watchdog", reason);
+    }
+
+    fn input(&mut self, now: Instant, input: Input) {
+        match input {
+            Input::Disconnected(client) => {
+                if self.holder.as_ref().is_some_and(|h| h.0 == client) {
+                    let name = self.holder.take().map(|h| h.1).unwrap_or_default();
+                    self.event(
+                        now,
+                        EventKind::Control,
+                        None,
+                        "server",
+                        format!("{name} disconnected; control released"),
+                    );
+                }
+            }
+            Input::Message { client, name, msg, reply } => {
+                let result = self.message(now, client, &name, msg);
+                if let Some(reply) = reply {
+                    let _ = reply.send(result);
+                }
+            }
+        }
+    }
+
+    fn message(&mut self, now: Instant, client: ClientId, name: &str, msg: ClientMessage) -> Result<(), String> {
+        let holds = self.holder.as_ref().is_some_and(|h| h.0 == client);
+        if msg.needs_lease() && !holds {
+            return Err(match &self.holder {
+                Some((_, who)) => format!("{}: {who} holds control; send take_control first", msg.kind()),
+                None => format!("{}: acquire control first (acquire_control)", msg.kind()),
+            });
+        }
+        let by = format!("operator:{name}");
+        match msg {
+            ClientMessage::AcquireControl => match &self.holder {
+                Some((id, _)) if *id == client => Ok(()),
+                Some((_, who)) => Err(format!("acquire_control: {who} holds control; take_control takes it")),
+                None => {
+                    self.holder = Some((client, name.to_owned()));
+                    self.heartbeat = now;
+                    self.event(now, EventKind::Control, None, &by, format!("{name} acquired control"));
+                    Ok(())
+                }
+            },
+            ClientMessage::TakeControl => {
+                let from = self.holder.replace((client, name.to_owned())).map(|h| h.1);
+                self.heartbeat = now;
+                let detail = match from {
+                    Some(f) if f != name => format!("{name} took control from {f}"),
+                    _ => format!("{name} took control"),
+                };
+                self.event(now, EventKind::Control, None, &by, detail);
+                Ok(())
+            }
+            ClientMessage::ReleaseControl => {
+                if holds {
+                    self.holder = None;
+                    self.event(now, EventKind::Control, None, &by, format!("{name} released control"));
+                }
+                Ok(())
+            }
+            ClientMessage::Heartbeat => {
+                if holds {
+                    self.heartbeat = now;
+                }
+                Ok(())
+            }
+            ClientMessage::Abort => {
+                self.robot.stop();
+                match &self.run {
+                    Some(r) if matches!(r.state, RunState::Arming | RunState::Running | RunState::Paused) => {
+                        self.abort(now, &by, format!("aborted by {name}"));
+                    }
+                    _ => {}
+                }
+                Ok(())
+            }
+            ClientMessage::Start { stage_source, sequence, stage, advance, seed } => {
+                if let Some(r) = &self.run
+                    && !matches!(r.state, RunState::Idle | RunState::Finished)
+                {
+                    return Err(format!("start: a run is {:?}; abort or finish it first", r.state));
+                }
+                let source = StageSource::new(stage_source, sequence, stage, advance, seed, self.oracle.is_some())
+                    .map_err(|e| format!("start: {e}"))?;
+                // Refuse rather than start and fault at once.
+                let limits = self.cfg.safety;
+                match self.obs.lowstate_age {
+                    Some(a) if a <= limits.state_timeout => {}
+                    Some(a) => {
+                        return Err(format!("start: the robot state is {:.0} ms old; is the robot connected?", ms(a)));
+                    }
+                    None => return Err("start: no robot state received yet; is the robot connected?".into()),
+                }
+                if let Some(c) = &self.camera {
+                    match c.age() {
+                        Some(a) if a <= limits.camera_timeout => {}
+                        Some(a) => {
+                            return Err(format!("start: the camera frame is {:.0} ms old ({})", ms(a), c.name()));
+                        }
+                        None => return Err(format!("start: no camera frame received yet ({})", c.name())),
+                    }
+                }
+                let oracle = self.oracle.as_ref().and_then(|o| o());
+                let first = source.initial(stage, oracle);
+                self.robot.engage().map_err(|e| format!("start: {e}"))?;
+                let hold = hold_measured(&self.obs);
+                self.safety.reset(hold);
+                self.scheduler.reset();
+                self.heartbeat = now;
+                let id = self.next_run_id;
+                self.next_run_id += 1;
+                self.run = Some(ActiveRun {
+                    id,
+                    state: RunState::Arming,
+                    stage: first,
+                    source,
+                    started: now,
+                    end: None,
+                    outcome: None,
+                    arming_since: now,
+                    needs_reset: true,
+                });
+                self.set_stage_vec(first);
+                self.event(now, EventKind::RunStarted, None, &by, format!("stage source {stage_source:?}"));
+                Ok(())
+            }
+            ClientMessage::PromptStage { stage } => {
+                let run = self.active("prompt_stage")?;
+                run.source.prompted(stage);
+                self.change_stage(now, stage, &by);
+                Ok(())
+            }
+            ClientMessage::NextStage => {
+                let run = self.active("next_stage")?;
+                let current = run.stage;
+                let next =
+                    run.source.next(current).ok_or_else(|| format!("next_stage: {current} is the last stage"))?;
+                self.change_stage(now, next, &by);
+                Ok(())
+            }
+            ClientMessage::Pause => {
+                let run = self.active("pause")?;
+                if run.state == RunState::Running {
+                    run.state = RunState::Paused;
+                    self.event(now, EventKind::Pause, None, &by, String::new());
+                }
+                Ok(())
+            }
+            ClientMessage::Resume => {
+                let run = self.active("resume")?;
+                if run.state == RunState::Paused {
+                    run.state = RunState::Running;
+                    self.heartbeat = now;
+                    // Predictions made before the pause are for ticks that have passed.
+                    self.scheduler.reset();
+                    self.event(now, EventKind::Resume, None, &by, String::new());
+                }
+                Ok(())
+            }
+            ClientMessage::MarkOutcome { success, failed_stage, note } => {
+                let Some(run) = self.run.as_mut() else { return Err("mark_outcome: no run to mark".into()) };
+                if run.state == RunState::Idle {
+                    return Err("mark_outcome: no run to mark".into());
+                }
+                run.outcome = Some(Outcome { success, failed_stage, note: note.clone(), by: name.to_owned() });
+                let detail = match (success, failed_stage) {
+                    (true, _) => "success".to_owned(),
+                    (false, Some(s)) => format!("failed at {s}"),
+                    (false, None) => "failed".to_owned(),
+                };
+                let detail = if note.is_empty() { detail } else { format!("{detail}: {note}") };
+                if matches!(run.state, RunState::Arming | RunState::Running | RunState::Paused) {
+                    self.finish(now, RunEnd::Marked { success, failed_stage }, EventKind::Outcome, &by, detail);
+                } else {
+                    self.event(now, EventKind::Outcome, None, &by, detail);
+                }
+                Ok(())
+            }
+            ClientMessage::Release => {
+                let Some(run) = self.run.as_mut() else { return Err("release: no run".into()) };
+                if run.state != RunState::Finished {
+                    return Err(format!("release: the run is {:?}; it must be finished", run.state));
+                }
+                run.state = RunState::Releasing;
+                self.robot.release();
+                Ok(())
+            }
+        }
+    }
+
+    fn active(&mut self, what: &str) -> Result<&mut ActiveRun, String> {
+        match self.run.as_mut() {
+            Some(r) if matches!(r.state, RunState::Arming | RunState::Running | RunState::Paused) => Ok(r),
+            Some(r) => Err(format!("{what}: the run is {:?}", r.state)),
+            None => Err(format!("{what}: no run; start one first")),
+        }
+    }
+}
+
+/// A counter helper for tests and the server: the status snapshot now.
+pub fn status(outputs: &Outputs) -> Status {
+    lock(&outputs.status).clone()
+}

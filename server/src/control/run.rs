@@ -1,0 +1,218 @@
+//! Stage sources: where a run's stage comes from — the operator's prompts, a sequence program
+//! advanced by "next" or by the simulator oracle, the oracle itself, a constant stage, or random
+//! stages (ablations). The operator can prompt any stage whatever the source.
+
+use crate::protocol::{Advance, StageSourceKind};
+use crate::stage::Stage;
+
+/// A run's stage source.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageSource {
+    kind: StageSourceKind,
+    sequence: Vec<Stage>,
+    index: usize,
+    advance: Advance,
+    rng: u64,
+    next_random_tick: u64,
+    /// The oracle's last opinion: it acts on changes, so an operator's prompt stands until the
+    /// oracle sees a new transition.
+    last_oracle: Option<Stage>,
+}
+
+/// The canonical program.
+pub const CANONICAL: [Stage; 5] = Stage::ALL;
+
+/// Ticks a random stage lasts: 1–5 s at 30 Hz.
+const RANDOM_DWELL: (u64, u64) = (30, 150);
+
+fn splitmix(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+impl StageSource {
+    /// Builds a source; `oracle_available` says whether the robot is the simulator.
+    pub fn new(
+        kind: StageSourceKind,
+        sequence: Option<Vec<Stage>>,
+        stage: Option<Stage>,
+        advance: Advance,
+        seed: Option<u64>,
+        oracle_available: bool,
+    ) -> Result<StageSource, String> {
+        let needs_oracle =
+            kind == StageSourceKind::Oracle || (kind == StageSourceKind::Sequence && advance == Advance::Oracle);
+        if needs_oracle && !oracle_available {
+            return Err("stage_source oracle: expected the simulator (a real robot has no oracle)".into());
+        }
+        let sequence = match (kind, sequence) {
+            (StageSourceKind::Sequence, Some(s)) if s.is_empty() => {
+                return Err("sequence: expected at least one stage, found an empty list".into());
+            }
+            (StageSourceKind::Sequence, Some(s)) => s,
+            (StageSourceKind::Sequence, None) => CANONICAL.to_vec(),
+            (_, Some(_)) => return Err(format!("sequence: only used with stage_source sequence, not {kind:?}")),
+            (_, None) => Vec::new(),
+        };
+        let mut rng = seed.unwrap_or(0x5EED);
+        let next_random_tick = RANDOM_DWELL.0 + splitmix(&mut rng) % (RANDOM_DWELL.1 - RANDOM_DWELL.0);
+        let mut s = StageSource { kind, sequence, index: 0, advance, rng, next_random_tick, last_oracle: None };
+        if let (StageSourceKind::Sequence, Some(first)) = (kind, stage) {
+            s.index = s.sequence.iter().position(|x| *x == first).ok_or_else(|| {
+                format!(
+                    "stage {first}: expected one of the sequence {:?}",
+                    s.sequence.iter().map(|x| x.name()).collect::<Vec<_>>()
+                )
+            })?;
+        }
+        Ok(s)
+    }
+
+    /// The kind.
+    pub fn kind(&self) -> StageSourceKind {
+        self.kind
+    }
+
+    /// The stage a run starts in.
+    pub fn initial(&self, stage: Option<Stage>, oracle: Option<Stage>) -> Stage {
+        match self.kind {
+            StageSourceKind::Sequence => self.sequence[self.index],
+            StageSourceKind::Oracle => oracle.or(stage).unwrap_or(Stage::S1),
+            _ => stage.unwrap_or(Stage::S1),
+        }
+    }
+
+    /// `next_stage`: the next stage of the sequence (or S(n+1)); `None` at the end.
+    pub fn next(&mut self, current: Stage) -> Option<Stage> {
+        match self.kind {
+            StageSourceKind::Sequence => {
+                // After a prompt outside the list, continue after the first list entry past `current`.
+                let pos = self.sequence.iter().position(|s| *s == current);
+                let next = match pos {
+                    Some(i) if i >= self.index => i + 1,
+                    Some(_) | None => self.sequence.iter().position(|s| *s > current).unwrap_or(self.sequence.len()),
+                };
+                let stage = *self.sequence.get(next)?;
+                self.index = next;
+                Some(stage)
+            }
+            _ => current.next(),
+        }
+    }
+
+    /// Keeps the sequence position in step with an operator prompt.
+    pub fn prompted(&mut self, stage: Stage) {
+        if let Some(i) = self.sequence.iter().position(|s| *s == stage) {
+            self.index = i;
+        }
+    }
+
+    /// Per tick: a stage change this source makes by itself, with its source name. The oracle
+    /// is edge-triggered: it changes the stage when its own opinion changes (or at the first tick),
+    /// so an operator's prompt is not undone on the next tick.
+    pub fn on_tick(&mut self, tick: u64, current: Stage, oracle: Option<Stage>) -> Option<(Stage, &'static str)> {
+        let oracle_changed = oracle.is_some() && oracle != std::mem::replace(&mut self.last_oracle, oracle);
+        match self.kind {
+            StageSourceKind::Oracle => oracle.filter(|o| oracle_changed && *o != current).map(|o| (o, "oracle")),
+            StageSourceKind::Sequence if self.advance == Advance::Oracle => {
+                let next = *self.sequence.get(self.index + 1)?;
+                (oracle == Some(next)).then(|| {
+                    self.index += 1;
+                    (next, "sequence")
+                })
+            }
+            StageSourceKind::Random if tick >= self.next_random_tick => {
+                self.next_random_tick =
+                    tick + RANDOM_DWELL.0 + splitmix(&mut self.rng) % (RANDOM_DWELL.1 - RANDOM_DWELL.0);
+                let s = Stage::ALL[(splitmix(&mut self.rng) % 5) as usize];
+                (s != current).then_some((s, "random"))
+            }
+            _ => None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn skip_latch_sequence_advances_on_next() {
+        let mut s = StageSource::new(
+            StageSourceKind::Sequence,
+            Some(vec![Stage::S1, Stage::S4, Stage::S5]),
+            None,
+            Advance::Operator,
+            None,
+            false,
+        )
+        .unwrap();
+        let first = s.initial(None, None);
+        assert_eq!(first, Stage::S1);
+        assert_eq!(s.next(first), Some(Stage::S4));
+        assert_eq!(s.next(Stage::S4), Some(Stage::S5));
+        assert_eq!(s.next(Stage::S5), None);
+    }
+
+    #[test]
+    fn a_prompt_back_to_s1_restarts_the_sequence_from_there() {
+        let mut s = StageSource::new(StageSourceKind::Sequence, None, None, Advance::Operator, None, false).unwrap();
+        assert_eq!(s.next(Stage::S1), Some(Stage::S2));
+        assert_eq!(s.next(Stage::S2), Some(Stage::S3));
+        s.prompted(Stage::S1);
+        assert_eq!(s.next(Stage::S1), Some(Stage::S2));
+    }
+
+    #[test]
+    fn the_oracle_needs_the_simulator() {
+        let e = StageSource::new(StageSourceKind::Oracle, None, None, Advance::Operator, None, false).unwrap_err();
+        assert!(e.contains("oracle"), "{e}");
+        let mut s = StageSource::new(StageSourceKind::Oracle, None, None, Advance::Operator, None, true).unwrap();
+        assert_eq!(s.on_tick(5, Stage::S1, Some(Stage::S2)), Some((Stage::S2, "oracle")));
+        assert_eq!(s.on_tick(6, Stage::S2, Some(Stage::S2)), None);
+        // The operator prompts S4; the oracle still says S2: the prompt stands until the oracle
+        // sees a transition of its own.
+        assert_eq!(s.on_tick(7, Stage::S4, Some(Stage::S2)), None);
+        assert_eq!(s.on_tick(8, Stage::S4, Some(Stage::S3)), Some((Stage::S3, "oracle")));
+    }
+
+    #[test]
+    fn oracle_advanced_sequences_only_take_the_next_listed_stage() {
+        let mut s = StageSource::new(
+            StageSourceKind::Sequence,
+            Some(vec![Stage::S1, Stage::S4, Stage::S5]),
+            None,
+            Advance::Oracle,
+            None,
+            true,
+        )
+        .unwrap();
+        assert_eq!(s.on_tick(1, Stage::S1, Some(Stage::S2)), None, "S2 is not in the list");
+        assert_eq!(s.on_tick(2, Stage::S1, Some(Stage::S4)), Some((Stage::S4, "sequence")));
+    }
+
+    #[test]
+    fn random_changes_are_seeded_and_dwell() {
+        let run = |seed| {
+            let mut s =
+                StageSource::new(StageSourceKind::Random, None, None, Advance::Operator, Some(seed), false).unwrap();
+            let mut stage = Stage::S1;
+            let mut changes = vec![];
+            for t in 0..3000 {
+                if let Some((n, _)) = s.on_tick(t, stage, None) {
+                    changes.push((t, n));
+                    stage = n;
+                }
+            }
+            changes
+        };
+        assert_eq!(run(1), run(1));
+        assert_ne!(run(1), run(2));
+        let c = run(1);
+        assert!(c.len() > 10);
+        assert!(c.windows(2).all(|w| w[1].0 - w[0].0 >= 30), "at least 1 s per stage");
+    }
+}

@@ -1,0 +1,311 @@
+//! The HTTP side of the console (axum): the WebSocket `/ws`, REST for scripts, `/metrics`,
+//! `/healthz`, and the token check in front of all of it but `/healthz`.
+//!
+//! | module | owns |
+//! | --- | --- |
+//! | [`auth`] | the access token (header, `?token=`, or the cookie the page gets), constant-time comparison, the Origin check |
+//! | [`ws`] | one task per WebSocket client: hello, 5 Hz status, ticks, events, camera frames (latest-wins), inputs with a rate limit |
+//!
+//! Everything the loop publishes reaches clients through bounded broadcast channels and a
+//! latest-wins camera slot, so a slow client only ever delays itself (its lost messages are
+//! counted in `/metrics`), never the control loop or the other clients.
+
+pub mod auth;
+pub mod ws;
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::time::Duration;
+
+use axum::Json;
+use axum::Router;
+use axum::extract::State;
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use bytes::Bytes;
+use serde_json::json;
+use stageact_policy::Contract;
+use tokio::sync::{oneshot, watch};
+
+use crate::camera::CameraFeed;
+use crate::control::{ControlHandle, Input, Status, status};
+use crate::protocol::{ClientMessage, camera_header};
+
+/// The REST client's identity (scripts share one).
+pub const REST_CLIENT: u64 = 0;
+
+/// Server-wide counters.
+#[derive(Debug, Default)]
+pub struct ServerStats {
+    /// WebSocket clients connected now.
+    pub clients: AtomicUsize,
+    /// WebSocket connections accepted.
+    pub connections: AtomicU64,
+    /// Tick/event messages a lagging client missed.
+    pub lagged_messages: AtomicU64,
+    /// Camera frames a client skipped because a newer one replaced it.
+    pub camera_skipped: AtomicU64,
+    /// Client messages refused (malformed, too large, rate-limited, refused by the loop).
+    pub refused_inputs: AtomicU64,
+    /// Requests without a valid token.
+    pub unauthorized: AtomicU64,
+}
+
+/// What the handlers share.
+pub struct AppState {
+    /// The control loop.
+    pub control: ControlHandle,
+    /// The model's contract (for `hello` and `/api/model`).
+    pub contract: Contract,
+    /// Where the model came from.
+    pub model_path: String,
+    /// The access token.
+    pub token: String,
+    /// The newest camera frame as a ready binary message.
+    pub camera: watch::Receiver<Option<Bytes>>,
+    /// Counters.
+    pub stats: ServerStats,
+    /// Client ids.
+    pub next_client: AtomicU64,
+    /// A description of the robot side (for `hello`).
+    pub robot: String,
+}
+
+impl std::fmt::Debug for AppState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("AppState").field("model", &self.model_path).finish_non_exhaustive()
+    }
+}
+
+/// Forwards the camera feed's newest frame into the latest-wins slot, as received (never
+/// re-encoded), with the binary header. Polls every 5 ms on the runtime.
+pub fn forward_camera(feed: Arc<CameraFeed>) -> watch::Receiver<Option<Bytes>> {
+    let (tx, rx) = watch::channel(None);
+    tokio::spawn(async move {
+        let mut last = None;
+        let mut iv = tokio::time::interval(Duration::from_millis(5));
+        iv.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        loop {
+            iv.tick().await;
+            if tx.is_closed() {
+                return;
+            }
+            let Some(f) = feed.latest() else { continue };
+            if last == Some(f.frame_id) {
+                continue;
+            }
+            last = Some(f.frame_id);
+            let captured = f.capture_time.unwrap_or_else(|| {
+                std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
+            });
+            let mut msg = Vec::with_capacity(16 + f.jpeg.len());
+            msg.extend_from_slice(&camera_header(f.frame_id as u32, captured));
+            msg.extend_from_slice(&f.jpeg);
+            tx.send_replace(Some(Bytes::from(msg)));
+        }
+    });
+    rx
+}
+
+/// The router: every route but `/healthz` behind the token.
+pub fn router(state: Arc<AppState>) -> Router {
+    let protected = Router::new()
+        .route("/", get(index))
+        .route("/ws", get(ws::upgrade))
+        .route("/api/status", get(api_status))
+        .route("/api/model", get(api_model))
+        .route("/api/commands", post(api_commands))
+        .route("/metrics", get(metrics))
+        .layer(axum::middleware::from_fn_with_state(Arc::clone(&state), auth::require_token));
+    Router::new().route("/healthz", get(|| async { "ok\n" })).merge(protected).with_state(state)
+}
+
+/// Binds and serves until `shutdown` resolves.
+pub async fn serve(
+    state: Arc<AppState>,
+    addr: SocketAddr,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    let listener = tokio::net::TcpListener::bind(addr).await?;
+    serve_on(state, listener, shutdown).await
+}
+
+/// Serves on a bound listener (tests bind port 0 themselves).
+pub async fn serve_on(
+    state: Arc<AppState>,
+    listener: tokio::net::TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    axum::serve(listener, router(state)).with_graceful_shutdown(shutdown).await
+}
+
+async fn index() -> Response {
+    (
+        [(header::CONTENT_TYPE, "text/plain; charset=utf-8")],
+        "StageACT Console\n\nWebSocket: /ws   REST: /api/status /api/model POST /api/commands   /metrics   /healthz\n",
+    )
+        .into_response()
+}
+
+/// The status as JSON, with `you` for `client`.
+pub fn status_json(state: &AppState, status: &Status, client: Option<u64>) -> serde_json::Value {
+    json!({
+        "type": "status",
+        "run": status.run,
+        "control": {
+            "holder": status.holder.as_ref().map(|(id, name)| json!({"id": id, "name": name})),
+            "you": client.is_some() && status.holder.as_ref().map(|h| h.0) == client,
+        },
+        "viewers": state.stats.clients.load(Ordering::Relaxed),
+        "loop": status.control_loop,
+        "streams": status.streams,
+        "bridge": status.bridge,
+    })
+}
+
+async fn api_status(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
+    let s = status(state.control.outputs());
+    Json(status_json(&state, &s, None))
+}
+
+async fn api_model(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
+    Json(json!({"path": state.model_path, "contract": state.contract}))
+}
+
+fn error(code: StatusCode, message: String) -> Response {
+    (code, Json(json!({"ok": false, "error": message}))).into_response()
+}
+
+/// Hands a message to the loop and waits (up to 1 s) for its answer.
+pub async fn submit(state: &AppState, client: u64, name: &str, msg: ClientMessage) -> Result<(), String> {
+    if msg == ClientMessage::Abort {
+        return state.control.abort(client, name);
+    }
+    let (tx, rx) = oneshot::channel();
+    state.control.send(Input::Message { client, name: name.to_owned(), msg, reply: Some(tx) })?;
+    match tokio::time::timeout(Duration::from_secs(1), rx).await {
+        Ok(Ok(r)) => r,
+        Ok(Err(_)) => Err("the control loop stopped".into()),
+        Err(_) => Err("the control loop did not answer within 1 s".into()),
+    }
+}
+
+async fn api_commands(State(state): State<Arc<AppState>>, headers: HeaderMap, body: Bytes) -> Response {
+    if body.len() > ws::MAX_MESSAGE {
+        state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
+        return error(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!("body: expected at most {} bytes, found {}", ws::MAX_MESSAGE, body.len()),
+        );
+    }
+    let msg: ClientMessage = match serde_json::from_slice(&body) {
+        Ok(m) => m,
+        Err(e) => {
+            state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
+            return error(
+                StatusCode::BAD_REQUEST,
+                format!("body: expected a client message like {{\"type\": \"abort\"}}: {e}"),
+            );
+        }
+    };
+    let name = headers
+        .get("x-client-name")
+        .and_then(|v| v.to_str().ok())
+        .filter(|n| !n.is_empty() && n.len() <= 64)
+        .unwrap_or("rest")
+        .to_owned();
+    match submit(&state, REST_CLIENT, &name, msg).await {
+        Ok(()) => Json(json!({"ok": true})).into_response(),
+        Err(e) => {
+            state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
+            error(StatusCode::CONFLICT, e)
+        }
+    }
+}
+
+async fn metrics(State(state): State<Arc<AppState>>) -> Response {
+    let s = status(state.control.outputs());
+    let l = s.control_loop;
+    let st = &state.stats;
+    let mut out = String::new();
+    let mut metric = |name: &str, kind: &str, help: &str, value: f64| {
+        out.push_str(&format!(
+            "# HELP stageact_{name} {help}\n# TYPE stageact_{name} {kind}\nstageact_{name} {value}\n"
+        ));
+    };
+    metric("ticks_total", "counter", "Control ticks run.", l.ticks as f64);
+    metric(
+        "tick_overruns_total",
+        "counter",
+        "Control ticks skipped because the loop woke a period late.",
+        l.overruns as f64,
+    );
+    metric("tick_work_ms", "gauge", "Work in the last control tick, ms.", l.tick_ms);
+    metric("tick_work_max_ms", "gauge", "Largest work in a control tick so far, ms.", l.max_tick_ms);
+    metric("tick_lateness_max_ms", "gauge", "Largest tick start lateness so far, ms.", l.max_lateness_ms);
+    metric("inference_ms", "gauge", "Last inference duration, ms.", l.inference_ms);
+    metric("scheduler_starved_total", "counter", "Running ticks without an action.", l.starved as f64);
+    metric("chunks_refused_total", "counter", "Chunks refused as stale or for another stage.", l.chunks_refused as f64);
+    metric(
+        "inputs_dropped_total",
+        "counter",
+        "Client inputs refused because the loop's queue was full.",
+        l.inputs_dropped as f64,
+    );
+    metric(
+        "lowstate_age_ms",
+        "gauge",
+        "Age of the robot state, ms (-1: none).",
+        s.streams.lowstate_age_ms.unwrap_or(-1.0),
+    );
+    metric(
+        "camera_age_ms",
+        "gauge",
+        "Age of the camera frame, ms (-1: none).",
+        s.streams.camera_age_ms.unwrap_or(-1.0),
+    );
+    metric("ws_clients", "gauge", "WebSocket clients connected.", st.clients.load(Ordering::Relaxed) as f64);
+    metric(
+        "ws_connections_total",
+        "counter",
+        "WebSocket connections accepted.",
+        st.connections.load(Ordering::Relaxed) as f64,
+    );
+    metric(
+        "ws_lagged_messages_total",
+        "counter",
+        "Tick/event messages lagging clients missed.",
+        st.lagged_messages.load(Ordering::Relaxed) as f64,
+    );
+    metric(
+        "ws_camera_skipped_total",
+        "counter",
+        "Camera frames clients skipped (latest wins).",
+        st.camera_skipped.load(Ordering::Relaxed) as f64,
+    );
+    metric(
+        "refused_inputs_total",
+        "counter",
+        "Client messages refused.",
+        st.refused_inputs.load(Ordering::Relaxed) as f64,
+    );
+    metric(
+        "unauthorized_total",
+        "counter",
+        "Requests without a valid token.",
+        st.unauthorized.load(Ordering::Relaxed) as f64,
+    );
+    let b = s.bridge;
+    metric("bridge_arm_sdk_sent_total", "counter", "rt/arm_sdk samples published.", b.arm_sdk_sent as f64);
+    metric("bridge_velocity_sent_total", "counter", "SetVelocity requests published.", b.velocity_sent as f64);
+    metric("bridge_stop_sent_total", "counter", "StopMove requests published.", b.stop_sent as f64);
+    metric(
+        "bridge_lowstate_crc_errors_total",
+        "counter",
+        "LowState_ samples with a bad CRC.",
+        b.lowstate.crc_errors as f64,
+    );
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
+}

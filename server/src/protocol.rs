@@ -1,0 +1,279 @@
+//! The v1 wire protocol users script against (DESIGN §10): client messages (WebSocket text frames
+//! and `POST /api/commands` bodies), and what the server sends back — `hello`, `status`, `tick`,
+//! `event`, `error`, and binary camera frames. Names here are product API: extend, never rename.
+
+use serde::{Deserialize, Serialize};
+
+use crate::stage::Stage;
+
+/// A client → server message, tagged by `type`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum ClientMessage {
+    /// Take the control lease if nobody holds it.
+    AcquireControl,
+    /// Give the lease back.
+    ReleaseControl,
+    /// Take the lease from whoever holds it (announced to everyone).
+    TakeControl,
+    /// The controlling operator is still there.
+    Heartbeat,
+    /// Start a run.
+    Start {
+        /// Where stages come from.
+        #[serde(default)]
+        stage_source: StageSourceKind,
+        /// For `sequence`: the stages in order (default: the canonical S1…S5).
+        #[serde(default)]
+        sequence: Option<Vec<Stage>>,
+        /// Initial stage (default `S1`; for `constant`, the stage).
+        #[serde(default)]
+        stage: Option<Stage>,
+        /// For `sequence`: advance on the operator's `next_stage` (default) or on the oracle.
+        #[serde(default)]
+        advance: Advance,
+        /// For `random`: the seed and the mean dwell time per stage, s.
+        #[serde(default)]
+        seed: Option<u64>,
+    },
+    /// Set the stage now.
+    PromptStage {
+        /// `S1` … `S5`.
+        stage: Stage,
+    },
+    /// Go to the next stage (of the sequence, or S(n+1)).
+    NextStage,
+    /// Hold (velocity 0, arms at their last target) until `resume`.
+    Pause,
+    /// Continue after a pause.
+    Resume,
+    /// Stop now: velocity 0 + StopMove, arms hold their measured position, the run ends aborted.
+    Abort,
+    /// Record the outcome (ends a running run).
+    MarkOutcome {
+        /// Did the robot open the door and go through?
+        success: bool,
+        /// Where it failed, if it did.
+        #[serde(default)]
+        failed_stage: Option<Stage>,
+        /// Free text.
+        #[serde(default)]
+        note: String,
+    },
+    /// After a run has finished: ramp the arm_sdk weight down and give the arms back to Unitree's
+    /// controller.
+    Release,
+}
+
+impl ClientMessage {
+    /// The `type` tag.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            ClientMessage::AcquireControl => "acquire_control",
+            ClientMessage::ReleaseControl => "release_control",
+            ClientMessage::TakeControl => "take_control",
+            ClientMessage::Heartbeat => "heartbeat",
+            ClientMessage::Start { .. } => "start",
+            ClientMessage::PromptStage { .. } => "prompt_stage",
+            ClientMessage::NextStage => "next_stage",
+            ClientMessage::Pause => "pause",
+            ClientMessage::Resume => "resume",
+            ClientMessage::Abort => "abort",
+            ClientMessage::MarkOutcome { .. } => "mark_outcome",
+            ClientMessage::Release => "release",
+        }
+    }
+
+    /// Whether only the lease holder may send it (viewers may abort, heartbeat and take control).
+    pub fn needs_lease(&self) -> bool {
+        !matches!(
+            self,
+            ClientMessage::AcquireControl
+                | ClientMessage::ReleaseControl
+                | ClientMessage::TakeControl
+                | ClientMessage::Heartbeat
+                | ClientMessage::Abort
+        )
+    }
+}
+
+/// Where a run's stages come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StageSourceKind {
+    /// The operator prompts every change.
+    #[default]
+    Operator,
+    /// A list of stages, advanced on `next_stage` or by the oracle.
+    Sequence,
+    /// The simulator's privileged oracle (simulator only).
+    Oracle,
+    /// One stage throughout (ablation).
+    Constant,
+    /// Random stages with random dwell times (ablation).
+    Random,
+}
+
+/// What advances a sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Advance {
+    /// The operator's `next_stage`.
+    #[default]
+    Operator,
+    /// The simulator oracle reaching the next stage of the list.
+    Oracle,
+}
+
+/// Run states.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunState {
+    /// No run.
+    Idle,
+    /// Weight ramping up before the policy acts.
+    Arming,
+    /// The policy acts.
+    Running,
+    /// Holding on the operator's or the watchdog's request.
+    Paused,
+    /// Ended (see the outcome); the arms hold until `release`.
+    Finished,
+    /// Weight ramping down.
+    Releasing,
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "result", rename_all = "snake_case")]
+pub enum RunEnd {
+    /// Marked by the operator.
+    Marked {
+        /// Success as marked.
+        success: bool,
+        /// Failed stage as marked.
+        failed_stage: Option<Stage>,
+    },
+    /// Aborted by a client or the safety filter.
+    Aborted {
+        /// Why.
+        reason: String,
+    },
+    /// Faulted by a watchdog.
+    Faulted {
+        /// Why.
+        reason: String,
+    },
+}
+
+/// Kinds of events.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EventKind {
+    /// A run started.
+    RunStarted,
+    /// The stage changed.
+    StageChange,
+    /// Paused.
+    Pause,
+    /// Resumed.
+    Resume,
+    /// Aborted.
+    Abort,
+    /// A watchdog faulted the run.
+    Fault,
+    /// The operator marked the outcome.
+    Outcome,
+    /// The run finished.
+    RunFinished,
+    /// The control lease changed hands.
+    Control,
+    /// The arms were released to Unitree's controller.
+    Released,
+}
+
+/// One event, as sent (`type: "event"`) and recorded.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Event {
+    /// What happened.
+    pub kind: EventKind,
+    /// Seconds since the server started.
+    pub t: f64,
+    /// Control tick.
+    pub tick: u64,
+    /// The run it belongs to, if any.
+    pub run: Option<u64>,
+    /// The stage after the event.
+    pub stage: Option<Stage>,
+    /// The stage before (stage changes).
+    pub previous: Option<Stage>,
+    /// Who caused it: `operator:<client>`, `sequence`, `oracle`, `random`, `watchdog`, `safety`, …
+    pub source: String,
+    /// Free text.
+    pub detail: String,
+}
+
+/// Binary frame kind: a camera JPEG.
+pub const BINARY_CAMERA: u8 = 1;
+/// Bytes before the JPEG in a binary camera frame.
+pub const CAMERA_HEADER_LEN: usize = 16;
+
+/// The binary camera frame header: kind, three zero bytes, u32 LE frame id, f64 LE capture time.
+pub fn camera_header(frame_id: u32, capture_time: f64) -> [u8; CAMERA_HEADER_LEN] {
+    let mut h = [0u8; CAMERA_HEADER_LEN];
+    h[0] = BINARY_CAMERA;
+    h[4..8].copy_from_slice(&frame_id.to_le_bytes());
+    h[8..16].copy_from_slice(&capture_time.to_le_bytes());
+    h
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn client_messages_use_the_documented_names() {
+        let m: ClientMessage = serde_json::from_str(r#"{"type":"prompt_stage","stage":"S4"}"#).unwrap();
+        assert_eq!(m, ClientMessage::PromptStage { stage: Stage::S4 });
+        let m: ClientMessage =
+            serde_json::from_str(r#"{"type":"start","stage_source":"sequence","sequence":["S1","S4","S5"]}"#).unwrap();
+        assert!(
+            matches!(m, ClientMessage::Start { stage_source: StageSourceKind::Sequence, sequence: Some(ref s), .. } if s.len() == 3)
+        );
+        let m: ClientMessage =
+            serde_json::from_str(r#"{"type":"mark_outcome","success":false,"failed_stage":"S3","note":"slipped"}"#)
+                .unwrap();
+        assert_eq!(m.kind(), "mark_outcome");
+        for t in [
+            "acquire_control",
+            "release_control",
+            "take_control",
+            "heartbeat",
+            "next_stage",
+            "pause",
+            "resume",
+            "abort",
+        ] {
+            let m: ClientMessage = serde_json::from_str(&format!(r#"{{"type":"{t}"}}"#)).unwrap();
+            assert_eq!(m.kind(), t);
+        }
+        assert!(serde_json::from_str::<ClientMessage>(r#"{"type":"prompt_stage","stage":"S9"}"#).is_err());
+        assert!(serde_json::from_str::<ClientMessage>(r#"{"type":"launch"}"#).is_err());
+    }
+
+    #[test]
+    fn viewers_may_abort_but_not_start() {
+        assert!(!ClientMessage::Abort.needs_lease());
+        assert!(ClientMessage::NextStage.needs_lease());
+        assert!(ClientMessage::PromptStage { stage: Stage::S1 }.needs_lease());
+    }
+
+    #[test]
+    fn camera_header_layout() {
+        let h = camera_header(7, 1.5);
+        assert_eq!(h[0], 1);
+        assert_eq!(&h[1..4], &[0, 0, 0]);
+        assert_eq!(u32::from_le_bytes(h[4..8].try_into().unwrap()), 7);
+        assert_eq!(f64::from_le_bytes(h[8..16].try_into().unwrap()), 1.5);
+    }
+}

@@ -1,0 +1,279 @@
+//! The console end to end: `stageact serve`'s embedded default (the simulator as a Zenoh peer,
+//! the G1 bridge connected to it through Zenoh, the bundled model) driven by WebSocket and REST
+//! clients, as an operator's browser and a script would.
+
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+use stageact_server::bridge::SessionOptions;
+use stageact_server::bridge::rpc::parse_set_velocity;
+use stageact_server::robot::{Message, Request};
+use stageact_tests::console::{self, http, ws};
+use zenoh::Wait;
+
+fn is(v: &Value, ty: &str) -> bool {
+    v["type"] == ty
+}
+
+fn event(v: &Value, kind: &str) -> bool {
+    is(v, "event") && v["kind"] == kind
+}
+
+fn running(v: &Value) -> bool {
+    is(v, "tick") && v["state"] == "running"
+}
+
+#[test]
+fn an_oracle_run_streams_at_30_hz_and_a_prompt_changes_the_stage_on_the_next_tick() {
+    let c = console::start(&[]);
+    let mut op = ws(&c, "alice");
+    let hello = op.next(Duration::from_secs(5)).expect("hello");
+    assert!(is(&hello, "hello"), "{hello}");
+    assert_eq!(hello["role"], "viewer");
+    assert_eq!(hello["action_names"].as_array().unwrap().len(), 32);
+    assert_eq!(hello["stage_names"], json!(["S1", "S2", "S3", "S4", "S5"]));
+
+    op.send(&json!({"type": "acquire_control"}));
+    op.until("the lease", Duration::from_secs(5), |v| event(v, "control"));
+    op.send(&json!({"type": "start", "stage_source": "oracle"}));
+    op.until("run_started", Duration::from_secs(5), |v| event(v, "run_started"));
+    op.until("running", Duration::from_secs(10), running);
+
+    // Two seconds of telemetry: tick rate, actions, camera frames.
+    let frames_before = op.frames.len();
+    let first = op.until("a tick", Duration::from_secs(2), running);
+    let mut last = first.clone();
+    let mut with_action = 0;
+    let end = Instant::now() + Duration::from_secs(2);
+    while Instant::now() < end {
+        let v = op.until("ticks", Duration::from_secs(2), |v| is(v, "tick"));
+        if v["action"].as_array().is_some_and(|a| a.len() == 32) {
+            with_action += 1;
+        }
+        last = v;
+    }
+    let ticks = last["tick"].as_u64().unwrap() - first["tick"].as_u64().unwrap();
+    let secs = last["t"].as_f64().unwrap() - first["t"].as_f64().unwrap();
+    let hz = ticks as f64 / secs;
+    assert!((28.0..=31.0).contains(&hz), "tick rate {hz:.1} Hz over {secs:.2} s");
+    let health = http(&c, "GET", "/api/status", &[("Authorization", &format!("Bearer {}", c.token()))], "").1;
+    assert!(with_action > 40, "ticks carrying the policy's action: {with_action}; status {health}");
+    let frames = op.frames.len() - frames_before;
+    assert!(frames >= 30, "camera frames in ~2 s: {frames}");
+    let f = op.frames.last().unwrap();
+    assert_eq!(f[0], 1, "binary kind 1 = camera JPEG");
+    assert_eq!(&f[16..18], &[0xFF, 0xD8], "the JPEG follows the 16-byte header");
+
+    // Prompt S4: the event names the operator and the previous stage; the next tick is in S4.
+    op.send(&json!({"type": "prompt_stage", "stage": "S4"}));
+    let e = op.until("the stage change", Duration::from_secs(2), |v| event(v, "stage_change") && v["stage"] == "S4");
+    assert_eq!(e["source"], "operator:alice");
+    assert!(e["previous"].is_string());
+    let prompted_at = e["tick"].as_u64().unwrap();
+    let t = op.until("a tick after the prompt", Duration::from_secs(2), |v| {
+        is(v, "tick") && v["tick"].as_u64().unwrap() >= prompted_at
+    });
+    assert_eq!(t["stage"], "S4", "tick {} right after the prompt at {prompted_at}", t["tick"]);
+
+    op.send(&json!({"type": "mark_outcome", "success": false, "failed_stage": "S4", "note": "test"}));
+    op.until("run_finished", Duration::from_secs(2), |v| event(v, "run_finished"));
+}
+
+#[test]
+fn a_skip_latch_sequence_advances_on_next() {
+    let c = console::start(&["--variant", "no-latch"]);
+    let mut op = ws(&c, "bob");
+    op.send(&json!({"type": "acquire_control"}));
+    op.send(&json!({"type": "start", "stage_source": "sequence", "sequence": ["S1", "S4", "S5"]}));
+    op.until("running in S1", Duration::from_secs(10), |v| running(v) && v["stage"] == "S1");
+    for expected in ["S4", "S5"] {
+        op.send(&json!({"type": "next_stage"}));
+        let e = op.until("the next stage", Duration::from_secs(2), |v| event(v, "stage_change"));
+        assert_eq!(e["stage"], expected);
+    }
+    op.send(&json!({"type": "next_stage"}));
+    let err = op.until("an error at the end of the sequence", Duration::from_secs(2), |v| is(v, "error"));
+    assert!(err["message"].as_str().unwrap().contains("last stage"), "{err}");
+}
+
+#[test]
+fn abort_puts_zero_velocity_on_the_wire_within_one_tick_every_time() {
+    let c = console::start(&[]);
+    let watcher = SessionOptions::connect_to(c.sim_endpoint().unwrap()).open().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel::<(Instant, [f32; 3])>();
+    let _sub = watcher
+        .declare_subscriber("rt/api/sport/request")
+        .callback(move |s| {
+            if let Ok(r) = Request::decode(&s.payload().to_bytes())
+                && let Ok((v, _)) = parse_set_velocity(&r.parameter)
+            {
+                let _ = tx.send((Instant::now(), v));
+            }
+        })
+        .wait()
+        .unwrap();
+    let mut op = ws(&c, "carol");
+    op.send(&json!({"type": "acquire_control"}));
+    let mut worst = Duration::ZERO;
+    let mut in_flight = 0;
+    for rep in 0..20 {
+        op.send(&json!({"type": "start", "stage_source": "constant", "stage": "S4"}));
+        op.until("running", Duration::from_secs(10), running);
+        // Wait for the policy to command a non-zero velocity.
+        let end = Instant::now() + Duration::from_secs(5);
+        loop {
+            assert!(Instant::now() < end, "rep {rep}: no non-zero velocity commanded");
+            if let Ok((_, v)) = rx.recv_timeout(Duration::from_millis(100))
+                && v.iter().any(|x| *x != 0.0)
+            {
+                break;
+            }
+        }
+        while rx.try_recv().is_ok() {}
+        let sent = Instant::now();
+        op.send(&json!({"type": "abort"}));
+        let mut first_zero = None;
+        let end = Instant::now() + Duration::from_millis(300);
+        while Instant::now() < end {
+            let Ok((at, v)) = rx.recv_timeout(Duration::from_millis(20)) else { continue };
+            let zero = v.iter().all(|x| *x == 0.0);
+            match (first_zero, zero) {
+                (None, true) => first_zero = Some(at),
+                (None, false) => {
+                    // Only a request already on its way when the abort was sent may precede the
+                    // stop: published within 10 ms of sending it (the server's receive time on a loaded machine).
+                    assert!(
+                        at.duration_since(sent) < Duration::from_millis(10),
+                        "rep {rep}: non-zero velocity {v:?} {:?} after abort",
+                        at - sent
+                    );
+                    in_flight += 1;
+                }
+                (Some(_), false) => panic!("rep {rep}: non-zero velocity {v:?} after the stop"),
+                (Some(_), true) => {}
+            }
+        }
+        let at = first_zero.unwrap_or_else(|| panic!("rep {rep}: no zero velocity within 300 ms of abort"));
+        let latency = at.duration_since(sent);
+        assert!(latency <= Duration::from_millis(34), "rep {rep}: zero velocity {latency:?} after abort");
+        worst = worst.max(latency);
+        op.until("the run ends aborted", Duration::from_secs(2), |v| event(v, "abort"));
+    }
+    eprintln!(
+        "abort → zero velocity on the wire: worst {worst:?} over 20 repetitions ({in_flight} requests were already in flight)"
+    );
+}
+
+#[test]
+fn losing_the_heartbeat_pauses_and_stale_state_faults() {
+    let cfg = console::config("heartbeat", "[safety]\nheartbeat_timeout = 400\n");
+    let c = console::start(&["--config", &cfg]);
+    let mut op = ws(&c, "dave");
+    op.send(&json!({"type": "acquire_control"}));
+    op.send(&json!({"type": "start"}));
+    op.until("running", Duration::from_secs(10), running);
+    // Stop heartbeating: read without sending anything.
+    let end = Instant::now() + Duration::from_secs(3);
+    let mut paused = None;
+    while Instant::now() < end && paused.is_none() {
+        if let Some(v) = op.next(Duration::from_millis(50))
+            && event(&v, "pause")
+        {
+            paused = Some(v);
+        }
+    }
+    let paused = paused.expect("a pause event after the heartbeat stopped");
+    assert_eq!(paused["source"], "watchdog");
+    assert!(paused["detail"].as_str().unwrap().contains("heartbeat"), "{paused}");
+
+    op.send(&json!({"type": "resume"}));
+    op.until("running again", Duration::from_secs(2), running);
+    c.sim().unwrap().set_link_down(true);
+    let fault = op.until("a fault", Duration::from_secs(2), |v| event(v, "fault"));
+    assert!(fault["detail"].as_str().unwrap().contains("robot state"), "{fault}");
+    let s = op.until("status", Duration::from_secs(2), |v| is(v, "status"));
+    assert_eq!(s["run"]["state"], "finished");
+    assert_eq!(s["run"]["end"]["result"], "faulted");
+}
+
+#[test]
+fn a_model_that_emits_nan_aborts_the_run() {
+    let model = stageact_policy::models_dir().join("stageact_nan.onnx");
+    let c = console::start(&["--model", model.to_str().unwrap()]);
+    let mut op = ws(&c, "erin");
+    op.send(&json!({"type": "acquire_control"}));
+    op.send(&json!({"type": "start"}));
+    op.until("running with actions", Duration::from_secs(10), |v| {
+        running(v) && v["action"].as_array().is_some_and(|a| !a.is_empty())
+    });
+    // This test model emits NaN for every action while S5 is given.
+    op.send(&json!({"type": "prompt_stage", "stage": "S5"}));
+    let e = op.until("the abort", Duration::from_secs(5), |v| event(v, "abort"));
+    assert_eq!(e["source"], "safety");
+    assert!(e["detail"].as_str().unwrap().contains("not finite"), "{e}");
+}
+
+#[test]
+fn only_the_lease_holder_starts_and_prompts_and_viewers_can_abort() {
+    let c = console::start(&[]);
+    let mut a = ws(&c, "holder");
+    let mut b = ws(&c, "viewer");
+    a.send(&json!({"type": "acquire_control"}));
+    a.until("the lease", Duration::from_secs(5), |v| event(v, "control"));
+    b.send(&json!({"type": "start"}));
+    let e = b.until("refused start", Duration::from_secs(2), |v| is(v, "error"));
+    assert!(e["message"].as_str().unwrap().contains("holder holds control"), "{e}");
+    a.send(&json!({"type": "start"}));
+    a.until("running", Duration::from_secs(10), running);
+    b.send(&json!({"type": "prompt_stage", "stage": "S3"}));
+    assert!(is(&b.until("refused prompt", Duration::from_secs(2), |v| is(v, "error")), "error"));
+    b.send(&json!({"type": "acquire_control"}));
+    b.until("refused acquire", Duration::from_secs(2), |v| is(v, "error"));
+    // A malformed message gets an error and the connection stays up.
+    b.send(&json!({"type": "launch_rockets"}));
+    b.until("an error for the unknown type", Duration::from_secs(2), |v| is(v, "error"));
+    b.send(&json!({"type": "abort"}));
+    let e = a.until("the viewer's abort", Duration::from_secs(2), |v| event(v, "abort"));
+    assert_eq!(e["source"], "operator:viewer");
+    // Taking control is explicit and announced to everyone.
+    b.send(&json!({"type": "take_control"}));
+    let e = a.until("the takeover", Duration::from_secs(2), |v| event(v, "control"));
+    assert!(e["detail"].as_str().unwrap().contains("viewer took control from holder"), "{e}");
+}
+
+#[test]
+fn every_route_but_healthz_needs_the_token_and_websockets_check_the_origin() {
+    let c = console::start(&[]);
+    assert_eq!(http(&c, "GET", "/healthz", &[], "").0, 200);
+    for path in ["/", "/api/status", "/api/model", "/metrics", "/ws"] {
+        assert_eq!(http(&c, "GET", path, &[], "").0, 401, "{path}");
+    }
+    assert_eq!(http(&c, "GET", "/api/status?token=wrong", &[], "").0, 401);
+    let bearer = format!("Bearer {}", c.token());
+    let (code, body) = http(&c, "GET", "/api/status", &[("Authorization", &bearer)], "");
+    assert_eq!(code, 200, "{body}");
+    assert!(body.contains("\"loop\""), "{body}");
+    let (code, body) = http(&c, "GET", "/metrics", &[("Authorization", &bearer)], "");
+    assert_eq!(code, 200);
+    assert!(body.contains("stageact_ticks_total"), "{body}");
+    // REST commands: bad JSON is a 400 naming the problem; a refused command is a 409.
+    let (code, body) = http(&c, "POST", "/api/commands", &[("Authorization", &bearer)], "{\"type\":");
+    assert_eq!(code, 400, "{body}");
+    let (code, body) = http(&c, "POST", "/api/commands", &[("Authorization", &bearer)], r#"{"type":"start"}"#);
+    assert_eq!(code, 409, "{body}");
+    assert!(body.contains("acquire control first"), "{body}");
+    let (code, _) = http(&c, "POST", "/api/commands", &[("Authorization", &bearer)], r#"{"type":"acquire_control"}"#);
+    assert_eq!(code, 200);
+    // A WebSocket upgrade from another site is refused.
+    let key = "dGhlIHNhbXBsZSBub25jZQ==";
+    let path = format!("/ws?token={}", c.token());
+    let upgrade = [
+        ("Upgrade", "websocket"),
+        ("Connection", "Upgrade"),
+        ("Sec-WebSocket-Version", "13"),
+        ("Sec-WebSocket-Key", key),
+    ];
+    let mut evil = upgrade.to_vec();
+    evil.push(("Origin", "http://evil.example"));
+    assert_eq!(http(&c, "GET", &path, &evil, "").0, 403);
+}
