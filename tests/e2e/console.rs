@@ -100,14 +100,14 @@ fn a_skip_latch_sequence_advances_on_next() {
 fn abort_puts_zero_velocity_on_the_wire_within_one_tick_every_time() {
     let c = console::start(&[]);
     let watcher = SessionOptions::connect_to(c.sim_endpoint().unwrap()).open().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel::<(Instant, [f32; 3])>();
+    let (tx, rx) = std::sync::mpsc::sync_channel::<(Instant, [f32; 3])>(4096);
     let _sub = watcher
         .declare_subscriber("rt/api/sport/request")
         .callback(move |s| {
             if let Ok(r) = Request::decode(&s.payload().to_bytes())
                 && let Ok((v, _)) = parse_set_velocity(&r.parameter)
             {
-                let _ = tx.send((Instant::now(), v));
+                let _ = tx.try_send((Instant::now(), v));
             }
         })
         .wait()

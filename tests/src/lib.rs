@@ -17,6 +17,7 @@ pub fn textured_frame(h: usize, w: usize, seed: usize) -> Vec<u8> {
 
 /// The console as the end-to-end tests run it: in-process, on `127.0.0.1:<free port>`, with the
 /// built-in simulator over Zenoh, and clients that speak to it as a browser or a script would.
+#[allow(clippy::unwrap_used)] // A test harness: a panic is how it reports a failure.
 pub mod console {
     use std::io::{Read, Write};
     use std::net::TcpStream;

@@ -402,7 +402,8 @@ fn ms(d: Duration) -> f64 {
 
 impl Loop {
     fn run_realtime(&mut self, stop: &AtomicBool) {
-        let period = Duration::from_secs_f64(1.0 / self.cfg.hz);
+        // `start` checked 0 < hz ≤ 1000.
+        let period = Duration::try_from_secs_f64(1.0 / self.cfg.hz).unwrap_or(Duration::from_millis(33));
         let mut next = Instant::now();
         while !stop.load(Ordering::Acquire) {
             let now = Instant::now();
@@ -644,11 +645,9 @@ impl Loop {
                     self.change_stage(now, stage, source);
                 }
             }
-            RunState::Releasing => {
-                if self.obs.arm_phase == ArmPhase::Released {
-                    run.state = RunState::Idle;
-                    self.event(now, EventKind::Released, None, "bridge", "arms back with Unitree's controller".into());
-                }
+            RunState::Releasing if self.obs.arm_phase == ArmPhase::Released => {
+                run.state = RunState::Idle;
+                self.event(now, EventKind::Released, None, "bridge", "arms back with Unitree's controller".into());
             }
             _ => {}
         }

@@ -7,7 +7,7 @@ use std::time::Duration;
 use serde::Serialize;
 
 use crate::bridge::Command;
-use crate::robot::joints::{BODY, BODY_JOINTS, HAND_JOINTS, Side, hand_limits};
+use crate::robot::joints::{BODY, HAND_JOINTS, Side, hand_limits};
 
 /// The hard velocity bounds; configuration may only lower them.
 pub const MAX_LINEAR: f32 = 1.0;
@@ -167,12 +167,10 @@ impl SafetyFilter {
             return Err(NonFinite { what: "velocity", index });
         }
         let mut c = Clamped::default();
-        for i in 0..BODY_JOINTS {
-            let (lo, hi) = (BODY[i].lower, BODY[i].upper);
-            let q = cmd.body_q[i];
-            let limited = q.clamp(lo, hi);
-            c.limits += u32::from(limited != q);
-            cmd.body_q[i] = step_toward(self.last.body_q[i], limited, self.cfg.max_step, &mut c.steps);
+        for ((q, joint), last) in cmd.body_q.iter_mut().zip(&BODY).zip(&self.last.body_q) {
+            let limited = q.clamp(joint.lower, joint.upper);
+            c.limits += u32::from(limited != *q);
+            *q = step_toward(*last, limited, self.cfg.max_step, &mut c.steps);
         }
         for side in Side::BOTH {
             for slot in 0..HAND_JOINTS {

@@ -174,7 +174,7 @@ async fn api_model(State(state): State<Arc<AppState>>) -> Json<serde_json::Value
     Json(json!({"path": state.model_path, "contract": state.contract}))
 }
 
-fn error(code: StatusCode, message: String) -> Response {
+fn error(code: StatusCode, message: &str) -> Response {
     (code, Json(json!({"ok": false, "error": message}))).into_response()
 }
 
@@ -197,7 +197,7 @@ async fn api_commands(State(state): State<Arc<AppState>>, headers: HeaderMap, bo
         state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
         return error(
             StatusCode::PAYLOAD_TOO_LARGE,
-            format!("body: expected at most {} bytes, found {}", ws::MAX_MESSAGE, body.len()),
+            &format!("body: expected at most {} bytes, found {}", ws::MAX_MESSAGE, body.len()),
         );
     }
     let msg: ClientMessage = match serde_json::from_slice(&body) {
@@ -206,7 +206,7 @@ async fn api_commands(State(state): State<Arc<AppState>>, headers: HeaderMap, bo
             state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
             return error(
                 StatusCode::BAD_REQUEST,
-                format!("body: expected a client message like {{\"type\": \"abort\"}}: {e}"),
+                &format!("body: expected a client message like {{\"type\": \"abort\"}}: {e}"),
             );
         }
     };
@@ -220,7 +220,7 @@ async fn api_commands(State(state): State<Arc<AppState>>, headers: HeaderMap, bo
         Ok(()) => Json(json!({"ok": true})).into_response(),
         Err(e) => {
             state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
-            error(StatusCode::CONFLICT, e)
+            error(StatusCode::CONFLICT, &e)
         }
     }
 }
