@@ -281,19 +281,24 @@ impl ZenohRobot {
     pub fn start(session: &Session, keys: &Keys, cfg: BridgeConfig) -> Result<Self, BridgeError> {
         cfg.validate()?;
         let zerr = |what: String| move |source| BridgeError::Zenoh { what, source };
-        let publisher = |key: &str| {
+        // The 250 Hz / 100 Hz streams may drop a sample under congestion (the next one follows
+        // within milliseconds); a sport request — a velocity change or the StopMove of an abort —
+        // must not be dropped silently, so it blocks the publisher thread (never the control
+        // thread) until the transport takes it, at the highest priority.
+        let publisher = |key: &str, cc: CongestionControl, priority: Priority| {
             session
                 .declare_publisher(key.to_owned())
-                .congestion_control(CongestionControl::Drop)
-                .priority(Priority::InteractiveHigh)
+                .congestion_control(cc)
+                .priority(priority)
                 .express(true)
                 .wait()
                 .map_err(zerr(format!("declaring the publisher {key}")))
         };
+        let stream = |key: &str| publisher(key, CongestionControl::Drop, Priority::InteractiveHigh);
         let pubs = Publishers {
-            arm_sdk: publisher(&keys.arm_sdk)?,
-            hand_cmd: [publisher(&keys.hand_cmd[0])?, publisher(&keys.hand_cmd[1])?],
-            sport_request: publisher(&keys.sport_request)?,
+            arm_sdk: stream(&keys.arm_sdk)?,
+            hand_cmd: [stream(&keys.hand_cmd[0])?, stream(&keys.hand_cmd[1])?],
+            sport_request: publisher(&keys.sport_request, CongestionControl::Block, Priority::RealTime)?,
         };
         let shared = Arc::new(Shared {
             sport: Mutex::new(SportClient::new(cfg.sport.clone())),

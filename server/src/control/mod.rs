@@ -188,6 +188,10 @@ pub struct LoopHealth {
     pub tick_ms: f64,
     /// The largest tick work so far, ms.
     pub max_tick_ms: f64,
+    /// Median and 99th percentile of tick work over the last 1024 ticks, ms.
+    pub tick_p50_ms: f64,
+    /// See `tick_p50_ms`.
+    pub tick_p99_ms: f64,
     /// Last inference, ms.
     pub inference_ms: f64,
     /// Ticks with no action from the scheduler while running.
@@ -326,7 +330,13 @@ struct Loop {
     tick: u64,
     health: LoopHealth,
     last_velocity: [f32; 3],
+    /// Tick work of the last `WORK_WINDOW` ticks, ms (a ring), and a scratch copy for percentiles.
+    work: Box<[f64; WORK_WINDOW]>,
+    work_sorted: Box<[f64; WORK_WINDOW]>,
 }
+
+/// Ticks the work percentiles cover.
+const WORK_WINDOW: usize = 1024;
 
 /// Starts the control loop on its `control` thread.
 pub fn start(
@@ -385,6 +395,8 @@ pub fn start(
         heartbeat: Instant::now(),
         tick: 0,
         last_velocity: [0.0; 3],
+        work: Box::new([0.0; WORK_WINDOW]),
+        work_sorted: Box::new([0.0; WORK_WINDOW]),
     };
     let thread = {
         let stop = Arc::clone(&stop);
@@ -423,6 +435,7 @@ impl Loop {
             let work = woke.elapsed();
             self.health.tick_ms = ms(work);
             self.health.max_tick_ms = self.health.max_tick_ms.max(ms(work));
+            self.work[(self.tick as usize) % WORK_WINDOW] = ms(work);
             next += period;
         }
         if self.run.as_ref().is_some_and(|r| matches!(r.state, RunState::Arming | RunState::Running | RunState::Paused))
@@ -539,6 +552,14 @@ impl Loop {
     }
 
     fn publish_status(&mut self, now: Instant, camera_age: Option<Duration>) {
+        let n = (self.tick as usize).min(WORK_WINDOW);
+        if n > 0 {
+            let sorted = &mut self.work_sorted[..n];
+            sorted.copy_from_slice(&self.work[..n]);
+            sorted.sort_unstable_by(f64::total_cmp);
+            self.health.tick_p50_ms = sorted[n / 2];
+            self.health.tick_p99_ms = sorted[(n * 99 / 100).min(n - 1)];
+        }
         let stats = self.scheduler.stats();
         self.health.chunks_refused = stats.chunks_stale + stats.chunks_other_stage;
         self.health.inputs_dropped = self.outputs.inputs_dropped.load(Ordering::Relaxed);

@@ -244,6 +244,13 @@ async fn metrics(State(state): State<Arc<AppState>>) -> Response {
     );
     metric("tick_work_ms", "gauge", "Work in the last control tick, ms.", l.tick_ms);
     metric("tick_work_max_ms", "gauge", "Largest work in a control tick so far, ms.", l.max_tick_ms);
+    metric("tick_work_p50_ms", "gauge", "Median control tick work over the last 1024 ticks, ms.", l.tick_p50_ms);
+    metric(
+        "tick_work_p99_ms",
+        "gauge",
+        "99th percentile of control tick work over the last 1024 ticks, ms.",
+        l.tick_p99_ms,
+    );
     metric("tick_lateness_max_ms", "gauge", "Largest tick start lateness so far, ms.", l.max_lateness_ms);
     metric("inference_ms", "gauge", "Last inference duration, ms.", l.inference_ms);
     metric("scheduler_starved_total", "counter", "Running ticks without an action.", l.starved as f64);
