@@ -77,6 +77,14 @@ fn an_oracle_run_streams_at_30_hz_and_a_prompt_changes_the_stage_on_the_next_tic
 
     op.send(&json!({"type": "mark_outcome", "success": false, "failed_stage": "S4", "note": "test"}));
     op.until("run_finished", Duration::from_secs(2), |v| event(v, "run_finished"));
+    // In the simulator the ground truth is recorded beside the operator's mark.
+    let s = op.until("status with the outcome", Duration::from_secs(2), |v| {
+        is(v, "status") && v["run"]["outcome"].is_object()
+    });
+    assert_eq!(s["run"]["outcome"]["failed_stage"], "S4");
+    assert_eq!(s["run"]["episode_seed"], 0);
+    assert!(s["run"]["truth"]["max_door_angle"].is_number(), "{}", s["run"]);
+    assert_eq!(s["run"]["end"]["result"], "marked");
 }
 
 #[test]
@@ -118,6 +126,11 @@ fn abort_puts_zero_velocity_on_the_wire_within_one_tick_every_time() {
     let mut in_flight = 0;
     for rep in 0..20 {
         op.send(&json!({"type": "start", "stage_source": "constant", "stage": "S4"}));
+        let started = op.until("run_started", Duration::from_secs(5), |v| event(v, "run_started"));
+        assert!(
+            started["detail"].as_str().unwrap().contains(&format!("episode seed {rep}")),
+            "every run is a fresh episode: {started}"
+        );
         op.until("running", Duration::from_secs(10), running);
         // Wait for the policy to command a non-zero velocity.
         let end = Instant::now() + Duration::from_secs(5);

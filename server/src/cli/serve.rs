@@ -182,10 +182,7 @@ impl Console {
         let camera =
             Camera::start(&camera_spec, CameraLayout { eye: args.eye, ..CameraLayout::default() }, Some(&session))?;
         sessions.push(session);
-        let oracle: Option<Oracle> = sim.as_ref().map(|p: &crate::sim::SimPeer| {
-            let snap = p.snapshot_handle();
-            Box::new(move || crate::sync::lock(&snap).as_ref().map(|s| s.oracle_stage)) as Oracle
-        });
+        let oracle: Option<Oracle> = sim.as_ref().map(|p: &crate::sim::SimPeer| Box::new(p.hooks()) as Oracle);
 
         let cfg = LoopConfig { safety, ..LoopConfig::for_contract(&contract) };
         let handle = control::start(cfg, policy, Arc::clone(&robot), Some(Arc::clone(camera.feed())), oracle)

@@ -49,8 +49,25 @@ pub type ClientId = u64;
 /// The most action dimensions telemetry carries.
 pub const MAX_ACTION: usize = 64;
 
-/// A stage oracle (the simulator's): the stage a human would prompt now.
-pub type Oracle = Box<dyn Fn() -> Option<Stage> + Send>;
+/// What only the simulator can offer the loop: the stage oracle, the ground truth, and a fresh
+/// episode per run.
+pub trait SimHooks: Send {
+    /// The stage a human would prompt now (None until known).
+    fn oracle(&self) -> Option<Stage>;
+    /// The episode's ground truth so far, as JSON.
+    fn truth(&self) -> Option<serde_json::Value>;
+    /// Starts a new episode with `seed` (applied by the simulator at its next step).
+    fn reset(&self, seed: u64);
+    /// The seed of the first episode; run n gets seed + n − 1.
+    fn base_seed(&self) -> u64;
+}
+
+/// Boxed [`SimHooks`].
+pub type Oracle = Box<dyn SimHooks>;
+
+/// How long after asking the simulator for a new episode the loop engages (the state stream is
+/// 200 Hz, so the measured pose is the new episode's by then).
+const RESET_SETTLE: Duration = Duration::from_millis(60);
 
 /// What the loop needs to know at start.
 #[derive(Debug, Clone)]
@@ -158,6 +175,10 @@ pub struct RunStatus {
     pub end: Option<RunEnd>,
     /// The operator's mark, if given.
     pub outcome: Option<Outcome>,
+    /// Simulator only: the episode seed.
+    pub episode_seed: Option<u64>,
+    /// Simulator only: the ground truth when the run finished (beside the operator's mark).
+    pub truth: Option<serde_json::Value>,
 }
 
 /// The operator's mark.
@@ -306,6 +327,10 @@ struct ActiveRun {
     outcome: Option<Outcome>,
     arming_since: Instant,
     needs_reset: bool,
+    /// Simulator: engage once the new episode's state has arrived.
+    engage_pending: bool,
+    episode_seed: Option<u64>,
+    truth: Option<serde_json::Value>,
 }
 
 struct Loop {
@@ -571,6 +596,8 @@ impl Loop {
             stage_source: r.source.kind(),
             end: r.end.clone(),
             outcome: r.outcome.clone(),
+            episode_seed: r.episode_seed,
+            truth: r.truth.clone(),
         });
         let streams = StreamHealth {
             lowstate_age_ms: self.obs.lowstate_age.map(ms),
@@ -647,9 +674,21 @@ impl Loop {
     }
 
     fn advance_state(&mut self, now: Instant) {
-        let oracle = self.oracle.as_ref().and_then(|o| o());
+        let oracle = self.oracle.as_ref().and_then(|o| o.oracle());
         let Some(run) = self.run.as_mut() else { return };
         match run.state {
+            RunState::Arming if run.engage_pending => {
+                if now.saturating_duration_since(run.arming_since) >= RESET_SETTLE {
+                    run.engage_pending = false;
+                    match self.robot.engage() {
+                        Ok(()) => {
+                            let hold = hold_measured(&self.obs);
+                            self.safety.reset(hold);
+                        }
+                        Err(e) => self.fault(now, format!("engaging after the episode reset: {e}")),
+                    }
+                }
+            }
             RunState::Arming => {
                 if self.obs.arm_phase == ArmPhase::Engaged {
                     run.state = RunState::Running;
@@ -701,6 +740,7 @@ impl Loop {
         self.robot.stop();
         run.state = RunState::Finished;
         run.end = Some(end);
+        run.truth = self.oracle.as_ref().and_then(|o| o.truth());
         self.event(now, kind, None, source, detail.clone());
         self.event(now, EventKind::RunFinished, None, source, detail);
     }
@@ -815,14 +855,24 @@ impl Loop {
                         None => return Err(format!("start: no camera frame received yet ({})", c.name())),
                     }
                 }
-                let oracle = self.oracle.as_ref().and_then(|o| o());
+                let id = self.next_run_id;
+                // In the simulator every run is a fresh episode; it engages once the new state is in.
+                let episode_seed = self.oracle.as_ref().map(|o| o.base_seed() + id - 1);
+                let oracle = match (&self.oracle, episode_seed) {
+                    (Some(o), Some(seed)) => {
+                        o.reset(seed);
+                        None
+                    }
+                    _ => None,
+                };
                 let first = source.initial(stage, oracle);
-                self.robot.engage().map_err(|e| format!("start: {e}"))?;
-                let hold = hold_measured(&self.obs);
-                self.safety.reset(hold);
+                if episode_seed.is_none() {
+                    self.robot.engage().map_err(|e| format!("start: {e}"))?;
+                    let hold = hold_measured(&self.obs);
+                    self.safety.reset(hold);
+                }
                 self.scheduler.reset();
                 self.heartbeat = now;
-                let id = self.next_run_id;
                 self.next_run_id += 1;
                 self.run = Some(ActiveRun {
                     id,
@@ -834,9 +884,16 @@ impl Loop {
                     outcome: None,
                     arming_since: now,
                     needs_reset: true,
+                    engage_pending: episode_seed.is_some(),
+                    episode_seed,
+                    truth: None,
                 });
                 self.set_stage_vec(first);
-                self.event(now, EventKind::RunStarted, None, &by, format!("stage source {stage_source:?}"));
+                let detail = match episode_seed {
+                    Some(seed) => format!("stage source {stage_source:?}, simulator episode seed {seed}"),
+                    None => format!("stage source {stage_source:?}"),
+                };
+                self.event(now, EventKind::RunStarted, None, &by, detail);
                 Ok(())
             }
             ClientMessage::PromptStage { stage } => {
@@ -887,6 +944,7 @@ impl Loop {
                 if matches!(run.state, RunState::Arming | RunState::Running | RunState::Paused) {
                     self.finish(now, RunEnd::Marked { success, failed_stage }, EventKind::Outcome, &by, detail);
                 } else {
+                    run.truth = self.oracle.as_ref().and_then(|o| o.truth()).or(run.truth.take());
                     self.event(now, EventKind::Outcome, None, &by, detail);
                 }
                 Ok(())

@@ -163,6 +163,10 @@ impl CameraPublisher {
     /// Called by the physics thread after each step: at 30 Hz of simulated time it hands the
     /// current view to the camera thread. Never blocks on rendering.
     pub fn offer(&mut self, sim: &Sim) {
+        if sim.time() + 1.0 / CAMERA_HZ < self.next_frame {
+            // A new episode: simulated time restarted.
+            self.next_frame = sim.time();
+        }
         if sim.time() + 1e-9 < self.next_frame || !self.shared.alive.load(Ordering::Acquire) {
             return;
         }

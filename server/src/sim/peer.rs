@@ -101,6 +101,9 @@ pub enum PeerError {
 pub struct SimPeer {
     stop: Arc<AtomicBool>,
     link_down: Arc<AtomicBool>,
+    reset: Arc<Mutex<Option<u64>>>,
+    variant: super::DoorVariant,
+    base_seed: u64,
     thread: Option<JoinHandle<()>>,
     stats: Arc<PeerStats>,
     camera_stats: Option<Arc<CameraPublisherStats>>,
@@ -200,10 +203,13 @@ impl SimPeer {
 
         let stop = Arc::new(AtomicBool::new(false));
         let link_down = Arc::new(AtomicBool::new(false));
+        let reset: Arc<Mutex<Option<u64>>> = Arc::new(Mutex::new(None));
+        let (variant, base_seed) = (sim.params().variant, sim.params().seed);
         let snapshot = Arc::new(Mutex::new(None));
         let thread = {
             let (stop, stats, snapshot) = (Arc::clone(&stop), Arc::clone(&stats), Arc::clone(&snapshot));
             let link_down = Arc::clone(&link_down);
+            let reset = Arc::clone(&reset);
             std::thread::Builder::new()
                 .name("sim".into())
                 .spawn(move || {
@@ -214,6 +220,10 @@ impl SimPeer {
                     let mut next = Instant::now();
                     let mut step: u64 = 0;
                     while !stop.load(Ordering::Acquire) {
+                        if let Some(seed) = lock(&reset).take() {
+                            sim = Sim::new(super::EpisodeParams::from_seed(seed, variant));
+                            *lock(&snapshot) = None;
+                        }
                         let inbox = std::mem::take(&mut *lock(&inbox));
                         if let Some(cmd) = inbox.arm {
                             sim.apply_arm_sdk(&cmd);
@@ -271,7 +281,33 @@ impl SimPeer {
                 })
                 .map_err(|source| BridgeError::Thread { name: "sim", source })?
         };
-        Ok(SimPeer { stop, link_down, thread: Some(thread), stats, camera_stats, snapshot, _subs: subs })
+        Ok(SimPeer {
+            stop,
+            link_down,
+            reset,
+            variant,
+            base_seed,
+            thread: Some(thread),
+            stats,
+            camera_stats,
+            snapshot,
+            _subs: subs,
+        })
+    }
+
+    /// Starts a new episode with `seed` (same door variant) at the next physics step.
+    pub fn reset(&self, seed: u64) {
+        *lock(&self.reset) = Some(seed);
+    }
+
+    /// The hooks the console's control loop uses: oracle, ground truth, a fresh episode per run.
+    pub fn hooks(&self) -> PeerHooks {
+        PeerHooks { snapshot: Arc::clone(&self.snapshot), reset: Arc::clone(&self.reset), base_seed: self.base_seed }
+    }
+
+    /// The door variant episodes use.
+    pub fn variant(&self) -> super::DoorVariant {
+        self.variant
     }
 
     /// Simulates a lost link: while `down`, nothing is published (physics keeps running and
@@ -298,6 +334,32 @@ impl SimPeer {
     /// The latest ground-truth snapshot (10 Hz).
     pub fn snapshot(&self) -> Option<SimSnapshot> {
         lock(&self.snapshot).clone()
+    }
+}
+
+/// [`crate::control::SimHooks`] for a running peer.
+#[derive(Debug, Clone)]
+pub struct PeerHooks {
+    snapshot: Arc<Mutex<Option<SimSnapshot>>>,
+    reset: Arc<Mutex<Option<u64>>>,
+    base_seed: u64,
+}
+
+impl crate::control::SimHooks for PeerHooks {
+    fn oracle(&self) -> Option<Stage> {
+        lock(&self.snapshot).as_ref().map(|s| s.oracle_stage)
+    }
+
+    fn truth(&self) -> Option<serde_json::Value> {
+        lock(&self.snapshot).as_ref().and_then(|s| serde_json::to_value(&s.truth).ok())
+    }
+
+    fn reset(&self, seed: u64) {
+        *lock(&self.reset) = Some(seed);
+    }
+
+    fn base_seed(&self) -> u64 {
+        self.base_seed
     }
 }
 
