@@ -677,18 +677,20 @@ impl Loop {
         let oracle = self.oracle.as_ref().and_then(|o| o.oracle());
         let Some(run) = self.run.as_mut() else { return };
         match run.state {
-            RunState::Arming if run.engage_pending => {
-                if now.saturating_duration_since(run.arming_since) >= RESET_SETTLE {
-                    run.engage_pending = false;
-                    match self.robot.engage() {
-                        Ok(()) => {
-                            let hold = hold_measured(&self.obs);
-                            self.safety.reset(hold);
-                        }
-                        Err(e) => self.fault(now, format!("engaging after the episode reset: {e}")),
+            RunState::Arming
+                if run.engage_pending && now.saturating_duration_since(run.arming_since) >= RESET_SETTLE =>
+            {
+                run.engage_pending = false;
+                match self.robot.engage() {
+                    Ok(()) => {
+                        let hold = hold_measured(&self.obs);
+                        self.safety.reset(hold);
                     }
+                    Err(e) => self.fault(now, format!("engaging after the episode reset: {e}")),
                 }
             }
+            // Still waiting for the new episode's state.
+            RunState::Arming if run.engage_pending => {}
             RunState::Arming => {
                 if self.obs.arm_phase == ArmPhase::Engaged {
                     run.state = RunState::Running;
