@@ -58,35 +58,40 @@ fn main() {
     for i in 0..viewers {
         let mut v = ws(&c, &format!("viewer-{i}"));
         let stop = Arc::clone(&stop);
-        threads.push(std::thread::spawn(move || {
-            let mut r = ViewerReport::default();
-            let mut last_tick = None;
-            let mut seen_frames = 0;
-            while !stop.load(Ordering::Relaxed) {
-                if let Some(m) = v.next(Duration::from_millis(50))
-                    && m["type"] == "tick"
-                {
-                    let t = m["tick"].as_u64().unwrap();
-                    if let Some(l) = last_tick {
-                        r.missed += t.saturating_sub(l + 1);
+        threads.push(
+            std::thread::Builder::new()
+                .name(format!("viewer-{i}"))
+                .spawn(move || {
+                    let mut r = ViewerReport::default();
+                    let mut last_tick = None;
+                    let mut seen_frames = 0;
+                    while !stop.load(Ordering::Relaxed) {
+                        if let Some(m) = v.next(Duration::from_millis(50))
+                            && m["type"] == "tick"
+                        {
+                            let t = m["tick"].as_u64().unwrap();
+                            if let Some(l) = last_tick {
+                                r.missed += t.saturating_sub(l + 1);
+                            }
+                            last_tick = Some(t);
+                            r.ticks += 1;
+                        }
+                        for f in &v.frames[seen_frames..] {
+                            let captured = f64::from_le_bytes(f[8..16].try_into().unwrap());
+                            let now = SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_secs_f64();
+                            r.camera_ms.push((now - captured) * 1e3);
+                            r.frames += 1;
+                        }
+                        seen_frames = v.frames.len();
+                        if v.frames.len() > 64 {
+                            v.frames.clear();
+                            seen_frames = 0;
+                        }
                     }
-                    last_tick = Some(t);
-                    r.ticks += 1;
-                }
-                for f in &v.frames[seen_frames..] {
-                    let captured = f64::from_le_bytes(f[8..16].try_into().unwrap());
-                    let now = SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_secs_f64();
-                    r.camera_ms.push((now - captured) * 1e3);
-                    r.frames += 1;
-                }
-                seen_frames = v.frames.len();
-                if v.frames.len() > 64 {
-                    v.frames.clear();
-                    seen_frames = 0;
-                }
-            }
-            r
-        }));
+                    r
+                })
+                .unwrap(),
+        );
     }
 
     let mut op = ws(&c, "operator");
