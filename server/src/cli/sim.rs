@@ -84,7 +84,7 @@ pub struct EpisodesArgs {
     /// Print `{"episodes", "success_rate", "per_stage", "results"}` as JSON.
     #[arg(long)]
     pub json: bool,
-    /// Render the head camera and save JPEGs as DIR/seed-NNNN/tick-NNNNN-S<stage>.jpg.
+    /// Render the head camera and save JPEGs as `DIR/seed-NNNN/tick-NNNNN-<stage>.jpg` (e.g. `tick-00030-S2.jpg`).
     #[arg(long, value_name = "DIR")]
     pub save_frames: Option<std::path::PathBuf>,
     /// With --save-frames: keep every Nth control tick (30 = one frame per simulated second).
