@@ -18,11 +18,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use serde_json::json;
-use stageact_server::bridge::SessionOptions;
-use stageact_server::bridge::rpc::parse_set_velocity;
-use stageact_server::robot::{Message, Request};
 use stageact_tests::console::{self, http, ws};
-use zenoh::Wait;
 
 fn arg(name: &str, default: u64) -> u64 {
     let args: Vec<String> = std::env::args().collect();
@@ -140,19 +136,8 @@ fn main() {
     println!("  inference (last): {:.1} ms", l1["inference_ms"].as_f64().unwrap());
 
     // Abort latency on the wire.
-    let watcher = SessionOptions::connect_to(c.sim_endpoint().unwrap()).open().unwrap();
-    let (tx, rx) = std::sync::mpsc::sync_channel::<(Instant, [f32; 3])>(4096);
-    let _sub = watcher
-        .declare_subscriber("rt/api/sport/request")
-        .callback(move |s| {
-            if let Ok(r) = Request::decode(&s.payload().to_bytes())
-                && let Ok((v, _)) = parse_set_velocity(&r.parameter)
-            {
-                let _ = tx.try_send((Instant::now(), v));
-            }
-        })
-        .wait()
-        .unwrap();
+    let watch = console::watch_velocity(&c);
+    let rx = &watch.rx;
     let mut lat = Vec::new();
     for _ in 0..aborts {
         op.send(&json!({"type": "start", "stage_source": "constant", "stage": "S4"}));

@@ -5,11 +5,7 @@
 use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
-use stageact_server::bridge::SessionOptions;
-use stageact_server::bridge::rpc::parse_set_velocity;
-use stageact_server::robot::{Message, Request};
 use stageact_tests::console::{self, http, ws};
-use zenoh::Wait;
 
 fn is(v: &Value, ty: &str) -> bool {
     v["type"] == ty
@@ -107,19 +103,8 @@ fn a_skip_latch_sequence_advances_on_next() {
 #[test]
 fn abort_puts_zero_velocity_on_the_wire_within_one_tick_every_time() {
     let c = console::start(&[]);
-    let watcher = SessionOptions::connect_to(c.sim_endpoint().unwrap()).open().unwrap();
-    let (tx, rx) = std::sync::mpsc::sync_channel::<(Instant, [f32; 3])>(4096);
-    let _sub = watcher
-        .declare_subscriber("rt/api/sport/request")
-        .callback(move |s| {
-            if let Ok(r) = Request::decode(&s.payload().to_bytes())
-                && let Ok((v, _)) = parse_set_velocity(&r.parameter)
-            {
-                let _ = tx.try_send((Instant::now(), v));
-            }
-        })
-        .wait()
-        .unwrap();
+    let watch = console::watch_velocity(&c);
+    let rx = &watch.rx;
     let mut op = ws(&c, "carol");
     op.send(&json!({"type": "acquire_control"}));
     let mut worst = Duration::ZERO;

@@ -144,6 +144,36 @@ pub mod console {
         }
     }
 
+    /// The velocity requests the console puts on `rt/api/sport/request`, watched from a third
+    /// Zenoh session on the simulator's endpoint (what the robot would receive), with arrival times.
+    pub struct VelocityWatch {
+        /// (arrival, velocity) per SetVelocity / StopMove request.
+        pub rx: std::sync::mpsc::Receiver<(Instant, [f32; 3])>,
+        _sub: zenoh::pubsub::Subscriber<()>,
+        _session: zenoh::Session,
+    }
+
+    /// Starts watching; the console must run the built-in simulator.
+    pub fn watch_velocity(console: &Console) -> VelocityWatch {
+        use stageact_server::robot::Message as _;
+        use zenoh::Wait as _;
+        let endpoint = console.sim_endpoint().expect("the built-in simulator");
+        let session = stageact_server::bridge::SessionOptions::connect_to(endpoint).open().unwrap();
+        let (tx, rx) = std::sync::mpsc::sync_channel::<(Instant, [f32; 3])>(4096);
+        let sub = session
+            .declare_subscriber("rt/api/sport/request")
+            .callback(move |s| {
+                if let Ok(r) = stageact_server::robot::Request::decode(&s.payload().to_bytes())
+                    && let Ok((v, _)) = stageact_server::bridge::rpc::parse_set_velocity(&r.parameter)
+                {
+                    let _ = tx.try_send((Instant::now(), v));
+                }
+            })
+            .wait()
+            .unwrap();
+        VelocityWatch { rx, _sub: sub, _session: session }
+    }
+
     /// A plain HTTP/1.1 request; returns the status code and the body.
     pub fn http(console: &Console, method: &str, path: &str, headers: &[(&str, &str)], body: &str) -> (u16, String) {
         let mut s = TcpStream::connect(console.addr()).unwrap();
