@@ -5,7 +5,6 @@
 
 pub mod bridge;
 pub mod model;
-#[cfg(feature = "sim")]
 pub mod serve;
 #[cfg(feature = "sim")]
 pub mod sim;
@@ -26,7 +25,6 @@ pub struct Cli {
 pub enum Command {
     /// Run the console: the control loop, the robot bridge and the web UI/API. With no flags:
     /// the built-in simulator, the bundled model, http://127.0.0.1:8080.
-    #[cfg(feature = "sim")]
     Serve(Box<serve::ServeArgs>),
     /// Inspect, run or benchmark a StageACT ONNX model.
     #[command(subcommand)]
@@ -43,7 +41,6 @@ pub enum Command {
 /// Runs the parsed command line.
 pub fn run(cli: &Cli) -> anyhow::Result<()> {
     match &cli.command {
-        #[cfg(feature = "sim")]
         Command::Serve(args) => serve::run(args),
         Command::Model(cmd) => model::run(cmd),
         Command::Bridge(cmd) => bridge::run(cmd),

@@ -14,13 +14,16 @@ use clap::{Args, ValueEnum};
 use stageact_policy::{LoadOptions, ModelFile, Policy, Sidecar};
 
 use super::bridge::ZenohArgs;
-use crate::bridge::{BridgeConfig, Keys, Robot, SessionOptions, ZenohRobot};
+#[cfg(feature = "sim")]
+use crate::bridge::SessionOptions;
+use crate::bridge::{BridgeConfig, Keys, Robot, ZenohRobot};
 use crate::camera::{Camera, CameraLayout, CameraSpec};
 use crate::control::safety::SafetyConfig;
 use crate::control::{self, LoopConfig, Oracle};
 use crate::http::{self, AppState, ServerStats, auth};
 
-/// The bundled model, compiled into the binary so `stageact serve` works from anywhere.
+/// The bundled model, compiled into the binary so `stageact serve` works from anywhere (the
+/// simulator's default; a real robot gets its `--model`, though this one loads there too).
 pub const BUNDLED_MODEL: &[u8] = include_bytes!("../../../policy/models/stageact_tiny.onnx");
 /// The name it goes by.
 pub const BUNDLED_MODEL_NAME: &str = "bundled:stageact_tiny.onnx";
@@ -29,16 +32,38 @@ pub const BUNDLED_MODEL_NAME: &str = "bundled:stageact_tiny.onnx";
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum RobotKind {
     /// The built-in simulated G1 and door, over Zenoh on loopback.
+    #[cfg(feature = "sim")]
     Sim,
     /// A G1 through zenoh-bridge-dds (give --connect and --camera).
     Zenoh,
+}
+
+impl Default for RobotKind {
+    fn default() -> RobotKind {
+        #[cfg(feature = "sim")]
+        return RobotKind::Sim;
+        #[cfg(not(feature = "sim"))]
+        return RobotKind::Zenoh;
+    }
+}
+
+/// The simulator's options for `serve`.
+#[cfg(feature = "sim")]
+#[derive(Debug, Args)]
+pub struct SimServeArgs {
+    /// Simulator episode seed (run n gets seed + n − 1).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Simulator door variant.
+    #[arg(long, value_enum, default_value_t = crate::sim::DoorVariant::Latched)]
+    pub variant: crate::sim::DoorVariant,
 }
 
 /// `stageact serve`.
 #[derive(Debug, Args)]
 pub struct ServeArgs {
     /// The robot: the built-in simulator (default) or a real G1 over Zenoh.
-    #[arg(long, value_enum, default_value_t = RobotKind::Sim)]
+    #[arg(long, value_enum, default_value_t = RobotKind::default())]
     pub robot: RobotKind,
     /// Zenoh options for the robot (with --robot zenoh: where zenoh-bridge-dds listens).
     #[command(flatten)]
@@ -63,12 +88,10 @@ pub struct ServeArgs {
     /// camera_timeout, heartbeat_timeout, arming_timeout in ms).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Simulator episode seed.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Simulator door variant.
-    #[arg(long, value_enum, default_value_t = crate::sim::DoorVariant::Latched)]
-    pub variant: crate::sim::DoorVariant,
+    /// The simulator's options.
+    #[cfg(feature = "sim")]
+    #[command(flatten)]
+    pub sim: SimServeArgs,
     /// Exit after this many seconds (demos, tests).
     #[arg(long, value_name = "S")]
     pub duration: Option<f64>,
@@ -97,6 +120,7 @@ pub struct Console {
     state: Arc<AppState>,
     camera: Option<Camera>,
     robot: Option<Arc<dyn Robot>>,
+    #[cfg(feature = "sim")]
     sim: Option<crate::sim::SimPeer>,
     sim_endpoint: Option<String>,
     _sessions: Vec<zenoh::Session>,
@@ -139,9 +163,12 @@ impl Console {
 
         let keys = Keys::new(args.zenoh.scope.as_deref())?;
         let mut sessions = Vec::new();
+        #[cfg(feature = "sim")]
         let mut sim = None;
+        #[cfg_attr(not(feature = "sim"), allow(unused_mut))]
         let mut sim_endpoint = None;
         let (opts, camera_spec, robot_desc) = match args.robot {
+            #[cfg(feature = "sim")]
             RobotKind::Sim => {
                 // The simulator is "the robot" on its own session; the console connects to it.
                 let port = std::net::TcpListener::bind("127.0.0.1:0")
@@ -150,7 +177,7 @@ impl Console {
                     .port();
                 let endpoint = format!("tcp/127.0.0.1:{port}");
                 let session = SessionOptions::listen_on(&endpoint).open()?;
-                let params = crate::sim::EpisodeParams::from_seed(args.seed, args.variant);
+                let params = crate::sim::EpisodeParams::from_seed(args.sim.seed, args.sim.variant);
                 let peer = crate::sim::SimPeer::start(
                     &session,
                     &keys,
@@ -162,7 +189,7 @@ impl Console {
                 sim = Some(peer);
                 sim_endpoint = Some(endpoint.clone());
                 let camera = args.camera.clone().unwrap_or(CameraSpec::Zenoh(keys.camera.clone()));
-                let desc = format!("simulator (seed {}, {:?}) on {endpoint}", args.seed, args.variant);
+                let desc = format!("simulator (seed {}, {:?}) on {endpoint}", args.sim.seed, args.sim.variant);
                 (SessionOptions::connect_to(&endpoint), camera, desc)
             }
             RobotKind::Zenoh => {
@@ -182,7 +209,10 @@ impl Console {
         let camera =
             Camera::start(&camera_spec, CameraLayout { eye: args.eye, ..CameraLayout::default() }, Some(&session))?;
         sessions.push(session);
+        #[cfg(feature = "sim")]
         let oracle: Option<Oracle> = sim.as_ref().map(|p: &crate::sim::SimPeer| Box::new(p.hooks()) as Oracle);
+        #[cfg(not(feature = "sim"))]
+        let oracle: Option<Oracle> = None;
 
         let cfg = LoopConfig { safety, ..LoopConfig::for_contract(&contract) };
         let handle = control::start(cfg, policy, Arc::clone(&robot), Some(Arc::clone(camera.feed())), oracle)
@@ -229,6 +259,7 @@ impl Console {
             state,
             camera: Some(camera),
             robot: Some(robot),
+            #[cfg(feature = "sim")]
             sim,
             sim_endpoint,
             _sessions: sessions,
@@ -251,6 +282,7 @@ impl Console {
     }
 
     /// The built-in simulator, when it is the robot.
+    #[cfg(feature = "sim")]
     pub fn sim(&self) -> Option<&crate::sim::SimPeer> {
         self.sim.as_ref()
     }
@@ -317,6 +349,7 @@ impl Drop for Console {
         if let Some(r) = self.robot.take() {
             r.stop();
         }
+        #[cfg(feature = "sim")]
         drop(self.sim.take());
     }
 }
