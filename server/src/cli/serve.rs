@@ -19,7 +19,7 @@ use crate::bridge::SessionOptions;
 use crate::bridge::{BridgeConfig, Keys, Robot, ZenohRobot};
 use crate::camera::{Camera, CameraLayout, CameraSpec};
 use crate::control::safety::SafetyConfig;
-use crate::control::{self, LoopConfig, Oracle};
+use crate::control::{self, BoxedSimHooks, LoopConfig};
 use crate::http::{self, AppState, ServerStats, auth};
 
 /// The bundled model, compiled into the binary so `stageact serve` works from anywhere (the
@@ -117,6 +117,7 @@ pub struct Console {
     shutdown: Option<tokio::sync::oneshot::Sender<()>>,
     addr: SocketAddr,
     token: String,
+    safety: SafetyConfig,
     state: Arc<AppState>,
     camera: Option<Camera>,
     robot: Option<Arc<dyn Robot>>,
@@ -210,12 +211,13 @@ impl Console {
             Camera::start(&camera_spec, CameraLayout { eye: args.eye, ..CameraLayout::default() }, Some(&session))?;
         sessions.push(session);
         #[cfg(feature = "sim")]
-        let oracle: Option<Oracle> = sim.as_ref().map(|p: &crate::sim::SimPeer| Box::new(p.hooks()) as Oracle);
+        let hooks: Option<BoxedSimHooks> =
+            sim.as_ref().map(|p: &crate::sim::SimPeer| Box::new(p.hooks()) as BoxedSimHooks);
         #[cfg(not(feature = "sim"))]
-        let oracle: Option<Oracle> = None;
+        let hooks: Option<BoxedSimHooks> = None;
 
         let cfg = LoopConfig { safety, ..LoopConfig::for_contract(&contract) };
-        let handle = control::start(cfg, policy, Arc::clone(&robot), Some(Arc::clone(camera.feed())), oracle)
+        let handle = control::start(cfg, policy, Arc::clone(&robot), Some(Arc::clone(camera.feed())), hooks)
             .map_err(anyhow::Error::msg)?;
 
         let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -256,6 +258,7 @@ impl Console {
             shutdown: Some(tx),
             addr,
             token,
+            safety,
             state,
             camera: Some(camera),
             robot: Some(robot),
@@ -294,8 +297,8 @@ impl Console {
         loop {
             let s = control::status(self.state.control.outputs());
             let fresh = |age: Option<f64>, limit: Duration| age.is_some_and(|a| a <= limit.as_secs_f64() * 1e3);
-            let state_ok = fresh(s.streams.lowstate_age_ms, Duration::from_millis(100));
-            let camera_ok = fresh(s.streams.camera_age_ms, Duration::from_millis(200));
+            let state_ok = fresh(s.streams.lowstate_age_ms, self.safety.state_timeout);
+            let camera_ok = fresh(s.streams.camera_age_ms, self.safety.camera_timeout);
             if state_ok && camera_ok {
                 return Ok(());
             }

@@ -29,7 +29,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
-use stageact_policy::{ActionScheduler, Contract, Inserted, Policy, SchedulerConfig};
+use stageact_policy::{ActionScheduler, Contract, Policy, SchedulerConfig};
 use tokio::sync::{broadcast, oneshot};
 
 use self::actions::{ActionMap, hold_measured};
@@ -63,7 +63,7 @@ pub trait SimHooks: Send {
 }
 
 /// Boxed [`SimHooks`].
-pub type Oracle = Box<dyn SimHooks>;
+pub type BoxedSimHooks = Box<dyn SimHooks>;
 
 /// How long after asking the simulator for a new episode the loop engages (the state stream is
 /// 200 Hz, so the measured pose is the new episode's by then).
@@ -337,7 +337,7 @@ struct Loop {
     cfg: LoopConfig,
     robot: Arc<dyn Robot>,
     camera: Option<Arc<CameraFeed>>,
-    oracle: Option<Oracle>,
+    sim: Option<BoxedSimHooks>,
     outputs: Arc<Outputs>,
     rx: Receiver<Input>,
     contract: Contract,
@@ -369,7 +369,7 @@ pub fn start(
     policy: Policy,
     robot: Arc<dyn Robot>,
     camera: Option<Arc<CameraFeed>>,
-    oracle: Option<Oracle>,
+    sim: Option<BoxedSimHooks>,
 ) -> Result<ControlHandle, String> {
     cfg.safety.validate()?;
     if !(cfg.hz > 0.0 && cfg.hz <= 1000.0) {
@@ -404,7 +404,7 @@ pub fn start(
         cfg,
         robot: Arc::clone(&robot),
         camera,
-        oracle,
+        sim,
         outputs: Arc::clone(&outputs),
         rx,
         qpos: vec![0.0; contract.state_dim],
@@ -628,13 +628,35 @@ impl Loop {
                 self.fault(now, format!("inference failed: {msg}"));
             }
             None => {
+                // Refused chunks are counted by the scheduler (`chunks_refused` in the status).
                 if let Some(ticket) = o.ticket {
-                    let inserted = self.scheduler.insert(&o.chunk, ticket, self.tick);
-                    if !matches!(inserted, Inserted::Accepted { .. }) {
-                        self.health.chunks_refused += 1;
-                    }
+                    self.scheduler.insert(&o.chunk, ticket, self.tick);
                 }
             }
+        }
+    }
+
+    /// Why the robot state or the camera is too old to act on, if one is: what the watchdogs
+    /// fault a run for and what `start` refuses for.
+    fn stale_stream(&self, camera_age: Option<Duration>) -> Option<String> {
+        let s = self.cfg.safety;
+        match self.obs.lowstate_age {
+            None => return Some("no robot state".into()),
+            Some(a) if a > s.state_timeout => {
+                return Some(format!("robot state is {:.0} ms old (limit {:.0} ms)", ms(a), ms(s.state_timeout)));
+            }
+            _ => {}
+        }
+        let camera = self.camera.as_ref()?;
+        match camera_age {
+            None => Some(format!("no camera frame ({})", camera.name())),
+            Some(a) if a > s.camera_timeout => Some(format!(
+                "camera frame is {:.0} ms old (limit {:.0} ms, {})",
+                ms(a),
+                ms(s.camera_timeout),
+                camera.name()
+            )),
+            _ => None,
         }
     }
 
@@ -643,27 +665,10 @@ impl Loop {
         if !matches!(state, RunState::Arming | RunState::Running | RunState::Paused) {
             return;
         }
+        if let Some(reason) = self.stale_stream(camera_age) {
+            return self.fault(now, reason);
+        }
         let s = self.cfg.safety;
-        match self.obs.lowstate_age {
-            None => return self.fault(now, "no robot state".into()),
-            Some(a) if a > s.state_timeout => {
-                return self
-                    .fault(now, format!("robot state is {:.0} ms old (limit {:.0} ms)", ms(a), ms(s.state_timeout)));
-            }
-            _ => {}
-        }
-        if self.camera.is_some() {
-            match camera_age {
-                None => return self.fault(now, "no camera frame".into()),
-                Some(a) if a > s.camera_timeout => {
-                    return self.fault(
-                        now,
-                        format!("camera frame is {:.0} ms old (limit {:.0} ms)", ms(a), ms(s.camera_timeout)),
-                    );
-                }
-                _ => {}
-            }
-        }
         if state == RunState::Running && now.saturating_duration_since(self.heartbeat) > s.heartbeat_timeout {
             let who = self.holder.as_ref().map_or("nobody holds control".to_owned(), |h| format!("{} ({})", h.1, h.0));
             if let Some(r) = self.run.as_mut() {
@@ -674,7 +679,7 @@ impl Loop {
     }
 
     fn advance_state(&mut self, now: Instant) {
-        let oracle = self.oracle.as_ref().and_then(|o| o.oracle());
+        let oracle = self.sim.as_ref().and_then(|o| o.oracle());
         let Some(run) = self.run.as_mut() else { return };
         match run.state {
             RunState::Arming
@@ -742,7 +747,7 @@ impl Loop {
         self.robot.stop();
         run.state = RunState::Finished;
         run.end = Some(end);
-        run.truth = self.oracle.as_ref().and_then(|o| o.truth());
+        run.truth = self.sim.as_ref().and_then(|o| o.truth());
         self.event(now, kind, None, source, detail.clone());
         self.event(now, EventKind::RunFinished, None, source, detail);
     }
@@ -837,37 +842,20 @@ impl Loop {
                 {
                     return Err(format!("start: a run is {:?}; abort or finish it first", r.state));
                 }
-                let source = StageSource::new(stage_source, sequence, stage, advance, seed, self.oracle.is_some())
+                let source = StageSource::new(stage_source, sequence, stage, advance, seed, self.sim.is_some())
                     .map_err(|e| format!("start: {e}"))?;
                 // Refuse rather than start and fault at once.
-                let limits = self.cfg.safety;
-                match self.obs.lowstate_age {
-                    Some(a) if a <= limits.state_timeout => {}
-                    Some(a) => {
-                        return Err(format!("start: the robot state is {:.0} ms old; is the robot connected?", ms(a)));
-                    }
-                    None => return Err("start: no robot state received yet; is the robot connected?".into()),
-                }
-                if let Some(c) = &self.camera {
-                    match c.age() {
-                        Some(a) if a <= limits.camera_timeout => {}
-                        Some(a) => {
-                            return Err(format!("start: the camera frame is {:.0} ms old ({})", ms(a), c.name()));
-                        }
-                        None => return Err(format!("start: no camera frame received yet ({})", c.name())),
-                    }
+                if let Some(reason) = self.stale_stream(self.camera.as_ref().and_then(|c| c.age())) {
+                    return Err(format!("start: {reason}; is the robot connected?"));
                 }
                 let id = self.next_run_id;
                 // In the simulator every run is a fresh episode; it engages once the new state is in.
-                let episode_seed = self.oracle.as_ref().map(|o| o.base_seed() + id - 1);
-                let oracle = match (&self.oracle, episode_seed) {
-                    (Some(o), Some(seed)) => {
-                        o.reset(seed);
-                        None
-                    }
-                    _ => None,
-                };
-                let first = source.initial(stage, oracle);
+                let episode_seed = self.sim.as_ref().map(|o| o.base_seed() + id - 1);
+                if let (Some(sim), Some(seed)) = (&self.sim, episode_seed) {
+                    sim.reset(seed);
+                }
+                // The new episode's oracle is not known yet: an oracle run starts in `stage` (S1).
+                let first = source.initial(stage, None);
                 if episode_seed.is_none() {
                     self.robot.engage().map_err(|e| format!("start: {e}"))?;
                     let hold = hold_measured(&self.obs);
@@ -946,7 +934,7 @@ impl Loop {
                 if matches!(run.state, RunState::Arming | RunState::Running | RunState::Paused) {
                     self.finish(now, RunEnd::Marked { success, failed_stage }, EventKind::Outcome, &by, detail);
                 } else {
-                    run.truth = self.oracle.as_ref().and_then(|o| o.truth()).or(run.truth.take());
+                    run.truth = self.sim.as_ref().and_then(|o| o.truth()).or(run.truth.take());
                     self.event(now, EventKind::Outcome, None, &by, detail);
                 }
                 Ok(())

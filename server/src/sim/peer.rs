@@ -295,11 +295,6 @@ impl SimPeer {
         })
     }
 
-    /// Starts a new episode with `seed` (same door variant) at the next physics step.
-    pub fn reset(&self, seed: u64) {
-        *lock(&self.reset) = Some(seed);
-    }
-
     /// The hooks the console's control loop uses: oracle, ground truth, a fresh episode per run.
     pub fn hooks(&self) -> PeerHooks {
         PeerHooks { snapshot: Arc::clone(&self.snapshot), reset: Arc::clone(&self.reset), base_seed: self.base_seed }
@@ -324,11 +319,6 @@ impl SimPeer {
     /// The camera's counters, when the camera is on.
     pub fn camera_stats(&self) -> Option<&CameraPublisherStats> {
         self.camera_stats.as_deref()
-    }
-
-    /// The snapshot slot itself, for a reader on another thread (the console's stage oracle).
-    pub fn snapshot_handle(&self) -> Arc<Mutex<Option<SimSnapshot>>> {
-        Arc::clone(&self.snapshot)
     }
 
     /// The latest ground-truth snapshot (10 Hz).

@@ -407,7 +407,7 @@ impl Renderer {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let mut renderer = Renderer {
+        Ok(Renderer {
             color_view: color.create_view(&wgpu::TextureViewDescriptor::default()),
             depth_view: depth.create_view(&wgpu::TextureViewDescriptor::default()),
             color,
@@ -426,9 +426,7 @@ impl Renderer {
             readback,
             padded_row,
             rgba: vec![0; (WIDTH * HEIGHT * 4) as usize],
-        };
-        renderer.ensure_capacity(INITIAL_BLOCKS);
-        Ok(renderer)
+        })
     }
 
     fn instance_buffer(device: &wgpu::Device, blocks: usize) -> wgpu::Buffer {
