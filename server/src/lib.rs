@@ -1,5 +1,5 @@
 //! `stageact-server`: the StageACT console — the 30 Hz control loop, the HTTP/WebSocket server,
-//! the G1 bridge, camera input, the simulator and the command line; the recorder joins it next.
+//! the G1 bridge, camera input, the simulator, the recorder and the command line.
 //!
 //! | module | owns |
 //! | --- | --- |
@@ -9,6 +9,7 @@
 //! | [`control`] | the control loop thread: run controller, stage sources, inference thread, safety filter, watchdogs |
 //! | [`http`] | the axum server: `/ws`, REST, `/metrics`, `/healthz`, token auth, Origin check |
 //! | [`protocol`] | the v1 client/server messages (DESIGN §10) |
+//! | [`record`] | the recorder (one MCAP + summary per run, crash recovery), run review reads, the paper's metrics and tables |
 //! | [`sim`] | the built-in simulated G1 and spring-latched door (feature `sim`, on by default): rapier3d world, robot model, episodes, oracle, scripted expert |
 //! | [`sync`] | the poison-tolerant `lock` helper the threads share |
 //! | [`stage`] | the task's stages S1–S5 |
@@ -20,6 +21,7 @@ pub mod cli;
 pub mod control;
 pub mod http;
 pub mod protocol;
+pub mod record;
 pub mod robot;
 #[cfg(feature = "sim")]
 pub mod sim;

@@ -190,6 +190,8 @@ pub enum EventKind {
     Control,
     /// The arms were released to Unitree's controller.
     Released,
+    /// A write error stopped the run's recording (the run goes on).
+    RecordingFault,
 }
 
 /// One event, as sent (`type: "event"`) and recorded.

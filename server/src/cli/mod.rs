@@ -5,6 +5,7 @@
 
 pub mod bridge;
 pub mod model;
+pub mod runs;
 pub mod serve;
 #[cfg(feature = "sim")]
 pub mod sim;
@@ -32,6 +33,9 @@ pub enum Command {
     /// Decode and encode the Unitree messages of the G1 bridge (CDR payloads ⇄ JSON).
     #[command(subcommand)]
     Bridge(bridge::BridgeCommand),
+    /// The recorded runs: list, show, the paper's tables, reference trajectories.
+    #[command(subcommand)]
+    Runs(runs::RunsCommand),
     /// The built-in simulated G1 and door: a real-time Zenoh peer playing the robot, or
     /// headless episodes with the scripted expert (`stageact sim episodes`).
     #[cfg(feature = "sim")]
@@ -44,6 +48,7 @@ pub fn run(cli: &Cli) -> anyhow::Result<()> {
         Command::Serve(args) => serve::run(args),
         Command::Model(cmd) => model::run(cmd),
         Command::Bridge(cmd) => bridge::run(cmd),
+        Command::Runs(cmd) => runs::run(cmd),
         #[cfg(feature = "sim")]
         Command::Sim(args) => sim::run(args),
     }

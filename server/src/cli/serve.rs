@@ -21,6 +21,9 @@ use crate::camera::{Camera, CameraLayout, CameraSpec};
 use crate::control::safety::SafetyConfig;
 use crate::control::{self, BoxedSimHooks, LoopConfig};
 use crate::http::{self, AppState, ServerStats, auth};
+use crate::record::metrics::Reference;
+use crate::record::recorder::{Recorder, RecorderConfig};
+use crate::record::store::{ModelInfo, RunStore};
 
 /// The bundled model, compiled into the binary so `stageact serve` works from anywhere (the
 /// simulator's default; a real robot gets its `--model`, though this one loads there too).
@@ -88,6 +91,16 @@ pub struct ServeArgs {
     /// camera_timeout, heartbeat_timeout, arming_timeout in ms).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
+    /// Where runs are recorded: DIR/runs/<id>/run.mcap and summary.json (default:
+    /// $STAGEACT_DATA_DIR, else ./stageact-data).
+    #[arg(long, value_name = "DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// A reference trajectory (JSON, `stageact runs reference`) for the E_upper/E_root metrics.
+    #[arg(long, value_name = "FILE")]
+    pub reference: Option<PathBuf>,
+    /// Tests only: make every recording fail after this many bytes (an injected disk-full).
+    #[arg(long, value_name = "BYTES", hide = true)]
+    pub inject_record_failure: Option<u64>,
     /// The simulator's options.
     #[cfg(feature = "sim")]
     #[command(flatten)]
@@ -103,6 +116,32 @@ pub struct ServeArgs {
 struct FileConfig {
     #[serde(default)]
     safety: Option<SafetyConfig>,
+    #[serde(default)]
+    recording: Option<RecordingConfig>,
+}
+
+/// The `[recording]` table.
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RecordingConfig {
+    /// Same as --data-dir.
+    data_dir: Option<PathBuf>,
+    /// Same as --reference.
+    reference: Option<PathBuf>,
+}
+
+/// The data directory `serve` and `runs` use: the flag, else `$STAGEACT_DATA_DIR`, else
+/// `./stageact-data`.
+pub fn data_dir(flag: Option<&std::path::Path>) -> PathBuf {
+    flag.map(std::path::Path::to_path_buf)
+        .or_else(|| std::env::var_os("STAGEACT_DATA_DIR").filter(|v| !v.is_empty()).map(PathBuf::from))
+        .unwrap_or_else(|| PathBuf::from("stageact-data"))
+}
+
+/// SHA-256 of `bytes`, lowercase hex.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 
 fn load_config(path: &std::path::Path) -> anyhow::Result<FileConfig> {
@@ -124,6 +163,9 @@ pub struct Console {
     #[cfg(feature = "sim")]
     sim: Option<crate::sim::SimPeer>,
     sim_endpoint: Option<String>,
+    recorder: Option<Recorder>,
+    store: RunStore,
+    recovered: Vec<String>,
     _sessions: Vec<zenoh::Session>,
 }
 
@@ -152,15 +194,51 @@ impl Console {
             None => auth::generate_token().map_err(anyhow::Error::msg)?,
         };
 
-        let (policy, model_path) = match &args.model {
-            Some(p) => (Policy::load(p, &LoadOptions::default())?, p.display().to_string()),
+        let (policy, model_path, model_hash) = match &args.model {
+            Some(p) => {
+                let bytes = std::fs::read(p).with_context(|| format!("reading --model {}", p.display()))?;
+                (Policy::load(p, &LoadOptions::default())?, p.display().to_string(), sha256_hex(&bytes))
+            }
             None => {
                 let file =
                     ModelFile::from_bytes(BUNDLED_MODEL, std::path::Path::new(BUNDLED_MODEL_NAME), &Sidecar::Ignore)?;
-                (Policy::from_file(file, LoadOptions::default().threads)?, BUNDLED_MODEL_NAME.to_owned())
+                let policy = Policy::from_file(file, LoadOptions::default().threads)?;
+                (policy, BUNDLED_MODEL_NAME.to_owned(), sha256_hex(BUNDLED_MODEL))
             }
         };
         let contract = policy.contract().clone();
+
+        // Recording: open the store first, so runs a crash left behind are recovered before any
+        // new run can start.
+        let rec_file = file.recording.unwrap_or_default();
+        let dir = data_dir(args.data_dir.as_deref().or(rec_file.data_dir.as_deref()));
+        let store = RunStore::open(&dir).with_context(|| format!("opening the data directory {}", dir.display()))?;
+        let recovered = store.recover_unfinished()?;
+        let reference = match args.reference.as_ref().or(rec_file.reference.as_ref()) {
+            Some(p) => Some(Arc::new(Reference::load(p)?)),
+            None => None,
+        };
+        if let Some(r) = &reference
+            && r.state_names != contract.state_names
+        {
+            anyhow::bail!(
+                "--reference: its state_names ({} names) differ from the model's ({} names); record it with this model",
+                r.state_names.len(),
+                contract.state_names.len()
+            );
+        }
+        let model_info = ModelInfo {
+            name: std::path::Path::new(&model_path)
+                .file_stem()
+                .map_or_else(|| model_path.clone(), |s| s.to_string_lossy().trim_start_matches("bundled:").to_owned()),
+            path: model_path.clone(),
+            sha256: model_hash,
+            control_hz: contract.control_hz,
+            chunk_size: contract.chunk_size,
+            stage_names: contract.stage_names.clone(),
+            state_names: contract.state_names.clone(),
+            action_names: contract.action_names.clone(),
+        };
 
         let keys = Keys::new(args.zenoh.scope.as_deref())?;
         let mut sessions = Vec::new();
@@ -216,7 +294,16 @@ impl Console {
         #[cfg(not(feature = "sim"))]
         let hooks: Option<BoxedSimHooks> = None;
 
-        let cfg = LoopConfig { safety, ..LoopConfig::for_contract(&contract) };
+        let mut rec_cfg = RecorderConfig::new(store.clone(), model_info, format!("{robot_desc}; camera {camera_spec}"));
+        rec_cfg.reference = reference;
+        rec_cfg.fail_after_bytes = args.inject_record_failure;
+        let recorder = Recorder::start(rec_cfg, Some(Arc::clone(camera.feed()))).context("starting the recorder")?;
+        let cfg = LoopConfig {
+            safety,
+            recorder: recorder.sender(),
+            first_run_id: store.next_id()?,
+            ..LoopConfig::for_contract(&contract)
+        };
         let handle = control::start(cfg, policy, Arc::clone(&robot), Some(Arc::clone(camera.feed())), hooks)
             .map_err(anyhow::Error::msg)?;
 
@@ -240,6 +327,7 @@ impl Console {
             stats: ServerStats::default(),
             next_client: AtomicU64::new(1),
             robot: format!("{robot_desc}; camera {camera_spec}"),
+            runs: store.clone(),
         });
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
         let server = runtime.spawn({
@@ -265,8 +353,21 @@ impl Console {
             #[cfg(feature = "sim")]
             sim,
             sim_endpoint,
+            recorder: Some(recorder),
+            store,
+            recovered,
             _sessions: sessions,
         })
+    }
+
+    /// The run store.
+    pub fn runs(&self) -> &RunStore {
+        &self.store
+    }
+
+    /// What crash recovery did at start, one line per run.
+    pub fn recovered(&self) -> &[String] {
+        &self.recovered
     }
 
     /// Where the web server listens.
@@ -348,6 +449,8 @@ impl Drop for Console {
         // The runtime's tasks hold the state; dropping it drops the control handle, which stops
         // the loop and holds the robot.
         drop(self.runtime.take());
+        // After the loop (its sender) is gone: the recorder finishes an open run and exits.
+        drop(self.recorder.take());
         drop(self.camera.take());
         if let Some(r) = self.robot.take() {
             r.stop();
@@ -364,6 +467,10 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
     println!("StageACT console: http://{addr}/?token={}", console.token());
     println!("  robot:  {}", console.state().robot);
     println!("  model:  {}", console.state().model_path);
+    println!("  runs:   {}", console.runs().dir().display());
+    for line in console.recovered() {
+        println!("  recovered {line}");
+    }
     println!("  Ctrl-C stops (the robot is stopped and held first).");
     let duration = match args.duration {
         Some(s) => {

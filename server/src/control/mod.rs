@@ -39,6 +39,7 @@ use self::safety::{SafetyConfig, SafetyFilter};
 use crate::bridge::{ArmPhase, BridgeStats, Command, Observation, Robot};
 use crate::camera::CameraFeed;
 use crate::protocol::{ClientMessage, Event, EventKind, RunEnd, RunState, StageSourceKind};
+use crate::record::recorder::{Record, RecorderStatus, RecorderTx, RunStart, TickRecord};
 use crate::robot::joints::BODY_JOINTS;
 use crate::stage::Stage;
 use crate::sync::lock;
@@ -80,6 +81,10 @@ pub struct LoopConfig {
     pub scheduler: SchedulerConfig,
     /// Input queue capacity.
     pub queue: usize,
+    /// Where runs are recorded (None: not recorded).
+    pub recorder: Option<RecorderTx>,
+    /// The first run's id (the recorder continues after the runs on disk).
+    pub first_run_id: u64,
 }
 
 impl LoopConfig {
@@ -90,6 +95,8 @@ impl LoopConfig {
             safety: SafetyConfig::default(),
             scheduler: SchedulerConfig::default(),
             queue: 256,
+            recorder: None,
+            first_run_id: 1,
         }
     }
 }
@@ -182,7 +189,7 @@ pub struct RunStatus {
 }
 
 /// The operator's mark.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct Outcome {
     /// Success as marked.
     pub success: bool,
@@ -249,6 +256,8 @@ pub struct Status {
     pub streams: StreamHealth,
     /// The bridge's counters.
     pub bridge: BridgeStats,
+    /// The recorder (None: runs are not recorded).
+    pub recorder: Option<RecorderStatus>,
 }
 
 /// The loop's outputs other threads read.
@@ -264,6 +273,8 @@ pub struct Outputs {
     pub inputs_dropped: AtomicU64,
     /// When the server started (the `t` origin).
     pub epoch: Instant,
+    /// The same moment on the wall clock, seconds since the Unix epoch.
+    pub epoch_unix: f64,
 }
 
 /// The handle the server holds.
@@ -393,11 +404,14 @@ pub fn start(
             control_loop: LoopHealth { hz: cfg.hz, ..LoopHealth::default() },
             streams: StreamHealth::default(),
             bridge: robot.stats(),
+            recorder: None,
         }),
         inputs_dropped: AtomicU64::new(0),
         epoch: Instant::now(),
+        epoch_unix: crate::record::store::unix_now(),
     });
     let stop = Arc::new(AtomicBool::new(false));
+    let first_run_id = cfg.first_run_id.max(1);
     let mut l = Loop {
         safety: SafetyFilter::new(cfg.safety, Command::default()),
         health: LoopHealth { hz: cfg.hz, ..LoopHealth::default() },
@@ -415,7 +429,7 @@ pub fn start(
         scheduler,
         obs: Observation::default(),
         run: None,
-        next_run_id: 1,
+        next_run_id: first_run_id,
         holder: None,
         heartbeat: Instant::now(),
         tick: 0,
@@ -489,6 +503,11 @@ impl Loop {
             source: source.to_owned(),
             detail,
         };
+        if let Some(rec) = &self.cfg.recorder
+            && e.run.is_some()
+        {
+            rec.send(Record::Event(e.clone()));
+        }
         let _ = self.outputs.events.send(e);
     }
 
@@ -570,6 +589,25 @@ impl Loop {
             inference_ms: self.health.inference_ms,
             lateness_ms,
         };
+        if let Some(rec) = &self.cfg.recorder {
+            if active.is_some_and(|r| matches!(r.state, RunState::Arming | RunState::Running | RunState::Paused)) {
+                self.map.fill_state(&self.obs, &mut self.qpos);
+                let mut state = [0.0f32; MAX_ACTION];
+                let n = self.qpos.len().min(MAX_ACTION);
+                state[..n].copy_from_slice(&self.qpos[..n]);
+                rec.send(Record::Tick(TickRecord {
+                    tick,
+                    state,
+                    state_len: n,
+                    dq: self.obs.body_dq,
+                    tau: self.obs.body_tau,
+                    hand_q: self.obs.hand_q,
+                }));
+            }
+            if let Some(fault) = rec.take_fault() {
+                self.event(now, EventKind::RecordingFault, None, "recorder", fault);
+            }
+        }
         let _ = self.outputs.ticks.send(tick);
         if self.tick.is_multiple_of((self.cfg.hz / 5.0).round().max(1.0) as u64) {
             self.publish_status(now, camera_age);
@@ -612,6 +650,9 @@ impl Loop {
             s.control_loop = self.health;
             s.streams = streams;
             s.bridge = self.robot.stats();
+            if let Some(r) = self.cfg.recorder.as_ref().and_then(RecorderTx::status) {
+                s.recorder = Some(r);
+            }
         }
     }
 
@@ -630,7 +671,15 @@ impl Loop {
             None => {
                 // Refused chunks are counted by the scheduler (`chunks_refused` in the status).
                 if let Some(ticket) = o.ticket {
-                    self.scheduler.insert(&o.chunk, ticket, self.tick);
+                    let result = match self.scheduler.insert(&o.chunk, ticket, self.tick) {
+                        stageact_policy::Inserted::Accepted { .. } => "used",
+                        stageact_policy::Inserted::Stale => "stale",
+                        stageact_policy::Inserted::OtherStage => "other_stage",
+                    };
+                    if let Some(rec) = &self.cfg.recorder {
+                        let inference_ms = ms(o.elapsed);
+                        rec.send(Record::Chunk { tick: self.tick, obs_tick: ticket.obs_tick, inference_ms, result });
+                    }
                 }
             }
         }
@@ -748,8 +797,16 @@ impl Loop {
         run.state = RunState::Finished;
         run.end = Some(end);
         run.truth = self.sim.as_ref().and_then(|o| o.truth());
+        let record = self.cfg.recorder.as_ref().map(|_| Record::Finish {
+            end: run.end.clone().unwrap_or(RunEnd::Aborted { reason: String::new() }),
+            outcome: run.outcome.clone(),
+            truth: run.truth.clone(),
+        });
         self.event(now, kind, None, source, detail.clone());
         self.event(now, EventKind::RunFinished, None, source, detail);
+        if let (Some(rec), Some(r)) = (&self.cfg.recorder, record) {
+            rec.send(r);
+        }
     }
 
     fn abort(&mut self, now: Instant, source: &str, reason: String) {
@@ -837,6 +894,7 @@ impl Loop {
                 Ok(())
             }
             ClientMessage::Start { stage_source, sequence, stage, advance, seed } => {
+                let recorded_sequence = sequence.clone();
                 if let Some(r) = &self.run
                     && !matches!(r.state, RunState::Idle | RunState::Finished)
                 {
@@ -883,6 +941,16 @@ impl Loop {
                     Some(seed) => format!("stage source {stage_source:?}, simulator episode seed {seed}"),
                     None => format!("stage source {stage_source:?}"),
                 };
+                if let Some(rec) = &self.cfg.recorder {
+                    rec.send(Record::Start(Box::new(RunStart {
+                        id,
+                        stage_source,
+                        sequence: recorded_sequence,
+                        episode_seed,
+                        epoch: self.outputs.epoch,
+                        epoch_unix: self.outputs.epoch_unix,
+                    })));
+                }
                 self.event(now, EventKind::RunStarted, None, &by, detail);
                 Ok(())
             }
@@ -935,6 +1003,9 @@ impl Loop {
                     self.finish(now, RunEnd::Marked { success, failed_stage }, EventKind::Outcome, &by, detail);
                 } else {
                     run.truth = self.sim.as_ref().and_then(|o| o.truth()).or(run.truth.take());
+                    if let (Some(rec), Some(outcome)) = (&self.cfg.recorder, run.outcome.clone()) {
+                        rec.send(Record::Outcome { id: run.id, outcome, truth: run.truth.clone() });
+                    }
                     self.event(now, EventKind::Outcome, None, &by, detail);
                 }
                 Ok(())

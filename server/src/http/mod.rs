@@ -4,6 +4,7 @@
 //! | module | owns |
 //! | --- | --- |
 //! | [`auth`] | the access token (header, `?token=`, or the cookie the page gets), constant-time comparison, the Origin check |
+//! | [`runs`] | run review: list with filters, one run, series, the frame at a time, MCAP download, edits, Tables I/II |
 //! | [`ws`] | one task per WebSocket client: hello, 5 Hz status, ticks, events, camera frames (latest-wins), inputs with a rate limit |
 //!
 //! Everything the loop publishes reaches clients through bounded broadcast channels and a
@@ -11,6 +12,7 @@
 //! counted in `/metrics`), never the control loop or the other clients.
 
 pub mod auth;
+pub mod runs;
 pub mod ws;
 
 use std::net::SocketAddr;
@@ -23,7 +25,7 @@ use axum::Router;
 use axum::extract::State;
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::{get, patch, post};
 use bytes::Bytes;
 use serde_json::json;
 use stageact_policy::Contract;
@@ -71,6 +73,8 @@ pub struct AppState {
     pub next_client: AtomicU64,
     /// A description of the robot side (for `hello`).
     pub robot: String,
+    /// The recorded runs.
+    pub runs: crate::record::store::RunStore,
 }
 
 impl std::fmt::Debug for AppState {
@@ -118,6 +122,12 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/api/model", get(api_model))
         .route("/api/commands", post(api_commands))
         .route("/metrics", get(metrics))
+        .route("/api/runs", get(runs::list))
+        .route("/api/runs/{id}", get(runs::show).merge(patch(runs::edit)))
+        .route("/api/runs/{id}/series", get(runs::series))
+        .route("/api/runs/{id}/frame", get(runs::frame))
+        .route("/api/runs/{id}/mcap", get(runs::mcap))
+        .route("/api/tables", get(runs::tables_route))
         .layer(axum::middleware::from_fn_with_state(Arc::clone(&state), auth::require_token));
     Router::new().route("/healthz", get(|| async { "ok\n" })).merge(protected).with_state(state)
 }
@@ -144,7 +154,7 @@ pub async fn serve_on(
 async fn index() -> Response {
     (
         [(header::CONTENT_TYPE, "text/plain; charset=utf-8")],
-        "StageACT Console\n\nWebSocket: /ws   REST: /api/status /api/model POST /api/commands   /metrics   /healthz\n",
+        "StageACT Console\n\nWebSocket: /ws   REST: /api/status /api/model POST /api/commands /api/runs /api/tables   /metrics   /healthz\n",
     )
         .into_response()
 }
@@ -162,6 +172,7 @@ pub fn status_json(state: &AppState, status: &Status, client: Option<u64>) -> se
         "loop": status.control_loop,
         "streams": status.streams,
         "bridge": status.bridge,
+        "recorder": status.recorder,
     })
 }
 
@@ -304,6 +315,22 @@ async fn metrics(State(state): State<Arc<AppState>>) -> Response {
         "Requests without a valid token.",
         st.unauthorized.load(Ordering::Relaxed) as f64,
     );
+    if let Some(r) = &s.recorder {
+        metric(
+            "recorder_dropped_total",
+            "counter",
+            "Records the loop could not queue for the recorder.",
+            r.dropped as f64,
+        );
+        metric("recorder_runs_total", "counter", "Runs recorded since start.", r.runs as f64);
+        metric("recorder_bytes", "gauge", "Bytes written to the current or last run's file.", r.bytes as f64);
+        metric(
+            "recorder_fault",
+            "gauge",
+            "1 while the last recording stopped on a write error.",
+            f64::from(u8::from(r.error.is_some())),
+        );
+    }
     let b = s.bridge;
     metric("bridge_arm_sdk_sent_total", "counter", "rt/arm_sdk samples published.", b.arm_sdk_sent as f64);
     metric("bridge_velocity_sent_total", "counter", "SetVelocity requests published.", b.velocity_sent as f64);

@@ -1,0 +1,414 @@
+//! Reading recordings back: a finished file through its index (the sans-io summary and indexed
+//! readers over the file, so only the needed chunks are read), a file without a footer (being
+//! written, or cut off by a crash) in recovery mode, linearly up to the first damaged record.
+//! Also the rewrite that turns a cut-off file into a finished, indexed one.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::Path;
+
+use mcap::read::Options as ReadOptions;
+use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedReaderOptions};
+use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader};
+use serde::Deserialize;
+
+use super::metrics::{Reference, RunInput, Sample};
+use super::schema::{parse_compressed_image, topic};
+use crate::protocol::{Event, EventKind, RunState};
+use crate::stage::Stage;
+
+/// One tick of a recorded run, merged from the per-tick channels.
+#[derive(Debug, Clone, Default)]
+pub struct TickRow {
+    /// Seconds since the run started.
+    pub t: f64,
+    /// Control tick.
+    pub tick: u64,
+    /// Run state.
+    pub state: Option<RunState>,
+    /// Stage.
+    pub stage: Option<Stage>,
+    /// Measured body joints.
+    pub q: Vec<f32>,
+    /// The model state the policy saw.
+    pub model_state: Vec<f32>,
+    /// The action.
+    pub action: Vec<f32>,
+    /// Velocity as sent.
+    pub velocity: [f32; 3],
+    /// Inference latency, ms.
+    pub inference_ms: f64,
+    /// Tick lateness, ms.
+    pub lateness_ms: f64,
+}
+
+/// A run's series and events as read from its MCAP.
+#[derive(Debug, Clone, Default)]
+pub struct RunData {
+    /// Log time of the run's start, ns since the Unix epoch.
+    pub start_ns: u64,
+    /// Ticks in order.
+    pub ticks: Vec<TickRow>,
+    /// Events in order.
+    pub events: Vec<Event>,
+    /// Camera frames: (seconds since start, frame id as recorded in the message sequence).
+    pub frames: Vec<(f64, u64)>,
+    /// Body joint names.
+    pub joint_names: Vec<String>,
+    /// Model state names.
+    pub state_names: Vec<String>,
+    /// Action names.
+    pub action_names: Vec<String>,
+    /// Messages per topic.
+    pub messages: BTreeMap<String, u64>,
+    /// Whether the file had no footer and was read in recovery mode.
+    pub recovery_mode: bool,
+    /// In recovery mode, what stopped the read (None: the file just ended).
+    pub stopped_by: Option<String>,
+    samples: Vec<Sample>,
+    stages: Vec<(f64, Stage)>,
+}
+
+impl RunData {
+    /// What the metrics need, with the outcome and the reference.
+    pub fn metrics_input<'a>(&'a self, success: Option<bool>, reference: Option<&'a Reference>) -> RunInput<'a> {
+        let frames = self.frames.len() as u64;
+        let gaps = self.frames.windows(2).map(|w| w[1].1.saturating_sub(w[0].1 + 1)).sum();
+        RunInput {
+            samples: &self.samples,
+            stages_entered: &self.stages,
+            success,
+            duration_s: self.ticks.last().map(|t| t.t),
+            frames,
+            frames_dropped: gaps,
+            reference,
+        }
+    }
+
+    /// The running samples (what the metrics and reference trajectories use).
+    pub fn samples(&self) -> &[Sample] {
+        &self.samples
+    }
+
+    fn finish(&mut self) {
+        self.samples = self
+            .ticks
+            .iter()
+            .filter(|r| r.state == Some(RunState::Running))
+            .filter_map(|r| {
+                Some(Sample {
+                    t: r.t,
+                    stage: r.stage?,
+                    state: r.model_state.clone(),
+                    velocity: r.velocity,
+                    inference_ms: r.inference_ms,
+                    lateness_ms: r.lateness_ms,
+                })
+            })
+            .collect();
+        self.stages = super::store::stage_entries(&self.events);
+    }
+}
+
+/// The JSON message shapes this reader needs (a subset of what is written).
+#[derive(Deserialize)]
+struct Stamp {
+    tick: u64,
+}
+#[derive(Deserialize)]
+struct Joints {
+    name: Vec<String>,
+    position: Vec<f32>,
+}
+#[derive(Deserialize)]
+struct Action {
+    stage: Option<Stage>,
+    state_names: Vec<String>,
+    state: Vec<f32>,
+    action_names: Vec<String>,
+    action: Vec<f32>,
+}
+#[derive(Deserialize)]
+struct Velocity {
+    vx: f32,
+    vy: f32,
+    yaw_rate: f32,
+}
+#[derive(Deserialize)]
+struct Timing {
+    state: RunState,
+    stage: Option<Stage>,
+    lateness_ms: f64,
+    inference_ms: f64,
+}
+
+/// Calls `f(topic, log_time, sequence, data)` for every message in the file (optionally only `topics`),
+/// through the index when there is a summary, else in recovery mode. Returns (recovery mode,
+/// what stopped a recovery read).
+pub fn for_each_message(
+    path: &Path,
+    topics: Option<&[&str]>,
+    window: Option<(u64, u64)>,
+    mut f: impl FnMut(&str, u64, u32, &[u8]) -> Result<(), String>,
+) -> Result<(bool, Option<String>), String> {
+    let mut file = fs::File::open(path).map_err(|e| format!("opening: {e}"))?;
+    let summary = read_summary(&mut file)?;
+    match summary {
+        Some(summary) if !summary.chunk_indexes.is_empty() || summary.channels.is_empty() => {
+            let mut opts = IndexedReaderOptions::new();
+            if let Some(t) = topics {
+                opts = opts.include_topics(t.iter().copied());
+            }
+            if let Some((a, b)) = window {
+                opts = opts.starting_at(a).ending_at(b);
+            }
+            let mut reader = IndexedReader::new_with_options(&summary, opts).map_err(|e| e.to_string())?;
+            let mut buf = Vec::new();
+            while let Some(ev) = reader.next_event() {
+                match ev.map_err(|e| e.to_string())? {
+                    IndexedReadEvent::ReadChunkRequest { offset, length } => {
+                        file.seek(SeekFrom::Start(offset)).map_err(|e| e.to_string())?;
+                        buf.resize(length, 0);
+                        file.read_exact(&mut buf).map_err(|e| format!("reading a chunk at {offset}: {e}"))?;
+                        reader.insert_chunk_record_data(offset, &buf).map_err(|e| e.to_string())?;
+                    }
+                    IndexedReadEvent::Message { header, data } => {
+                        let Some(ch) = summary.channels.get(&header.channel_id) else { continue };
+                        f(&ch.topic, header.log_time, header.sequence, data)?;
+                    }
+                }
+            }
+            Ok((false, None))
+        }
+        _ => {
+            let bytes = fs::read(path).map_err(|e| format!("reading: {e}"))?;
+            let mut stopped = None;
+            let stream = mcap::MessageStream::new_with_options(&bytes, ReadOptions::IgnoreEndMagic.into())
+                .map_err(|e| format!("not an MCAP file: {e}"))?;
+            for m in stream {
+                match m {
+                    Ok(m) => {
+                        if topics.is_some_and(|t| !t.contains(&m.channel.topic.as_str())) {
+                            continue;
+                        }
+                        if window.is_some_and(|(a, b)| m.log_time < a || m.log_time > b) {
+                            continue;
+                        }
+                        f(&m.channel.topic, m.log_time, m.sequence, &m.data)?;
+                    }
+                    Err(e) => {
+                        // A crash cuts the file mid-record: everything before is good.
+                        if !matches!(e, mcap::McapError::UnexpectedEof) {
+                            stopped = Some(e.to_string());
+                        }
+                        break;
+                    }
+                }
+            }
+            Ok((true, stopped))
+        }
+    }
+}
+
+fn read_summary(file: &mut fs::File) -> Result<Option<mcap::Summary>, String> {
+    let size = file.metadata().map_err(|e| e.to_string())?.len();
+    if size < 8 + 21 + 8 {
+        return Ok(None);
+    }
+    let mut reader = SummaryReader::new_with_options(
+        mcap::sans_io::summary_reader::SummaryReaderOptions::default().with_file_size(size),
+    );
+    while let Some(ev) = reader.next_event() {
+        // No footer (still being written, or cut off): not an error, read in recovery mode.
+        let Ok(ev) = ev else { return Ok(None) };
+        match ev {
+            SummaryReadEvent::ReadRequest(n) => {
+                let got = file.read(reader.insert(n)).map_err(|e| e.to_string())?;
+                reader.notify_read(got);
+            }
+            SummaryReadEvent::SeekRequest(to) => {
+                let pos = file.seek(to).map_err(|e| e.to_string())?;
+                reader.notify_seeked(pos);
+            }
+        }
+    }
+    file.seek(SeekFrom::Start(0)).map_err(|e| e.to_string())?;
+    Ok(reader.finish())
+}
+
+/// Reads a run's series and events.
+pub fn run_data(path: &Path) -> Result<RunData, String> {
+    let mut rows: BTreeMap<u64, TickRow> = BTreeMap::new();
+    let mut d = RunData::default();
+    let mut first_ns = None;
+    let topics = [topic::JOINTS, topic::ACTION, topic::VELOCITY, topic::TIMING, topic::EVENTS, topic::CAMERA];
+    let mut frames_ns = Vec::new();
+    let (recovery, stopped) = for_each_message(path, Some(&topics), None, |t, ns, seq, data| {
+        *d.messages.entry(t.to_owned()).or_insert(0) += 1;
+        if t == topic::CAMERA {
+            frames_ns.push((ns, u64::from(seq)));
+            return Ok(());
+        }
+        let bad = |e: serde_json::Error| format!("{t} at {ns} ns: {e}");
+        if t == topic::EVENTS {
+            let e: Event = serde_json::from_slice(data).map_err(bad)?;
+            if e.kind == EventKind::RunStarted && first_ns.is_none() {
+                first_ns = Some(ns);
+            }
+            d.events.push(e);
+            return Ok(());
+        }
+        first_ns.get_or_insert(ns);
+        let tick = serde_json::from_slice::<Stamp>(data).map_err(bad)?.tick;
+        let row = rows.entry(tick).or_insert_with(|| TickRow { tick, ..TickRow::default() });
+        row.t = ns as f64;
+        match t {
+            topic::JOINTS => {
+                let j: Joints = serde_json::from_slice(data).map_err(bad)?;
+                if d.joint_names.is_empty() {
+                    d.joint_names = j.name;
+                }
+                row.q = j.position;
+            }
+            topic::ACTION => {
+                let a: Action = serde_json::from_slice(data).map_err(bad)?;
+                if d.state_names.is_empty() {
+                    d.state_names = a.state_names;
+                    d.action_names = a.action_names;
+                }
+                row.stage = a.stage.or(row.stage);
+                row.model_state = a.state;
+                row.action = a.action;
+            }
+            topic::VELOCITY => {
+                let v: Velocity = serde_json::from_slice(data).map_err(bad)?;
+                row.velocity = [v.vx, v.vy, v.yaw_rate];
+            }
+            _ => {
+                let m: Timing = serde_json::from_slice(data).map_err(bad)?;
+                row.state = Some(m.state);
+                row.stage = m.stage.or(row.stage);
+                row.lateness_ms = m.lateness_ms;
+                row.inference_ms = m.inference_ms;
+            }
+        }
+        Ok(())
+    })?;
+    d.recovery_mode = recovery;
+    d.stopped_by = stopped;
+    d.events.sort_by(|a, b| a.t.total_cmp(&b.t));
+    let start = first_ns.unwrap_or(0);
+    d.start_ns = start;
+    let rel = |ns: f64| (ns - start as f64) / 1e9;
+    d.ticks = rows
+        .into_values()
+        .map(|mut r| {
+            r.t = rel(r.t).max(0.0);
+            r
+        })
+        .collect();
+    d.frames = frames_ns.into_iter().map(|(ns, n)| (rel(ns as f64).max(0.0), n)).collect();
+    d.finish();
+    Ok(d)
+}
+
+/// The camera frame nearest `t` seconds into the run: (its time in the run, JPEG bytes).
+pub fn frame_near(path: &Path, start_ns: u64, t: f64) -> Result<Option<(f64, Vec<u8>)>, String> {
+    let target = start_ns.saturating_add((t.max(0.0) * 1e9) as u64);
+    // Frames come at ~30 Hz: a one-second window around t always holds the nearest one unless
+    // the camera stalled, in which case widen once to the whole run.
+    for half in [1_000_000_000u64, u64::MAX / 4] {
+        let window = (target.saturating_sub(half), target.saturating_add(half));
+        let mut best: Option<(u64, Vec<u8>)> = None;
+        for_each_message(path, Some(&[topic::CAMERA]), Some(window), |_, ns, _, data| {
+            if best.as_ref().is_none_or(|(b, _)| ns.abs_diff(target) < b.abs_diff(target)) {
+                let (_, _, jpeg) =
+                    parse_compressed_image(data).map_err(|e| format!("{} at {ns} ns: {e}", topic::CAMERA))?;
+                best = Some((ns, jpeg.to_vec()));
+            }
+            Ok(())
+        })?;
+        if let Some((ns, jpeg)) = best {
+            return Ok(Some(((ns.saturating_sub(start_ns)) as f64 / 1e9, jpeg)));
+        }
+    }
+    Ok(None)
+}
+
+/// What a recovery rewrite kept.
+#[derive(Debug, Clone, Default)]
+pub struct Recovered {
+    /// Messages per topic.
+    pub messages: BTreeMap<String, u64>,
+    /// Seconds from the first to the last message.
+    pub last_t: f64,
+    /// What stopped the read, if not the plain end of the file.
+    pub stopped_by: Option<String>,
+}
+
+impl Recovered {
+    /// All messages.
+    pub fn total(&self) -> u64 {
+        self.messages.values().sum()
+    }
+}
+
+/// Rewrites a cut-off `path` into a finished, indexed MCAP at the same path; the original moves
+/// to `kept`.
+pub fn rewrite_recovered(path: &Path, kept: &Path) -> Result<Recovered, String> {
+    let bytes = fs::read(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+    let tmp = path.with_extension("mcap.recovering");
+    let out = fs::File::create(&tmp).map_err(|e| format!("creating {}: {e}", tmp.display()))?;
+    let mut w = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Lz4))
+        .profile("")
+        .library(concat!("stageact ", env!("CARGO_PKG_VERSION"), " (recovered)"))
+        .create(std::io::BufWriter::new(out))
+        .map_err(|e| e.to_string())?;
+    let mut r = Recovered::default();
+    let mut ids: BTreeMap<u16, u16> = BTreeMap::new();
+    let (mut first, mut last) = (None, 0u64);
+    let stream = mcap::MessageStream::new_with_options(&bytes, ReadOptions::IgnoreEndMagic.into())
+        .map_err(|e| format!("{}: not an MCAP file: {e}", path.display()))?;
+    for m in stream {
+        let m = match m {
+            Ok(m) => m,
+            Err(mcap::McapError::UnexpectedEof) => break,
+            Err(e) => {
+                r.stopped_by = Some(e.to_string());
+                break;
+            }
+        };
+        let id = match ids.get(&m.channel.id) {
+            Some(id) => *id,
+            None => {
+                let schema = match &m.channel.schema {
+                    Some(s) => w.add_schema(&s.name, &s.encoding, &s.data).map_err(|e| e.to_string())?,
+                    None => 0,
+                };
+                let id = w
+                    .add_channel(schema, &m.channel.topic, &m.channel.message_encoding, &m.channel.metadata)
+                    .map_err(|e| e.to_string())?;
+                ids.insert(m.channel.id, id);
+                id
+            }
+        };
+        let header = mcap::records::MessageHeader {
+            channel_id: id,
+            sequence: m.sequence,
+            log_time: m.log_time,
+            publish_time: m.publish_time,
+        };
+        w.write_to_known_channel(&header, &m.data).map_err(|e| e.to_string())?;
+        *r.messages.entry(m.channel.topic.clone()).or_insert(0) += 1;
+        first.get_or_insert(m.log_time);
+        last = last.max(m.log_time);
+    }
+    w.finish().map_err(|e| format!("finishing {}: {e}", tmp.display()))?;
+    drop(w);
+    r.last_t = last.saturating_sub(first.unwrap_or(last)) as f64 / 1e9;
+    fs::rename(path, kept).map_err(|e| format!("keeping the original as {}: {e}", kept.display()))?;
+    fs::rename(&tmp, path).map_err(|e| format!("moving {} into place: {e}", tmp.display()))?;
+    Ok(r)
+}
