@@ -5,3 +5,4 @@
 
 mod console;
 mod policy_loop;
+mod recording;

@@ -54,10 +54,18 @@ pub mod console {
         }
     }
 
-    /// Starts a console with `extra` flags after `serve --bind 127.0.0.1:0`.
+    /// Starts a console with `extra` flags after `serve --bind 127.0.0.1:0`; runs are recorded
+    /// into a fresh scratch directory unless `extra` names a `--data-dir`.
     pub fn start(extra: &[&str]) -> Running {
         let turn = ONE_AT_A_TIME.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         let mut argv = vec!["stageact", "serve", "--bind", "127.0.0.1:0"];
+        let scratch;
+        if !extra.contains(&"--data-dir") {
+            static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+            let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            scratch = super::scratch_dir(&format!("data-{n}")).display().to_string();
+            argv.extend(["--data-dir", scratch.as_str()]);
+        }
         argv.extend_from_slice(extra);
         let cli = Cli::parse_from(argv);
         let Command::Serve(args) = cli.command else { panic!("parsed as serve") };
@@ -176,6 +184,31 @@ pub mod console {
 
     /// A plain HTTP/1.1 request; returns the status code and the body.
     pub fn http(console: &Console, method: &str, path: &str, headers: &[(&str, &str)], body: &str) -> (u16, String) {
+        let (code, _, body) = http_raw(console, method, path, headers, body);
+        (code, String::from_utf8_lossy(&body).into_owned())
+    }
+
+    /// [`http`] with the token, returning the status, the response head and the raw body.
+    pub fn get_bytes(console: &Console, path: &str) -> (u16, String, Vec<u8>) {
+        let auth = format!("Bearer {}", console.token());
+        http_raw(console, "GET", path, &[("Authorization", &auth)], "")
+    }
+
+    /// [`http`] with the token, the body parsed as JSON.
+    pub fn api(console: &Console, method: &str, path: &str, body: &str) -> (u16, Value) {
+        let auth = format!("Bearer {}", console.token());
+        let (code, body) = http(console, method, path, &[("Authorization", &auth)], body);
+        (code, serde_json::from_str(&body).unwrap_or_else(|e| panic!("{method} {path}: not JSON ({e}): {body}")))
+    }
+
+    /// A plain HTTP/1.1 request: status, head, body bytes.
+    pub fn http_raw(
+        console: &Console,
+        method: &str,
+        path: &str,
+        headers: &[(&str, &str)],
+        body: &str,
+    ) -> (u16, String, Vec<u8>) {
         let mut s = TcpStream::connect(console.addr()).unwrap();
         s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
         let mut req = format!("{method} {path} HTTP/1.1\r\nHost: {}\r\n", console.addr());
@@ -200,9 +233,9 @@ pub mod console {
                 break;
             }
         }
-        let out = String::from_utf8_lossy(&raw).into_owned();
-        let code = out.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
-        let body = out.split_once("\r\n\r\n").map(|(_, b)| b.to_owned()).unwrap_or_default();
-        (code, body)
+        let split = raw.windows(4).position(|w| w == b"\r\n\r\n").map_or(raw.len(), |i| i + 4);
+        let head = String::from_utf8_lossy(&raw[..split]).into_owned();
+        let code = head.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+        (code, head, raw[split..].to_vec())
     }
 }

@@ -166,6 +166,8 @@ struct Shared {
     /// Set by the recorder on a write error; the loop takes it and emits the event.
     fault: Mutex<Option<String>>,
     fault_flag: AtomicBool,
+    /// Set when the recorder is dropped: finish and exit even if a sender is still alive.
+    stop: AtomicBool,
 }
 
 /// The loop's end of the recorder.
@@ -236,10 +238,12 @@ impl Recorder {
 }
 
 impl Drop for Recorder {
-    /// Closes the channel (once every sender is gone the thread finishes an open recording as
-    /// interrupted-by-shutdown) and waits for it.
+    /// Stops the thread (it drains what is queued, finishes an open recording as interrupted by
+    /// the shutdown) and waits for it.
     fn drop(&mut self) {
-        drop(self.tx.take());
+        if let Some(tx) = self.tx.take() {
+            tx.shared.stop.store(true, Ordering::Release);
+        }
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -247,28 +251,48 @@ impl Drop for Recorder {
 }
 
 /// The run file: buffered, synced to disk on every flush, with an optional injected failure.
+/// After any error every later write fails too, so the writer's `Drop` (which tries `finish`)
+/// cannot append a summary over a half-written chunk.
 struct Sink {
     file: BufWriter<fs::File>,
+    failed: bool,
     written: u64,
     fail_after: Option<u64>,
     /// Bytes handed to the file, shared with the worker for the status.
     bytes: Arc<AtomicU64>,
 }
 
+impl Sink {
+    fn poison<T>(&mut self, r: std::io::Result<T>) -> std::io::Result<T> {
+        if r.is_err() {
+            self.failed = true;
+        }
+        r
+    }
+}
+
 impl Write for Sink {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self.failed {
+            return Err(std::io::Error::other("an earlier write to this file failed"));
+        }
         if self.fail_after.is_some_and(|limit| self.written + buf.len() as u64 > limit) {
+            self.failed = true;
             return Err(std::io::Error::new(std::io::ErrorKind::StorageFull, "no space left on device (injected)"));
         }
-        let n = self.file.write(buf)?;
+        let r = self.file.write(buf);
+        let n = self.poison(r)?;
         self.written += n as u64;
         self.bytes.store(self.written, Ordering::Relaxed);
         Ok(n)
     }
 
     fn flush(&mut self) -> std::io::Result<()> {
-        self.file.flush()?;
-        self.file.get_ref().sync_data()
+        if self.failed {
+            return Err(std::io::Error::other("an earlier write to this file failed"));
+        }
+        let r = self.file.flush().and_then(|()| self.file.get_ref().sync_data());
+        self.poison(r)
     }
 }
 
@@ -339,19 +363,25 @@ impl Worker {
             }
             self.poll_camera();
             self.maybe_flush();
+            if self.shared.stop.load(Ordering::Acquire) {
+                while let Ok(r) = self.rx.try_recv() {
+                    self.handle(r);
+                }
+                break;
+            }
         }
         if self.open.is_some() {
             self.close(None, None, None, Some("the server stopped before the run ended"));
         }
     }
 
-    fn fault(&mut self, what: &str, e: &dyn std::fmt::Display) {
+    fn fault(&mut self, what: &str, e: &dyn std::error::Error) {
         let Some(open) = self.open.as_mut() else { return };
         if open.summary.status == RecordingStatus::Failed {
             return;
         }
         let path = self.cfg.store.mcap_path(open.summary.id);
-        let msg = format!("recording stopped: {what} {}: {e}", path.display());
+        let msg = format!("recording stopped: {what} {}: {}", path.display(), chain(e));
         // Dropping the writer without `finish`: the file keeps what was flushed, readable in
         // recovery mode; finishing over a failing disk would only fail again.
         open.writer = None;
@@ -408,6 +438,7 @@ fn open_writer(
     let file = fs::File::create(path)?;
     let sink = Sink {
         file: BufWriter::with_capacity(256 * 1024, file),
+        failed: false,
         written: 0,
         fail_after: cfg.fail_after_bytes,
         bytes: Arc::clone(bytes),
@@ -550,8 +581,8 @@ impl Worker {
         }
     }
 
-    fn report_late(&self, e: &dyn std::fmt::Display) {
-        let msg = format!("saving a run summary: {e}");
+    fn report_late(&self, e: &dyn std::error::Error) {
+        let msg = format!("saving a run summary: {}", chain(e));
         lock(&self.shared.status).error = Some(msg.clone());
         *lock(&self.shared.fault) = Some(msg);
         self.shared.fault_flag.store(true, Ordering::Release);
@@ -837,6 +868,22 @@ impl Worker {
         }
         self.last = Some(open.summary);
     }
+}
+
+/// An error with its sources, `outer: inner: …` (mcap's I/O error hides the OS's message in its
+/// source).
+fn chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        let c_s = c.to_string();
+        if !s.contains(&c_s) {
+            s.push_str(": ");
+            s.push_str(&c_s);
+        }
+        cur = c.source();
+    }
+    s
 }
 
 /// Serialising the per-tick messages through one closure without naming each type.

@@ -1,0 +1,145 @@
+//! Crash safety of the recorder: `stageact serve` killed with SIGKILL mid-run; on the next start
+//! the run is listed as interrupted and its data up to the last flush is readable.
+
+#![allow(clippy::unwrap_used)]
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use stageact_server::record::read;
+
+const TOKEN: &str = "crash-test-token-0123456789";
+
+/// A `stageact serve` child process, killed when dropped.
+struct Server {
+    child: Child,
+    addr: SocketAddr,
+    lines: Vec<String>,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn serve(data: &Path) -> Server {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_stageact"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--token", TOKEN, "--duration", "120", "--data-dir"])
+        .arg(data)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut lines = Vec::new();
+    let mut addr = None;
+    // The banner: the URL first, then robot/model/runs and any recovery lines.
+    while addr.is_none() || lines.len() < 5 {
+        let mut line = String::new();
+        if out.read_line(&mut line).unwrap() == 0 {
+            panic!("stageact serve exited; said:\n{}", lines.join(""));
+        }
+        if let Some(rest) = line.strip_prefix("StageACT console: http://") {
+            addr = Some(rest.split('/').next().unwrap().parse().unwrap());
+        }
+        let done = line.contains("Ctrl-C stops");
+        lines.push(line);
+        if done {
+            break;
+        }
+    }
+    // Keep draining stdout so the child never blocks on a full pipe.
+    std::thread::spawn(move || {
+        let mut sink = Vec::new();
+        let _ = out.read_to_end(&mut sink);
+    });
+    Server { child, addr: addr.unwrap(), lines }
+}
+
+fn request(addr: SocketAddr, method: &str, path: &str, body: &str) -> (u16, Value) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {TOKEN}\r\nConnection: close\r\n\
+         Content-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+        body.len()
+    )
+    .unwrap();
+    let mut raw = String::new();
+    let _ = s.read_to_string(&mut raw);
+    let code = raw.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+    let body = raw.split_once("\r\n\r\n").map_or("", |(_, b)| b);
+    (code, serde_json::from_str(body).unwrap_or(Value::Null))
+}
+
+fn scratch() -> PathBuf {
+    let d = std::env::temp_dir().join(format!("stageact-crash-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn a_run_cut_off_by_sigkill_is_listed_as_interrupted_and_readable_after_restart() {
+    let data = scratch();
+    let server = serve(&data);
+    let (code, _) = request(server.addr, "POST", "/api/commands", r#"{"type": "acquire_control"}"#);
+    assert_eq!(code, 200);
+    // The simulator's streams take a moment to arrive; start refuses until they have.
+    let end = Instant::now() + Duration::from_secs(30);
+    loop {
+        let (code, v) = request(server.addr, "POST", "/api/commands", r#"{"type": "start", "stage_source": "oracle"}"#);
+        if code == 200 {
+            break;
+        }
+        assert!(Instant::now() < end, "start refused for 30 s: {v}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    // Three and a half seconds of run (heartbeats keep it running), so three flushes have happened.
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(3500) {
+        request(server.addr, "POST", "/api/commands", r#"{"type": "heartbeat"}"#);
+        std::thread::sleep(Duration::from_millis(250));
+    }
+    let (_, status) = request(server.addr, "GET", "/api/status", "");
+    assert_eq!(status["run"]["state"], "running", "{status}");
+    let id = status["run"]["id"].as_u64().unwrap();
+    drop(server); // SIGKILL: no shutdown code runs.
+
+    let run = data.join("runs").join(id.to_string());
+    let summary: Value = serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["status"], "recording", "the killed server never closed the run");
+    let cut = read::run_data(&run.join("run.mcap")).unwrap();
+    assert!(cut.recovery_mode, "a killed recording has no footer");
+
+    // Restart: the run is recovered, listed as interrupted, and reads through its index.
+    let server = serve(&data);
+    let banner = server.lines.join("");
+    assert!(banner.contains(&format!("recovered run {id}: interrupted")), "{banner}");
+    let (code, list) = request(server.addr, "GET", "/api/runs", "");
+    assert_eq!(code, 200);
+    let listed = list.as_array().unwrap().iter().find(|r| r["id"] == id).unwrap_or_else(|| panic!("{list}"));
+    assert_eq!(listed["status"], "interrupted");
+    assert_eq!(listed["result"], "interrupted");
+    let (_, s) = request(server.addr, "GET", &format!("/api/runs/{id}"), "");
+    assert!(s["recording"]["recovered"].as_str().unwrap().contains("recovered"), "{s}");
+    assert!(run.join("run.truncated.mcap").is_file(), "the cut-off original is kept");
+    let d = read::run_data(&run.join("run.mcap")).unwrap();
+    assert!(!d.recovery_mode, "the recovered file is finished and indexed");
+    // At least two seconds of ticks (flushes every second; 3.5 s ran) at ~30 Hz, and frames.
+    let span = d.ticks.last().unwrap().t - d.ticks[0].t;
+    assert!(span >= 2.0 && d.ticks.len() >= 55, "{} ticks over {span:.2} s recovered", d.ticks.len());
+    assert!(!d.frames.is_empty());
+    assert!(d.events.iter().any(|e| e.kind == stageact_server::protocol::EventKind::RunStarted));
+    assert!(s["metrics"]["ticks"].as_u64().unwrap() > 0, "{s}");
+    // The next run continues the numbering.
+    let (_, status) = request(server.addr, "GET", "/api/status", "");
+    assert!(status["run"].is_null(), "{status}");
+}

@@ -1,0 +1,198 @@
+//! Recording and review end to end: a simulator run recorded to MCAP and read back by the Rust
+//! reader, by the Python `mcap` package (an independent implementation) and through the review
+//! API; a recording that fails mid-run.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+use stageact_server::record::read;
+use stageact_tests::console::{self, Running, api, get_bytes, ws};
+
+fn event(v: &Value, kind: &str) -> bool {
+    v["type"] == "event" && v["kind"] == kind
+}
+
+/// Waits until run `id`'s summary has left `recording` (the recorder closed it).
+fn closed_summary(c: &Running, id: u64) -> Value {
+    let end = Instant::now() + Duration::from_secs(10);
+    loop {
+        let (code, s) = api(c, "GET", &format!("/api/runs/{id}"), "");
+        if code == 200 && s["status"] != "recording" {
+            return s;
+        }
+        assert!(Instant::now() < end, "run {id} still recording 10 s after it finished: {code} {s}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// The Python reader, from `STAGEACT_PYTHON` (scripts/check sets it to its tooling venv) or
+/// `python3`, with the `mcap` and `mcap-protobuf-support` packages.
+fn python_read(path: &Path) -> Value {
+    let python = std::env::var("STAGEACT_PYTHON").unwrap_or_else(|_| "python3".into());
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tools/read_mcap.py");
+    let out = std::process::Command::new(&python)
+        .arg(&script)
+        .arg(path)
+        .output()
+        .unwrap_or_else(|e| panic!("running {python} {}: {e}", script.display()));
+    assert!(
+        out.status.success(),
+        "{python} {} failed (the test tooling needs `pip install mcap mcap-protobuf-support`; scripts/check \
+         installs them into target/pytools):\n{}",
+        script.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn a_simulator_run_is_recorded_to_mcap_and_reads_back_in_rust_python_and_the_review_api() {
+    // Generous stream timeouts: this test is about the recording, and a debug build on loaded
+    // cores renders the camera slowly enough to trip the 200 ms default.
+    let cfg = console::config("recording", "[safety]\ncamera_timeout = 1500\nstate_timeout = 1000\n");
+    let c = console::start(&["--config", &cfg]);
+    let mut op = ws(&c, "alice");
+    op.send(&json!({"type": "acquire_control"}));
+    op.until("the lease", Duration::from_secs(5), |v| event(v, "control"));
+    op.send(&json!({"type": "start", "stage_source": "oracle"}));
+    let started = op.until("run_started", Duration::from_secs(5), |v| event(v, "run_started"));
+    let id = started["run"].as_u64().unwrap();
+    op.until("running", Duration::from_secs(10), |v| v["type"] == "tick" && v["state"] == "running");
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(4) {
+        op.until("ticks", Duration::from_secs(2), |v| v["type"] == "tick");
+    }
+    let (_, st) = api(&c, "GET", "/api/status", "");
+    assert_eq!(st["run"]["state"], "running", "the run ended early: {st}\n{}", api(&c, "GET", &format!("/api/runs/{id}"), "").1["events"]);
+    op.send(&json!({"type": "prompt_stage", "stage": "S4"}));
+    op.until("the prompt", Duration::from_secs(2), |v| event(v, "stage_change") && v["stage"] == "S4");
+    let t1 = Instant::now();
+    while t1.elapsed() < Duration::from_secs(1) {
+        op.until("ticks", Duration::from_secs(2), |v| v["type"] == "tick");
+    }
+    op.send(&json!({"type": "mark_outcome", "success": false, "failed_stage": "S4", "note": "e2e"}));
+    op.until("run_finished", Duration::from_secs(2), |v| event(v, "run_finished"));
+
+    // The summary: complete, the model's hash, the simulator's seed and truth, the events.
+    let s = closed_summary(&c, id);
+    assert_eq!(s["status"], "complete", "{s}");
+    assert_eq!(s["model"]["sha256"].as_str().unwrap().len(), 64);
+    assert!(s["episode_seed"].is_u64() && s["truth"].is_object(), "{s}");
+    assert_eq!(s["outcome"]["failed_stage"], "S4");
+    assert!(s["recording"]["error"].is_null(), "{s}");
+    let kinds: Vec<&str> = s["events"].as_array().unwrap().iter().map(|e| e["kind"].as_str().unwrap()).collect();
+    for k in ["run_started", "stage_change", "outcome", "run_finished"] {
+        assert!(kinds.contains(&k), "{k} missing from {kinds:?}");
+    }
+    let prompt = s["events"].as_array().unwrap().iter().find(|e| e["kind"] == "stage_change" && e["stage"] == "S4");
+    assert_eq!(prompt.unwrap()["source"], "operator:alice");
+    let m = &s["metrics"];
+    assert_eq!(m["success"], false);
+    assert_eq!(m["stages"][0]["entered"], true, "{m}");
+    assert_eq!(m["stages"][3]["entered"], true, "S4 was prompted: {m}");
+    assert_eq!(m["stages"][3]["succeeded"], false, "{m}");
+
+    // The Rust reader (through the index): ~30 Hz over the run, JPEG frames.
+    let path = c.runs().mcap_path(id);
+    let d = read::run_data(&path).unwrap();
+    assert!(!d.recovery_mode, "a finished file is read through its index");
+    let duration = s["duration_s"].as_f64().unwrap();
+    let hz = d.ticks.len() as f64 / duration;
+    assert!((27.0..=31.0).contains(&hz), "{} ticks over {duration:.2} s = {hz:.1} Hz", d.ticks.len());
+    assert!(d.ticks.iter().all(|t| t.q.len() == 29 && t.model_state.len() == 29));
+    assert!(d.ticks.iter().filter(|t| t.action.len() == 32).count() > 60, "ticks with an action");
+    // The simulator renders 30 fps; a debug build on two loaded cores manages about a third of
+    // that. What the recorder must not do is miss frames the feed delivered.
+    assert!(d.frames.len() as f64 > duration * 4.0, "{} camera frames over {duration:.2} s", d.frames.len());
+    let missed = s["recording"]["frames_missed"].as_u64().unwrap();
+    assert!(missed * 10 <= d.frames.len() as u64, "{missed} frames missed of {}", d.frames.len());
+    assert!(d.ticks.iter().any(|t| t.stage == Some(stageact_server::stage::Stage::S4)));
+
+    // The Python reader agrees on channels, schemas, counts, events; every frame is a JPEG.
+    let py = python_read(&path);
+    let counts = &s["recording"]["messages"];
+    for (topic, n) in counts.as_object().unwrap() {
+        assert_eq!(&py["channels"][topic]["count"], n, "{topic}: python {py}");
+    }
+    assert_eq!(py["channels"]["/camera/head"]["schema"], "foxglove.CompressedImage");
+    assert_eq!(py["channels"]["/camera/head"]["message_encoding"], "protobuf");
+    assert_eq!(py["channels"]["/robot/joint_state"]["schema_encoding"], "jsonschema");
+    let cam = &py["camera"];
+    assert!(cam["frames"].as_u64().unwrap() > 0 && cam["frames"] == cam["jpeg_ok"], "{cam}");
+    assert_eq!(cam["formats"], json!(["jpeg"]));
+    assert!(py["summary"]["chunks"].as_u64().unwrap() > 0 && py["summary"]["has_statistics"] == true, "{py}");
+    let py_kinds: Vec<&str> = py["events"].as_array().unwrap().iter().map(|e| e["kind"].as_str().unwrap()).collect();
+    assert!(py_kinds.contains(&"stage_change") && py_kinds.contains(&"outcome"), "{py_kinds:?}");
+    assert!(py["stages"].as_array().unwrap().contains(&json!("S4")), "{}", py["stages"]);
+
+    // The review API: list, filters, series, frame, download, edit, tables, bad ids.
+    let (code, list) = api(&c, "GET", "/api/runs", "");
+    assert_eq!(code, 200);
+    assert_eq!(list[0]["id"], id, "{list}");
+    assert_eq!(list[0]["result"], "failed");
+    assert_eq!(api(&c, "GET", "/api/runs?outcome=success", "").1, json!([]));
+    let (code, series) = api(&c, "GET", &format!("/api/runs/{id}/series?width=50"), "");
+    assert_eq!(code, 200, "{series}");
+    let n = series["t"].as_array().unwrap().len();
+    assert!((25..=50).contains(&n), "decimated to {n} points");
+    assert_eq!(series["q"].as_object().unwrap().len(), 29);
+    assert_eq!(series["action"].as_object().unwrap().len(), 32);
+    let (code, head, jpeg) = get_bytes(&c, &format!("/api/runs/{id}/frame?t=2.0"));
+    assert_eq!(code, 200, "{head}");
+    let frame_t: f64 = head
+        .lines()
+        .find_map(|l| l.strip_prefix("x-frame-time: "))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("x-frame-time in {head}"));
+    assert!((frame_t - 2.0).abs() < 0.2, "nearest frame to 2.0 s is at {frame_t}");
+    let img = image::load_from_memory(&jpeg).unwrap();
+    assert_eq!((img.width(), img.height()), (640, 480));
+    let (code, _, file) = get_bytes(&c, &format!("/api/runs/{id}/mcap"));
+    assert_eq!(code, 200);
+    assert_eq!(file.len() as u64, std::fs::metadata(&path).unwrap().len());
+    assert_eq!(&file[..8], b"\x89MCAP0\r\n");
+    let (code, edited) = api(&c, "PATCH", &format!("/api/runs/{id}"), r#"{"tags": ["e2e"], "notes": "door 3"}"#);
+    assert_eq!(code, 200, "{edited}");
+    assert_eq!(api(&c, "GET", "/api/runs?tag=e2e", "").1.as_array().unwrap().len(), 1);
+    assert_eq!(api(&c, "GET", "/api/runs?tag=other", "").1, json!([]));
+    let (code, t) = api(&c, "GET", &format!("/api/tables?runs={id}"), "");
+    assert_eq!(code, 200, "{t}");
+    assert_eq!(t["table_two"]["rows"][0]["stages"][0], json!({"succeeded": 1, "attempts": 1}), "{t}");
+    assert!(t["markdown"].as_str().unwrap().contains("| stageact_tiny |"), "{t}");
+    assert_eq!(api(&c, "GET", "/api/runs/..%2F..%2Fetc", "").0, 400);
+    assert_eq!(api(&c, "GET", "/api/runs/999", "").0, 404);
+    assert_eq!(api(&c, "PATCH", &format!("/api/runs/{id}"), r#"{"outcome": "yes"}"#).0, 400);
+}
+
+#[test]
+fn a_failing_disk_stops_the_recording_with_a_fault_and_the_run_goes_on() {
+    // Every write past 150 kB fails, as a full disk would.
+    let cfg = console::config("recording-fault", "[safety]\ncamera_timeout = 1500\nstate_timeout = 1000\n");
+    let c = console::start(&["--inject-record-failure", "150000", "--config", &cfg]);
+    let mut op = ws(&c, "alice");
+    op.send(&json!({"type": "acquire_control"}));
+    op.until("the lease", Duration::from_secs(5), |v| event(v, "control"));
+    op.send(&json!({"type": "start", "stage_source": "oracle"}));
+    let id = op.until("run_started", Duration::from_secs(5), |v| event(v, "run_started"))["run"].as_u64().unwrap();
+    let fault = op.until("the recording fault", Duration::from_secs(30), |v| event(v, "recording_fault"));
+    assert!(fault["detail"].as_str().unwrap().contains("no space left"), "{fault}");
+    // The run is still running afterwards, with actions, and the status shows the fault.
+    let after = op.until("a running tick after the fault", Duration::from_secs(5), |v| {
+        v["type"] == "tick" && v["state"] == "running" && v["action"].as_array().is_some_and(|a| a.len() == 32)
+    });
+    assert_eq!(after["run"], id);
+    let s = op.until("status with the recorder error", Duration::from_secs(2), |v| {
+        v["type"] == "status" && v["recorder"]["error"].is_string()
+    });
+    assert_eq!(s["run"]["state"], "running", "{s}");
+    op.send(&json!({"type": "abort"}));
+    op.until("run_finished", Duration::from_secs(2), |v| event(v, "run_finished"));
+    let summary = closed_summary(&c, id);
+    assert_eq!(summary["status"], "failed", "{summary}");
+    assert!(summary["recording"]["error"].as_str().unwrap().contains("no space left"), "{summary}");
+    // What was flushed before the failure reads back in recovery mode.
+    let d = read::run_data(&c.runs().mcap_path(id)).unwrap();
+    assert!(d.recovery_mode, "the file was never finished");
+    assert!(!d.ticks.is_empty(), "ticks flushed before the failure");
+}
