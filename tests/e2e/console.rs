@@ -190,8 +190,9 @@ fn losing_the_heartbeat_pauses_and_stale_state_faults() {
     c.sim().unwrap().set_link_down(true);
     let fault = op.until("a fault", Duration::from_secs(2), |v| event(v, "fault"));
     assert!(fault["detail"].as_str().unwrap().contains("robot state"), "{fault}");
-    let s = op.until("status", Duration::from_secs(2), |v| is(v, "status"));
-    assert_eq!(s["run"]["state"], "finished");
+    // A status snapshot taken before the fault may still be in flight: wait for the new one.
+    let s =
+        op.until("status: finished", Duration::from_secs(2), |v| is(v, "status") && v["run"]["state"] == "finished");
     assert_eq!(s["run"]["end"]["result"], "faulted");
 }
 

@@ -64,7 +64,12 @@ fn a_simulator_run_is_recorded_to_mcap_and_reads_back_in_rust_python_and_the_rev
         op.until("ticks", Duration::from_secs(2), |v| v["type"] == "tick");
     }
     let (_, st) = api(&c, "GET", "/api/status", "");
-    assert_eq!(st["run"]["state"], "running", "the run ended early: {st}\n{}", api(&c, "GET", &format!("/api/runs/{id}"), "").1["events"]);
+    assert_eq!(
+        st["run"]["state"],
+        "running",
+        "the run ended early: {st}\n{}",
+        api(&c, "GET", &format!("/api/runs/{id}"), "").1["events"]
+    );
     op.send(&json!({"type": "prompt_stage", "stage": "S4"}));
     op.until("the prompt", Duration::from_secs(2), |v| event(v, "stage_change") && v["stage"] == "S4");
     let t1 = Instant::now();

@@ -102,11 +102,30 @@ pub enum RunsCommand {
         #[command(flatten)]
         sel: Selection,
     },
+    /// Benchmark the recorder: the control thread's cost per tick (building and queueing a
+    /// record) with camera frames arriving at 30 fps, and sustained write throughput with ticks
+    /// and frames as fast as they can be queued. Writes into a temporary directory.
+    Bench(BenchArgs),
+}
+
+/// `stageact runs bench`.
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    /// Ticks in the paced phase (one every millisecond).
+    #[arg(long, default_value_t = 5000)]
+    pub ticks: usize,
+    /// Seconds of the flood phase.
+    #[arg(long, default_value_t = 3.0)]
+    pub flood_seconds: f64,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// Runs a `runs` subcommand.
 pub fn run(cmd: &RunsCommand) -> anyhow::Result<()> {
     match cmd {
+        RunsCommand::Bench(args) => bench(args),
         RunsCommand::List { sel, json } => {
             let store = sel.store()?;
             let (runs, problems) = store.list(&sel.filter())?;
@@ -183,4 +202,193 @@ pub fn run(cmd: &RunsCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// A textured 640×480 JPEG (noise compresses badly: a worst case for the writer).
+fn bench_jpeg() -> anyhow::Result<Vec<u8>> {
+    let img = image::RgbImage::from_fn(640, 480, |x, y| {
+        let v = (x.wrapping_mul(2_654_435_761) ^ y.wrapping_mul(40_503)) >> 7;
+        image::Rgb([v as u8, (v >> 8) as u8, ((x + y) & 0xff) as u8])
+    });
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90).encode_image(&img)?;
+    Ok(out)
+}
+
+fn bench(args: &BenchArgs) -> anyhow::Result<()> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    use std::time::{Duration, Instant};
+
+    use zenoh::Wait as _;
+
+    use crate::bridge::SessionOptions;
+    use crate::camera::{Camera, CameraLayout, CameraSpec};
+    use crate::control::{MAX_ACTION, Tick};
+    use crate::protocol::{RunState, StageSourceKind};
+    use crate::record::recorder::{Record, Recorder, RecorderConfig, RunStart, TickRecord};
+    use crate::record::store::ModelInfo;
+    use crate::robot::joints::{BODY_JOINTS, HAND_JOINTS};
+
+    let dir = std::env::temp_dir().join(format!("stageact-runs-bench-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let store = RunStore::open(&dir)?;
+    let names = |p: &str, n: usize| (0..n).map(|i| format!("{p}{i}")).collect::<Vec<_>>();
+    let model = ModelInfo {
+        path: "bench".into(),
+        sha256: "0".repeat(64),
+        name: "bench".into(),
+        control_hz: 30.0,
+        chunk_size: 100,
+        stage_names: names("S", 5),
+        state_names: names("state_", 29),
+        action_names: names("action_", 32),
+    };
+    // A camera over Zenoh on loopback, as `serve` has it.
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let robot = SessionOptions::listen_on(&endpoint).open()?;
+    let console = SessionOptions::connect_to(&endpoint).open()?;
+    let camera = Camera::start(&CameraSpec::Zenoh("bench/camera".into()), CameraLayout::default(), Some(&console))?;
+    let jpeg = bench_jpeg()?;
+    let fps = Arc::new(AtomicU64::new(30));
+    let done = Arc::new(AtomicBool::new(false));
+    let publisher = {
+        let (fps, done, jpeg) = (Arc::clone(&fps), Arc::clone(&done), jpeg.clone());
+        let publisher = robot.declare_publisher("bench/camera").wait().map_err(|e| anyhow::anyhow!("{e}"))?;
+        std::thread::spawn(move || {
+            let mut id = 0u32;
+            while !done.load(Ordering::Relaxed) {
+                id += 1;
+                // The image server's 12-byte header: capture time (f64 LE), frame id (u32 LE).
+                let mut msg = crate::record::store::unix_now().to_le_bytes().to_vec();
+                msg.extend_from_slice(&id.to_le_bytes());
+                msg.extend_from_slice(&jpeg);
+                let _ = publisher.put(msg).wait();
+                std::thread::sleep(Duration::from_secs_f64(1.0 / fps.load(Ordering::Relaxed) as f64));
+            }
+        })
+    };
+    let recorder =
+        Recorder::start(RecorderConfig::new(store.clone(), model, "bench".into()), Some(Arc::clone(camera.feed())))?;
+    let tx = recorder.sender().context("the recorder's sender")?;
+    let epoch = Instant::now();
+    let epoch_unix = crate::record::store::unix_now();
+    let start = |id| {
+        Record::Start(Box::new(RunStart {
+            id,
+            stage_source: StageSourceKind::Operator,
+            sequence: None,
+            episode_seed: None,
+            epoch,
+            epoch_unix,
+        }))
+    };
+    let record = |n: u64| {
+        let tick = Tick {
+            tick: n,
+            t: epoch.elapsed().as_secs_f64(),
+            run: Some(1),
+            state: RunState::Running,
+            stage: Some(crate::stage::Stage::S2),
+            q: [0.1; BODY_JOINTS],
+            action: [0.2; MAX_ACTION],
+            action_len: 32,
+            velocity: [0.1, 0.0, 0.05],
+            inference_ms: 9.0,
+            lateness_ms: 0.2,
+        };
+        let mut state = [0.0f32; MAX_ACTION];
+        state[..29].fill(0.3);
+        Record::Tick(TickRecord {
+            tick,
+            state,
+            state_len: 29,
+            dq: [0.0; BODY_JOINTS],
+            tau: [0.0; BODY_JOINTS],
+            hand_q: [[0.0; HAND_JOINTS]; 2],
+        })
+    };
+    let dropped = || tx.status().map_or(0, |s| s.dropped);
+
+    // Paced: one tick per millisecond, frames at 30 fps; the cost the control thread pays.
+    std::thread::sleep(Duration::from_millis(300));
+    tx.send(start(1));
+    let mut cost_ns = Vec::with_capacity(args.ticks);
+    let d0 = dropped();
+    for n in 0..args.ticks as u64 {
+        let t = Instant::now();
+        tx.send(record(n));
+        cost_ns.push(t.elapsed().as_nanos() as f64);
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let paced_dropped = dropped() - d0;
+    tx.send(Record::Finish {
+        end: crate::protocol::RunEnd::Aborted { reason: "bench".into() },
+        outcome: None,
+        truth: None,
+    });
+
+    // Flood: ticks as fast as the queue takes them, frames as fast as the camera decodes.
+    fps.store(1000, Ordering::Relaxed);
+    tx.send(start(2));
+    let d1 = dropped();
+    let t0 = Instant::now();
+    let mut sent = 0u64;
+    while t0.elapsed().as_secs_f64() < args.flood_seconds {
+        tx.send(record(sent));
+        sent += 1;
+        if sent.is_multiple_of(64) {
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+    let flood_dropped = dropped() - d1;
+    tx.send(Record::Finish {
+        end: crate::protocol::RunEnd::Aborted { reason: "bench".into() },
+        outcome: None,
+        truth: None,
+    });
+    let flood_s = t0.elapsed().as_secs_f64();
+    done.store(true, Ordering::Relaxed);
+    drop(tx);
+    drop(recorder); // drains the queue and closes the run
+    let wall = t0.elapsed().as_secs_f64();
+    let _ = publisher.join();
+    let s2 = store.summary(2)?;
+    let bytes = s2.recording.bytes as f64;
+    let frames = s2.recording.messages.get(crate::record::schema::topic::CAMERA).copied().unwrap_or(0);
+    let ticks_written = s2.recording.messages.get(crate::record::schema::topic::TIMING).copied().unwrap_or(0);
+    cost_ns.sort_by(f64::total_cmp);
+    let pct = |p: f64| cost_ns[((cost_ns.len() as f64 * p) as usize).min(cost_ns.len() - 1)] / 1e3;
+    let out = serde_json::json!({
+        "paced": {"ticks": args.ticks, "send_us_p50": pct(0.5), "send_us_p99": pct(0.99), "send_us_max": pct(1.0), "dropped": paced_dropped},
+        "flood": {"seconds": flood_s, "wall_s": wall, "ticks_sent": sent, "ticks_written": ticks_written, "dropped": flood_dropped,
+                   "frames_written": frames, "frame_bytes": jpeg.len(), "bytes": bytes, "mb_per_s": bytes / wall / 1e6,
+                   "ticks_per_s": ticks_written as f64 / wall, "frames_per_s": frames as f64 / wall},
+    });
+    let _ = std::fs::remove_dir_all(&dir);
+    if args.json {
+        println!("{out}");
+    } else {
+        let p = &out["paced"];
+        let f = &out["flood"];
+        println!("recorder bench ({} paced ticks, {:.1} s flood)", args.ticks, flood_s);
+        println!(
+            "  control-thread cost per tick (build + try_send): p50 {:.2} us, p99 {:.2} us, max {:.1} us; dropped {}",
+            p["send_us_p50"].as_f64().unwrap_or(0.0),
+            p["send_us_p99"].as_f64().unwrap_or(0.0),
+            p["send_us_max"].as_f64().unwrap_or(0.0),
+            p["dropped"]
+        );
+        println!(
+            "  sustained: {:.0} ticks/s + {:.0} frames/s ({} B JPEG) = {:.1} MB/s to disk; {} of {} ticks dropped at the queue",
+            f["ticks_per_s"].as_f64().unwrap_or(0.0),
+            f["frames_per_s"].as_f64().unwrap_or(0.0),
+            jpeg.len(),
+            f["mb_per_s"].as_f64().unwrap_or(0.0),
+            f["dropped"],
+            sent
+        );
+    }
+    Ok(())
 }
