@@ -13,7 +13,7 @@ use std::collections::BTreeMap;
 use std::fs;
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{Receiver, SyncSender, TryRecvError, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -355,11 +355,23 @@ fn unix_ns(unix: f64) -> u64 {
 
 impl Worker {
     fn run(mut self) {
-        loop {
-            match self.rx.recv_timeout(Duration::from_millis(5)) {
-                Ok(r) => self.handle(r),
-                Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => break,
+        // Poll every 5 ms rather than block on the channel: a blocked receiver makes every
+        // `try_send` on the control thread wake it (a syscall, and on a busy machine the woken
+        // recorder can take the sender's core mid-tick). Polling keeps the send a plain enqueue.
+        'outer: loop {
+            std::thread::sleep(Duration::from_millis(5));
+            // Camera frames are polled between batches, so a burst of records cannot starve them.
+            let mut batch = 0;
+            loop {
+                match self.rx.try_recv() {
+                    Ok(r) => self.handle(r),
+                    Err(TryRecvError::Empty) => break,
+                    Err(TryRecvError::Disconnected) => break 'outer,
+                }
+                batch += 1;
+                if batch % 64 == 0 {
+                    self.poll_camera();
+                }
             }
             self.poll_camera();
             self.maybe_flush();
