@@ -55,10 +55,13 @@ fn serve(data: &Path) -> Server {
         }
     }
     // Keep draining stdout so the child never blocks on a full pipe.
-    std::thread::spawn(move || {
-        let mut sink = Vec::new();
-        let _ = out.read_to_end(&mut sink);
-    });
+    std::thread::Builder::new()
+        .name("serve-stdout".into())
+        .spawn(move || {
+            let mut sink = Vec::new();
+            let _ = out.read_to_end(&mut sink);
+        })
+        .unwrap();
     Server { child, addr: addr.unwrap(), lines }
 }
 

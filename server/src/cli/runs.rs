@@ -256,7 +256,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     let publisher = {
         let (fps, done, jpeg) = (Arc::clone(&fps), Arc::clone(&done), jpeg.clone());
         let publisher = robot.declare_publisher("bench/camera").wait().map_err(|e| anyhow::anyhow!("{e}"))?;
-        std::thread::spawn(move || {
+        std::thread::Builder::new().name("bench-camera".into()).spawn(move || {
             let mut id = 0u32;
             while !done.load(Ordering::Relaxed) {
                 id += 1;
@@ -265,9 +265,9 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
                 msg.extend_from_slice(&id.to_le_bytes());
                 msg.extend_from_slice(&jpeg);
                 let _ = publisher.put(msg).wait();
-                std::thread::sleep(Duration::from_secs_f64(1.0 / fps.load(Ordering::Relaxed) as f64));
+                std::thread::sleep(Duration::from_micros(1_000_000 / fps.load(Ordering::Relaxed).max(1)));
             }
-        })
+        })?
     };
     let recorder =
         Recorder::start(RecorderConfig::new(store.clone(), model, "bench".into()), Some(Arc::clone(camera.feed())))?;

@@ -102,8 +102,10 @@ pub struct TickRecord {
     pub hand_q: [[f32; HAND_JOINTS]; 2],
 }
 
-/// What the loop sends.
+/// What the loop sends. `Tick` is large (~1 kB) on purpose: boxing it would allocate on the
+/// control thread every tick; the queue's slots are preallocated at this size instead.
 #[derive(Debug)]
+#[allow(clippy::large_enum_variant)]
 pub enum Record {
     /// A run started.
     Start(Box<RunStart>),
