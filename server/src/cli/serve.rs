@@ -91,7 +91,7 @@ pub struct ServeArgs {
     /// camera_timeout, heartbeat_timeout, arming_timeout in ms).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Where runs are recorded: DIR/runs/<id>/run.mcap and summary.json (default:
+    /// Where runs are recorded: `DIR/runs/<id>/run.mcap` and `summary.json` (default:
     /// $STAGEACT_DATA_DIR, else ./stageact-data).
     #[arg(long, value_name = "DIR")]
     pub data_dir: Option<PathBuf>,
