@@ -5,6 +5,7 @@
 //! | --- | --- |
 //! | [`auth`] | the access token (header, `?token=`, or the cookie the page gets), constant-time comparison, the Origin check |
 //! | [`runs`] | run review: list with filters, one run, series, the frame at a time, MCAP download, edits, Tables I/II |
+//! | [`ui`] | the browser UI: the committed `static/` build, embedded in the binary |
 //! | [`ws`] | one task per WebSocket client: hello, 5 Hz status, ticks, events, camera frames (latest-wins), inputs with a rate limit |
 //!
 //! Everything the loop publishes reaches clients through bounded broadcast channels and a
@@ -13,6 +14,7 @@
 
 pub mod auth;
 pub mod runs;
+pub mod ui;
 pub mod ws;
 
 use std::net::SocketAddr;
@@ -116,7 +118,8 @@ pub fn forward_camera(feed: Arc<CameraFeed>) -> watch::Receiver<Option<Bytes>> {
 /// The router: every route but `/healthz` behind the token.
 pub fn router(state: Arc<AppState>) -> Router {
     let protected = Router::new()
-        .route("/", get(index))
+        .route("/", get(ui::index))
+        .route("/assets/{*path}", get(ui::asset))
         .route("/ws", get(ws::upgrade))
         .route("/api/status", get(api_status))
         .route("/api/model", get(api_model))
@@ -149,14 +152,6 @@ pub async fn serve_on(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     axum::serve(listener, router(state)).with_graceful_shutdown(shutdown).await
-}
-
-async fn index() -> Response {
-    (
-        [(header::CONTENT_TYPE, "text/plain; charset=utf-8")],
-        "StageACT Console\n\nWebSocket: /ws   REST: /api/status /api/model POST /api/commands /api/runs /api/tables   /metrics   /healthz\n",
-    )
-        .into_response()
 }
 
 /// The status as JSON, with `you` for `client`.

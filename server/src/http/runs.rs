@@ -166,7 +166,12 @@ pub fn series_json(d: &read::RunData, width: usize) -> serde_json::Value {
         "q": per(&d.joint_names, &|r| &r.q),
         "model_state": per(&d.state_names, &|r| &r.model_state),
         "action": per(&d.action_names, &|r| &r.action),
-        "events": d.events,
+        // Event times as seconds into the run, like `t` (recorded events count from server start).
+        "events": d.events.iter().map(|e| {
+            let mut v = serde_json::to_value(e).unwrap_or_default();
+            v["t"] = json!(e.t - d.events.iter().find(|e| e.kind == crate::protocol::EventKind::RunStarted).map_or(0.0, |s| s.t));
+            v
+        }).collect::<Vec<_>>(),
         "frames": d.frames.iter().map(|f| f.0).collect::<Vec<_>>(),
         "recovery_mode": d.recovery_mode,
     })

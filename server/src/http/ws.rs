@@ -90,6 +90,8 @@ async fn client(socket: WebSocket, state: Arc<AppState>, id: u64, name: String) 
             "image": {"height": c.image.height, "width": c.image.width},
         },
         "state_names": c.state_names,
+        // The names of `tick.q` (the 29 body joints in slot order).
+        "joint_names": crate::robot::joints::BODY.iter().map(|j| j.name).collect::<Vec<_>>(),
         "action_names": c.action_names,
         "stage_names": if c.stage_names.is_empty() { Stage::ALL.iter().map(|s| s.name().to_owned()).collect() } else { c.stage_names.clone() },
     });

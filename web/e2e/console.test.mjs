@@ -1,0 +1,177 @@
+// Browser tests: Debian's Chromium driven by playwright-core against a real `stageact serve` with
+// the built-in simulator. Run with `npm run browser-test` (scripts/check does, after the Rust
+// tests have built target/debug/stageact). Screenshots go to tests/artifacts/ — look at them.
+//
+// STAGEACT_BIN overrides the binary, CHROMIUM the browser (default /usr/bin/chromium).
+
+import { spawn } from "node:child_process";
+import { mkdirSync, mkdtempSync, rmSync, writeFileSync } from "node:fs";
+import { tmpdir } from "node:os";
+import { dirname, join, resolve } from "node:path";
+import { createInterface } from "node:readline";
+import { after, before, test } from "node:test";
+import assert from "node:assert/strict";
+import { fileURLToPath } from "node:url";
+import { chromium } from "playwright-core";
+
+const here = dirname(fileURLToPath(import.meta.url));
+const repo = resolve(here, "../..");
+const bin = process.env.STAGEACT_BIN ?? join(repo, "target/debug/stageact");
+const artifacts = join(repo, "tests/artifacts");
+const TOKEN = "browser-test-token-0123456789";
+
+let server;
+let base;
+let browser;
+let data;
+
+function startServer() {
+  data = mkdtempSync(join(tmpdir(), "stageact-browser-"));
+  // Generous stream timeouts: a debug build on two loaded cores renders the camera slowly.
+  const cfg = join(data, "console.toml");
+  writeFileSync(cfg, "[safety]\ncamera_timeout = 1500\nstate_timeout = 1000\nheartbeat_timeout = 3000\n");
+  server = spawn(bin, ["serve", "--bind", "127.0.0.1:0", "--token", TOKEN, "--data-dir", data, "--config", cfg, "--duration", "600"], {
+    stdio: ["ignore", "pipe", "inherit"],
+  });
+  return new Promise((ok, fail) => {
+    const timer = setTimeout(() => fail(new Error("stageact serve printed no URL in 60 s")), 60000);
+    server.on("exit", (code) => fail(new Error(`stageact serve exited with ${code}`)));
+    createInterface({ input: server.stdout }).on("line", (line) => {
+      const m = line.match(/StageACT console: (http:\/\/[^/]+)\//);
+      if (m) {
+        clearTimeout(timer);
+        ok(m[1]);
+      }
+    });
+  });
+}
+
+before(async () => {
+  mkdirSync(artifacts, { recursive: true });
+  base = await startServer();
+  browser = await chromium.launch({
+    executablePath: process.env.CHROMIUM ?? "/usr/bin/chromium",
+    headless: true,
+    args: ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update", "--no-first-run"],
+  });
+});
+
+after(async () => {
+  await browser?.close();
+  server?.kill("SIGTERM");
+  await new Promise((r) => setTimeout(r, 500));
+  server?.kill("SIGKILL");
+  if (data) rmSync(data, { recursive: true, force: true });
+});
+
+async function open(name) {
+  const context = await browser.newContext({ viewport: { width: 1600, height: 1000 } });
+  const page = await context.newPage();
+  const errors = [];
+  page.on("pageerror", (e) => errors.push(e.message));
+  await page.goto(`${base}/?token=${TOKEN}&name=${name}`);
+  await page.waitForSelector("#link.live", { timeout: 20000 });
+  return { context, page, errors };
+}
+
+const frameId = (page) => page.$eval("#camera", (c) => Number(c.dataset.frame ?? "-1"));
+
+test("live supervision, prompting, lease, abort, then review", { timeout: 240000 }, async () => {
+  const a = await open("alice");
+  const { page } = a;
+
+  // Camera frames keep arriving.
+  await page.waitForFunction(() => Number(document.querySelector("#camera")?.dataset.frame ?? "-1") >= 0, null, { timeout: 20000 });
+  const f0 = await frameId(page);
+  await page.waitForTimeout(2000);
+  const f1 = await frameId(page);
+  assert.ok(f1 > f0 + 5, `camera frames in 2 s: ${f0} → ${f1}`);
+
+  // Take the lease, start an operator-prompted run.
+  await page.click("#take");
+  await page.waitForFunction(() => document.querySelector("#control")?.textContent?.includes("you (alice) hold control"));
+  await page.selectOption("#preset", "operator");
+  await page.click("#start");
+  await page.waitForFunction(() => document.querySelector("#run-state")?.textContent?.startsWith("RUNNING"), null, { timeout: 20000 });
+
+  // Pressing 4 prompts S4; the stage bar shows it.
+  await page.keyboard.press("4");
+  await page.waitForSelector('button.stage.current[data-stage="S4"]', { timeout: 3000 });
+
+  // A second browser sees alice as the holder and cannot prompt.
+  const b = await open("bob");
+  await b.page.waitForFunction(() => document.querySelector("#control")?.textContent === "control: alice", null, { timeout: 5000 });
+  assert.equal(await b.page.$eval('button.stage[data-stage="S2"]', (x) => x.disabled), true, "bob's stage buttons are disabled");
+  await b.page.keyboard.press("2");
+  await b.page.waitForFunction(() => document.querySelector("#live-error")?.textContent?.includes("alice holds control"), null, { timeout: 3000 });
+  await page.waitForTimeout(500);
+  assert.ok(await page.$('button.stage.current[data-stage="S4"]'), "still S4 after bob's refused prompt");
+
+  // Main-thread work with the camera at ~30 fps and telemetry at 30 Hz, over 5 s.
+  const perf = await page.evaluate(async () => {
+    const s = window.stageact;
+    const long = [];
+    const obs = new PerformanceObserver((l) => long.push(...l.getEntries().map((e) => e.duration)));
+    obs.observe({ type: "longtask", buffered: false });
+    const h0 = s.conn.handlerMs, m0 = s.conn.messages, d0 = s.live.drawMs, fr0 = s.live.framesDrawn, t0 = performance.now();
+    await new Promise((r) => setTimeout(r, 5000));
+    obs.disconnect();
+    const secs = (performance.now() - t0) / 1000;
+    return {
+      seconds: secs,
+      messagesPerS: (s.conn.messages - m0) / secs,
+      handlerMsPerS: (s.conn.handlerMs - h0) / secs,
+      drawMsPerS: (s.live.drawMs - d0) / secs,
+      framesDrawnPerS: (s.live.framesDrawn - fr0) / secs,
+      longTasks: long.length,
+      longTaskMs: long.reduce((x, y) => x + y, 0),
+    };
+  });
+  console.log(`main-thread work: ${JSON.stringify(perf)}`);
+  writeFileSync(join(artifacts, "main-thread.json"), JSON.stringify(perf, null, 2));
+  assert.ok(perf.messagesPerS > 20, `messages per second: ${perf.messagesPerS}`);
+  // Budget: our handlers and drawing take under 10 % of the main thread.
+  assert.ok(perf.handlerMsPerS + perf.drawMsPerS < 100, `main-thread ms per second: ${perf.handlerMsPerS + perf.drawMsPerS}`);
+
+  await page.screenshot({ path: join(artifacts, "live.png") });
+
+  // Esc aborts; the state shows it within a second.
+  const t0 = Date.now();
+  await page.keyboard.press("Escape");
+  await page.waitForFunction(() => /FINISHED.*aborted/.test(document.querySelector("#run-state")?.textContent ?? ""), null, { timeout: 1000 });
+  console.log(`Esc → aborted shown in ${Date.now() - t0} ms`);
+
+  // Mark the outcome, then review: the run is in the list and the viewer scrubs to a frame.
+  await page.waitForSelector("#outcome:not([hidden])");
+  await page.selectOption("#failed-stage", "S4");
+  await page.click("#mark-failed");
+  await page.waitForTimeout(1500); // the recorder closes the run and writes the summary
+  await page.goto(`${base}/?token=${TOKEN}&name=alice#/runs`);
+  await page.waitForSelector('#runs-table tr.run[data-id="1"]', { timeout: 10000 });
+  const row = await page.$eval('#runs-table tr.run[data-id="1"]', (r) => r.textContent);
+  assert.match(row, /failed/);
+  await page.click('#runs-table tr.run[data-id="1"]');
+  await page.waitForSelector("#scrub");
+  await page.$eval("#scrub", (s) => {
+    s.value = "1.5";
+    s.dispatchEvent(new Event("input"));
+  });
+  await page.waitForFunction(() => Math.abs(Number(document.querySelector("#run-frame")?.dataset.t ?? "-9") - 1.5) < 0.2, null, { timeout: 10000 });
+  const loaded = await page.$eval("#run-frame", (img) => img.complete && img.naturalWidth);
+  assert.equal(loaded, 640, "the scrubbed frame decodes to 640 px wide");
+  assert.match(await page.$eval("#scrub-time", (x) => x.textContent), /1\.50 s/);
+  await page.waitForTimeout(300);
+  await page.screenshot({ path: join(artifacts, "run-viewer.png"), fullPage: true });
+
+  // Evaluation tables for the run.
+  await page.goto(`${base}/?token=${TOKEN}&name=alice#/eval`);
+  await page.waitForSelector("#table-two tr td", { timeout: 10000 });
+  const two = await page.$eval("#table-two", (t) => t.textContent);
+  assert.match(two, /1\/1/);
+  await page.screenshot({ path: join(artifacts, "evaluation.png"), fullPage: true });
+
+  assert.deepEqual(a.errors, [], "no page errors");
+  assert.deepEqual(b.errors, [], "no page errors in the second browser");
+  await a.context.close();
+  await b.context.close();
+});

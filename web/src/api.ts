@@ -1,0 +1,92 @@
+// REST helpers for the review pages (the page's cookie, or ?token=, carries the token).
+
+import { token } from "./conn";
+
+function headers(): Record<string, string> {
+  const h: Record<string, string> = { "content-type": "application/json" };
+  const t = token();
+  if (t) h.authorization = `Bearer ${t}`;
+  return h;
+}
+
+export async function getJson<T>(path: string): Promise<T> {
+  const r = await fetch(path, { headers: headers() });
+  const body = (await r.json()) as unknown;
+  if (!r.ok) throw new Error(`${path}: ${(body as { error?: string }).error ?? r.status}`);
+  return body as T;
+}
+
+export async function patchJson<T>(path: string, value: unknown): Promise<T> {
+  const r = await fetch(path, { method: "PATCH", headers: headers(), body: JSON.stringify(value) });
+  const body = (await r.json()) as unknown;
+  if (!r.ok) throw new Error(`${path}: ${(body as { error?: string }).error ?? r.status}`);
+  return body as T;
+}
+
+/** A URL with the token appended when the page has one (for <img> and downloads). */
+export function withToken(path: string): string {
+  const t = token();
+  if (!t) return path;
+  return `${path}${path.includes("?") ? "&" : "?"}token=${encodeURIComponent(t)}`;
+}
+
+export interface StageResult {
+  entered: boolean;
+  succeeded: boolean;
+}
+
+export interface Percentiles {
+  p50: number;
+  p99: number;
+  max: number;
+}
+
+export interface RunMetrics {
+  success: boolean | null;
+  completion_s: number | null;
+  stages: StageResult[];
+  e_upper: number | null;
+  e_root: number | null;
+  inference_ms: Percentiles;
+  lateness_ms: Percentiles;
+  ticks: number;
+  frames: number;
+  frames_dropped: number;
+}
+
+export interface RunSummary {
+  id: number;
+  status: string;
+  started_at: string;
+  ended_at: string | null;
+  duration_s: number | null;
+  model: { name: string; path: string; sha256: string };
+  robot: string;
+  stage_source: string;
+  sequence: string[] | null;
+  episode_seed: number | null;
+  end: { result: string; reason?: string; success?: boolean; failed_stage?: string | null } | null;
+  outcome: { success: boolean; failed_stage: string | null; note: string; by: string } | null;
+  truth: Record<string, unknown> | null;
+  events?: { kind: string; t: number; stage: string | null; previous: string | null; source: string; detail: string }[];
+  metrics: RunMetrics | null;
+  tags: string[];
+  notes: string;
+  result?: string;
+  recording: { bytes: number; error: string | null; recovered: string | null; messages: Record<string, number> };
+}
+
+export interface Series {
+  ticks: number;
+  t: number[];
+  stage: (string | null)[];
+  state: (string | null)[];
+  lateness_ms: number[];
+  inference_ms: number[];
+  velocity: { vx: number[]; vy: number[]; yaw_rate: number[] };
+  q: Record<string, (number | null)[]>;
+  model_state: Record<string, (number | null)[]>;
+  action: Record<string, (number | null)[]>;
+  events: { kind: string; t: number; stage: string | null; source: string; detail: string }[];
+  frames: number[];
+}

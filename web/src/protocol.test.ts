@@ -1,0 +1,68 @@
+import { describe, expect, it } from "vitest";
+import { ProtocolError, decodeCamera, parseSequence, parseServerMessage } from "./protocol";
+
+function cameraFrame(kind: number, id: number, t: number, jpeg: number[]): ArrayBuffer {
+  const buf = new ArrayBuffer(16 + jpeg.length);
+  const v = new DataView(buf);
+  v.setUint8(0, kind);
+  v.setUint32(4, id, true);
+  v.setFloat64(8, t, true);
+  new Uint8Array(buf, 16).set(jpeg);
+  return buf;
+}
+
+describe("decodeCamera", () => {
+  it("reads the frame id, capture time and JPEG after the 16-byte header", () => {
+    const f = decodeCamera(cameraFrame(1, 4242, 1765650000.25, [0xff, 0xd8, 1, 2, 0xff, 0xd9]));
+    expect(f.frameId).toBe(4242);
+    expect(f.captureTime).toBe(1765650000.25);
+    expect(Array.from(f.jpeg)).toEqual([0xff, 0xd8, 1, 2, 0xff, 0xd9]);
+  });
+
+  it("refuses another kind, a short frame, and a payload that is not a JPEG", () => {
+    expect(() => decodeCamera(cameraFrame(2, 1, 0, [0xff, 0xd8]))).toThrow(/expected kind 1.*found 2/);
+    expect(() => decodeCamera(new ArrayBuffer(10))).toThrow(/at least 18 bytes, found 10/);
+    expect(() => decodeCamera(cameraFrame(1, 1, 0, [0x89, 0x50, 0x4e]))).toThrow(/not a JPEG/);
+  });
+});
+
+describe("parseServerMessage", () => {
+  it("accepts a tick as the server sends it", () => {
+    const m = parseServerMessage(
+      JSON.stringify({
+        type: "tick", tick: 9, t: 0.3, run: 1, state: "running", stage: "S2", q: [0, 1], action: [0.5],
+        velocity: [0.1, 0, 0], inference_ms: 8.5, lateness_ms: 0.2,
+      }),
+    );
+    expect(m.type).toBe("tick");
+    if (m.type === "tick") expect(m.stage).toBe("S2");
+  });
+
+  it("names the field that is wrong", () => {
+    const bad = { type: "tick", tick: 1, t: 0, state: "running", q: [0], action: [], velocity: [0, 0] };
+    expect(() => parseServerMessage(JSON.stringify(bad))).toThrow(/tick.velocity: expected 3 numbers/);
+    expect(() => parseServerMessage("{nope")).toThrow(ProtocolError);
+    expect(() => parseServerMessage('{"type": "mystery"}')).toThrow(/unknown message type "mystery"/);
+    expect(() => parseServerMessage("[1]")).toThrow(/JSON object/);
+  });
+
+  it("accepts events, statuses, hello and errors", () => {
+    expect(parseServerMessage('{"type":"event","kind":"stage_change","t":1,"tick":3,"stage":"S4","previous":"S2","source":"operator:a","detail":""}').type).toBe("event");
+    expect(parseServerMessage('{"type":"status","control":{"holder":null,"you":false},"loop":{},"streams":{},"run":null}').type).toBe("status");
+    expect(parseServerMessage('{"type":"hello","stage_names":["S1"],"state_names":[],"action_names":[]}').type).toBe("hello");
+    expect(parseServerMessage('{"type":"error","message":"no"}').type).toBe("error");
+  });
+});
+
+describe("parseSequence", () => {
+  it("reads stage lists in the forms operators type", () => {
+    expect(parseSequence("S1 S4 S5")).toEqual(["S1", "S4", "S5"]);
+    expect(parseSequence("s1, s4,s5")).toEqual(["S1", "S4", "S5"]);
+    expect(parseSequence("S1→S4→S5")).toEqual(["S1", "S4", "S5"]);
+  });
+
+  it("names the entry that is not a stage", () => {
+    expect(() => parseSequence("S1 S6")).toThrow(/"S6" is not a stage/);
+    expect(() => parseSequence("  ")).toThrow(/expected stages/);
+  });
+});

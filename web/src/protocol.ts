@@ -1,0 +1,182 @@
+// The v1 console protocol as the page speaks it (DESIGN §10): server messages are JSON text frames
+// tagged by `type`; camera frames are binary (byte 0 = 1, bytes 1–3 zero, u32 LE frame id at 4,
+// f64 LE capture time at 8, then the JPEG). Decoding checks shapes and says what was wrong.
+
+export const STAGES = ["S1", "S2", "S3", "S4", "S5"] as const;
+export type Stage = (typeof STAGES)[number];
+export type RunState = "idle" | "arming" | "running" | "paused" | "finished" | "releasing";
+
+export interface Hello {
+  type: "hello";
+  server: { name: string; version: string };
+  client_id: number;
+  name: string;
+  role: "controller" | "viewer";
+  robot: string;
+  model: { path: string; control_hz: number; chunk_size: number; [k: string]: unknown };
+  state_names: string[];
+  action_names: string[];
+  stage_names: string[];
+  /** The names of `tick.q` (body joints in slot order). */
+  joint_names: string[];
+  [k: string]: unknown;
+}
+
+export interface RunEnd {
+  result: "marked" | "aborted" | "faulted";
+  success?: boolean;
+  failed_stage?: Stage | null;
+  reason?: string;
+}
+
+export interface RunStatus {
+  id: number;
+  state: RunState;
+  stage: Stage;
+  elapsed_s: number;
+  stage_source: string;
+  end: RunEnd | null;
+  outcome: { success: boolean; failed_stage: Stage | null; note: string; by: string } | null;
+  episode_seed: number | null;
+  truth: Record<string, unknown> | null;
+}
+
+export interface Status {
+  type: "status";
+  run: RunStatus | null;
+  control: { holder: { id: number; name: string } | null; you: boolean };
+  viewers: number;
+  loop: {
+    hz: number;
+    ticks: number;
+    overruns: number;
+    tick_p99_ms: number;
+    inference_ms: number;
+    starved: number;
+    [k: string]: unknown;
+  };
+  streams: { lowstate_age_ms: number | null; camera_age_ms: number | null; arm_phase: string; arm_weight: number };
+  recorder: { recording: number | null; error: string | null; dropped: number; bytes: number } | null;
+  [k: string]: unknown;
+}
+
+export interface Tick {
+  type: "tick";
+  tick: number;
+  t: number;
+  run: number | null;
+  state: RunState;
+  stage: Stage | null;
+  q: number[];
+  action: number[];
+  velocity: [number, number, number];
+  inference_ms: number;
+  lateness_ms: number;
+}
+
+export interface ServerEvent {
+  type: "event";
+  kind: string;
+  t: number;
+  tick: number;
+  run: number | null;
+  stage: Stage | null;
+  previous: Stage | null;
+  source: string;
+  detail: string;
+}
+
+export interface ErrorMessage {
+  type: "error";
+  message: string;
+}
+
+export type ServerMessage = Hello | Status | Tick | ServerEvent | ErrorMessage;
+
+export class ProtocolError extends Error {}
+
+function need(cond: boolean, what: string): void {
+  if (!cond) throw new ProtocolError(what);
+}
+
+const isNum = (v: unknown): v is number => typeof v === "number" && Number.isFinite(v);
+const isNumArray = (v: unknown): v is number[] => Array.isArray(v) && v.every((x) => typeof x === "number");
+
+/** Parses one JSON text frame; throws ProtocolError naming the field that is wrong. */
+export function parseServerMessage(text: string): ServerMessage {
+  let v: unknown;
+  try {
+    v = JSON.parse(text);
+  } catch (e) {
+    throw new ProtocolError(`not JSON: ${(e as Error).message}`);
+  }
+  need(typeof v === "object" && v !== null && !Array.isArray(v), "expected a JSON object");
+  const m = v as Record<string, unknown>;
+  switch (m.type) {
+    case "tick":
+      need(isNum(m.tick), "tick.tick: expected a number");
+      need(isNum(m.t), "tick.t: expected a number");
+      need(isNumArray(m.q), "tick.q: expected an array of numbers");
+      need(isNumArray(m.action), "tick.action: expected an array of numbers");
+      need(isNumArray(m.velocity) && (m.velocity as number[]).length === 3, "tick.velocity: expected 3 numbers");
+      need(typeof m.state === "string", "tick.state: expected a string");
+      return m as unknown as Tick;
+    case "status":
+      need(typeof m.control === "object" && m.control !== null, "status.control: expected an object");
+      need(typeof m.loop === "object" && m.loop !== null, "status.loop: expected an object");
+      need(typeof m.streams === "object" && m.streams !== null, "status.streams: expected an object");
+      return m as unknown as Status;
+    case "event":
+      need(typeof m.kind === "string", "event.kind: expected a string");
+      need(isNum(m.t), "event.t: expected a number");
+      return m as unknown as ServerEvent;
+    case "hello":
+      need(Array.isArray(m.stage_names), "hello.stage_names: expected an array");
+      need(Array.isArray(m.state_names) && Array.isArray(m.action_names), "hello: expected state_names and action_names");
+      return m as unknown as Hello;
+    case "error":
+      need(typeof m.message === "string", "error.message: expected a string");
+      return m as unknown as ErrorMessage;
+    default:
+      throw new ProtocolError(`unknown message type ${JSON.stringify(m.type)}`);
+  }
+}
+
+export interface CameraFrame {
+  frameId: number;
+  captureTime: number;
+  jpeg: Uint8Array;
+}
+
+export const CAMERA_KIND = 1;
+export const CAMERA_HEADER = 16;
+
+/** Decodes a binary camera frame; throws ProtocolError for another kind or a short frame. */
+export function decodeCamera(buf: ArrayBuffer): CameraFrame {
+  need(buf.byteLength >= CAMERA_HEADER + 2, `camera frame: expected at least ${CAMERA_HEADER + 2} bytes, found ${buf.byteLength}`);
+  const view = new DataView(buf);
+  const kind = view.getUint8(0);
+  need(kind === CAMERA_KIND, `binary frame: expected kind ${CAMERA_KIND} (camera JPEG), found ${kind}`);
+  const jpeg = new Uint8Array(buf, CAMERA_HEADER);
+  need(jpeg[0] === 0xff && jpeg[1] === 0xd8, "camera frame: the payload is not a JPEG (no FF D8)");
+  return { frameId: view.getUint32(4, true), captureTime: view.getFloat64(8, true), jpeg };
+}
+
+/** Client messages (a subset of fields; the server checks the rest). */
+export type ClientMessage =
+  | { type: "acquire_control" | "release_control" | "take_control" | "heartbeat" }
+  | { type: "next_stage" | "pause" | "resume" | "abort" | "release" }
+  | { type: "prompt_stage"; stage: Stage }
+  | { type: "start"; stage_source: string; sequence?: Stage[]; stage?: Stage; advance?: "operator" | "oracle" }
+  | { type: "mark_outcome"; success: boolean; failed_stage: Stage | null; note: string };
+
+/** Parses "S1, S4 S5" into stages; throws naming the bad entry. */
+export function parseSequence(text: string): Stage[] {
+  const parts = text.split(/[\s,→>-]+/).filter((p) => p.length > 0);
+  need(parts.length > 0, "sequence: expected stages like S1 S4 S5");
+  return parts.map((p) => {
+    const s = p.toUpperCase();
+    need((STAGES as readonly string[]).includes(s), `sequence: ${JSON.stringify(p)} is not a stage (S1…S5)`);
+    return s as Stage;
+  });
+}
