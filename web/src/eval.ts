@@ -3,6 +3,7 @@
 
 import { RunSummary, getJson } from "./api";
 import { STAGES } from "./protocol";
+import { el, fmt } from "./dom";
 
 interface TableOneRow {
   label: string;
@@ -22,14 +23,7 @@ interface Tables {
   markdown: string;
 }
 
-function el<K extends keyof HTMLElementTagNameMap>(tag: K, attrs: Record<string, string> = {}, text = ""): HTMLElementTagNameMap[K] {
-  const e = document.createElement(tag);
-  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
-  if (text) e.textContent = text;
-  return e;
-}
 
-const fmt = (v: number | null, digits = 1) => (v === null ? "—" : v.toFixed(digits));
 
 export class EvalPage {
   constructor(private readonly root: HTMLElement) {}

@@ -7,6 +7,7 @@ import uPlot from "uplot";
 import { Connection, LinkState } from "./conn";
 import { RateMeter, SeriesRing } from "./ring";
 import { CameraFrame, ClientMessage, STAGES, ServerEvent, ServerMessage, Stage, Tick, parseSequence } from "./protocol";
+import { el } from "./dom";
 
 const STAGE_TEXT: Record<Stage, string> = {
   S1: "search for the handle",
@@ -19,12 +20,6 @@ const STAGE_TEXT: Record<Stage, string> = {
 /** Seconds of history the plots keep. */
 const WINDOW_S = 20;
 
-function el<K extends keyof HTMLElementTagNameMap>(tag: K, attrs: Record<string, string> = {}, text = ""): HTMLElementTagNameMap[K] {
-  const e = document.createElement(tag);
-  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
-  if (text) e.textContent = text;
-  return e;
-}
 
 export class LivePage {
   visible = true;

@@ -6,17 +6,11 @@
 import uPlot from "uplot";
 import { RunSummary, Series, getJson, patchJson, withToken } from "./api";
 import { STAGES } from "./protocol";
+import { el, fmt } from "./dom";
 
 const STAGE_COLOURS: Record<string, string> = { S1: "#5c6bc0", S2: "#26a69a", S3: "#ffa726", S4: "#ef5350", S5: "#8d6e63" };
 
-function el<K extends keyof HTMLElementTagNameMap>(tag: K, attrs: Record<string, string> = {}, text = ""): HTMLElementTagNameMap[K] {
-  const e = document.createElement(tag);
-  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
-  if (text) e.textContent = text;
-  return e;
-}
 
-const fmt = (v: number | null | undefined, digits = 1) => (v === null || v === undefined ? "—" : v.toFixed(digits));
 
 export function stageLadder(s: RunSummary): string {
   if (!s.metrics) return "";
