@@ -142,7 +142,42 @@ fn a_run_cut_off_by_sigkill_is_listed_as_interrupted_and_readable_after_restart(
     assert!(!d.frames.is_empty());
     assert!(d.events.iter().any(|e| e.kind == stageact_server::protocol::EventKind::RunStarted));
     assert!(s["metrics"]["ticks"].as_u64().unwrap() > 0, "{s}");
-    // The next run continues the numbering.
     let (_, status) = request(server.addr, "GET", "/api/status", "");
     assert!(status["run"].is_null(), "{status}");
+    drop(server);
+
+    // The same run from the command line.
+    let runs = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_stageact"))
+            .arg("runs")
+            .args(args)
+            .arg("--data-dir")
+            .arg(&data)
+            .output()
+            .unwrap();
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (ok, list, err) = runs(&["list"]);
+    assert!(ok, "{err}");
+    assert!(list.lines().any(|l| l.starts_with(&format!("| {id} |")) && l.contains("interrupted")), "{list}");
+    let (ok, show, err) = runs(&["show", &id.to_string()]);
+    assert!(ok, "{err}");
+    assert_eq!(serde_json::from_str::<Value>(&show).unwrap()["status"], "interrupted");
+    let (ok, table, err) = runs(&["table"]);
+    assert!(ok, "{err}");
+    assert!(table.contains("| Policy | Runs | SR |") && table.contains("| S1 |"), "{table}");
+    let reference = data.join("reference.json");
+    let (ok, said, err) =
+        runs(&["reference", "--runs", &id.to_string(), "--samples", "50", "--out", reference.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(said.contains("1 demonstrations, 50 samples"), "{said}");
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&reference).unwrap()).unwrap();
+    assert_eq!(r["state"].as_array().unwrap().len(), 50);
+    assert_eq!(r["state_names"].as_array().unwrap().len(), 29);
+    let (ok, _, err) = runs(&["show", "../1"]);
+    assert!(!ok && err.contains("run id \"../1\""), "{err}");
 }
