@@ -123,6 +123,18 @@ impl CameraFeed {
         }
     }
 
+    /// A feed filled in-process (the lockstep simulator renders straight into it).
+    pub fn local(name: &str) -> Arc<CameraFeed> {
+        Arc::new(CameraFeed::new(name.to_owned()))
+    }
+
+    /// Publishes an already decoded frame as the newest (in-process sources).
+    pub fn publish(&self, frame: Arc<CameraFrame>) {
+        self.counters.received.fetch_add(1, Ordering::Relaxed);
+        self.counters.decoded.fetch_add(1, Ordering::Relaxed);
+        drop(lock(&self.latest).replace(frame));
+    }
+
     /// What the source is, e.g. `zmq tcp://192.168.123.164:5555`.
     pub fn name(&self) -> &str {
         &self.name

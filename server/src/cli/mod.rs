@@ -4,6 +4,8 @@
 //! module and returns `anyhow::Result`, reported once by `main` with `{:#}`.
 
 pub mod bridge;
+#[cfg(feature = "sim")]
+pub mod eval;
 pub mod model;
 pub mod runs;
 pub mod serve;
@@ -40,6 +42,11 @@ pub enum Command {
     /// headless episodes with the scripted expert (`stageact sim episodes`).
     #[cfg(feature = "sim")]
     Sim(sim::SimArgs),
+    /// Evaluate a model headless: N seeded simulator episodes in lockstep through the console's
+    /// control loop, with the oracle (or a constant, random or sequence stage source), and the
+    /// paper's tables.
+    #[cfg(feature = "sim")]
+    Eval(Box<eval::EvalArgs>),
 }
 
 /// Runs the parsed command line.
@@ -51,5 +58,7 @@ pub fn run(cli: &Cli) -> anyhow::Result<()> {
         Command::Runs(cmd) => runs::run(cmd),
         #[cfg(feature = "sim")]
         Command::Sim(args) => sim::run(args),
+        #[cfg(feature = "sim")]
+        Command::Eval(args) => eval::run(args),
     }
 }

@@ -182,6 +182,18 @@ impl Inference {
         true
     }
 
+    /// Lockstep: waits (up to `timeout`) until the inference in progress has finished.
+    pub fn wait(&self, timeout: Duration) -> bool {
+        let end = Instant::now() + timeout;
+        while self.busy() {
+            if Instant::now() > end {
+                return false;
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        true
+    }
+
     /// The newest finished inference, once.
     pub fn poll(&mut self) -> Option<&Outcome> {
         let mut slot = lock(&self.shared.outcome);

@@ -345,6 +345,8 @@ struct ActiveRun {
 }
 
 struct Loop {
+    /// Driven by [`Lockstep`]: wait for a requested chunk instead of acting without it.
+    lockstep: bool,
     cfg: LoopConfig,
     robot: Arc<dyn Robot>,
     camera: Option<Arc<CameraFeed>>,
@@ -382,6 +384,95 @@ pub fn start(
     camera: Option<Arc<CameraFeed>>,
     sim: Option<BoxedSimHooks>,
 ) -> Result<ControlHandle, String> {
+    let (mut l, tx, outputs) = build(cfg, policy, Arc::clone(&robot), camera, sim, false)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let thread = {
+        let stop = Arc::clone(&stop);
+        std::thread::Builder::new()
+            .name("control".into())
+            .spawn(move || l.run_realtime(&stop))
+            .map_err(|e| format!("starting the control thread: {e}"))?
+    };
+    Ok(ControlHandle { tx, robot, outputs, stop, thread: Some(thread) })
+}
+
+/// The control loop driven tick by tick on the caller's thread, on a virtual clock: each
+/// [`step`](Lockstep::step) is one control period later, and a chunk the scheduler asks for is
+/// computed before the tick goes on (so the run does not depend on how fast the machine is).
+/// For `stageact eval` and tests; the loop's logic — stage sources, scheduler, safety filter,
+/// watchdogs, events — is the same code the real-time thread runs. There is no operator, so the
+/// heartbeat watchdog is kept satisfied.
+pub struct Lockstep {
+    l: Loop,
+    now: Instant,
+    period: Duration,
+}
+
+impl std::fmt::Debug for Lockstep {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Lockstep").field("tick", &self.l.tick).finish_non_exhaustive()
+    }
+}
+
+/// The client id lockstep messages come from.
+pub const LOCKSTEP_CLIENT: ClientId = u64::MAX;
+
+/// Builds a [`Lockstep`] loop.
+pub fn lockstep(
+    cfg: LoopConfig,
+    policy: Policy,
+    robot: Arc<dyn Robot>,
+    camera: Option<Arc<CameraFeed>>,
+    sim: Option<BoxedSimHooks>,
+) -> Result<Lockstep, String> {
+    let period = Duration::try_from_secs_f64(1.0 / cfg.hz).map_err(|e| format!("control rate: {e}"))?;
+    let (mut l, _tx, outputs) = build(cfg, policy, robot, camera, sim, true)?;
+    l.holder = Some((LOCKSTEP_CLIENT, "eval".into()));
+    Ok(Lockstep { l, now: outputs.epoch, period })
+}
+
+impl Lockstep {
+    /// One control tick, one period after the last.
+    pub fn step(&mut self) {
+        self.now += self.period;
+        self.l.heartbeat = self.now;
+        self.l.step(self.now, 0.0);
+    }
+
+    /// A client message from the driver (which holds the lease).
+    pub fn message(&mut self, msg: ClientMessage) -> Result<(), String> {
+        let now = self.now;
+        self.l.message(now, LOCKSTEP_CLIENT, "eval", msg)
+    }
+
+    /// The status now.
+    pub fn status(&mut self) -> Status {
+        let camera_age = self.l.camera.as_ref().and_then(|c| c.age());
+        self.l.publish_status(self.now, camera_age);
+        status(&self.l.outputs)
+    }
+
+    /// The outputs (subscribe to ticks and events before stepping).
+    pub fn outputs(&self) -> &Arc<Outputs> {
+        &self.l.outputs
+    }
+
+    /// Virtual seconds since the loop's epoch.
+    pub fn time(&self) -> f64 {
+        self.l.t(self.now)
+    }
+}
+
+type Built = (Loop, SyncSender<Input>, Arc<Outputs>);
+
+fn build(
+    cfg: LoopConfig,
+    policy: Policy,
+    robot: Arc<dyn Robot>,
+    camera: Option<Arc<CameraFeed>>,
+    sim: Option<BoxedSimHooks>,
+    lockstep: bool,
+) -> Result<Built, String> {
     cfg.safety.validate()?;
     if !(cfg.hz > 0.0 && cfg.hz <= 1000.0) {
         return Err(format!("control rate: expected 0 < Hz ≤ 1000, found {}", cfg.hz));
@@ -410,13 +501,13 @@ pub fn start(
         epoch: Instant::now(),
         epoch_unix: crate::record::store::unix_now(),
     });
-    let stop = Arc::new(AtomicBool::new(false));
     let first_run_id = cfg.first_run_id.max(1);
-    let mut l = Loop {
+    let l = Loop {
+        lockstep,
         safety: SafetyFilter::new(cfg.safety, Command::default()),
         health: LoopHealth { hz: cfg.hz, ..LoopHealth::default() },
         cfg,
-        robot: Arc::clone(&robot),
+        robot,
         camera,
         sim,
         outputs: Arc::clone(&outputs),
@@ -437,14 +528,7 @@ pub fn start(
         work: Box::new([0.0; WORK_WINDOW]),
         work_sorted: Box::new([0.0; WORK_WINDOW]),
     };
-    let thread = {
-        let stop = Arc::clone(&stop);
-        std::thread::Builder::new()
-            .name("control".into())
-            .spawn(move || l.run_realtime(&stop))
-            .map_err(|e| format!("starting the control thread: {e}"))?
-    };
-    Ok(ControlHandle { tx, robot, outputs, stop, thread: Some(thread) })
+    Ok((l, tx, outputs))
 }
 
 fn ms(d: Duration) -> f64 {
@@ -541,6 +625,10 @@ impl Loop {
                 let reset = self.run.as_mut().is_some_and(|r| std::mem::take(&mut r.needs_reset));
                 let ticket = self.scheduler.ticket(self.tick);
                 self.inference.submit(Some(ticket), self.tick, f, &self.qpos, &self.stage_vec, reset);
+                if self.lockstep {
+                    self.inference.wait(Duration::from_secs(60));
+                    self.take_inference(now);
+                }
             }
             match self.scheduler.next(self.tick) {
                 Some(a) => {

@@ -22,6 +22,7 @@ pub mod camera;
 pub mod episode;
 pub mod expert;
 pub mod kinematics;
+pub mod lockstep;
 pub mod peer;
 pub mod render;
 pub mod robot;
