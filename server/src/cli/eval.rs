@@ -298,9 +298,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         println!("{out}");
     } else {
         println!(
-            "{} episodes, {} seeds from {}, stage source {:?}: {successes} succeeded; {:.0} s simulated in {:.0} s",
+            "{} episodes, {:?} seeds from {}, stage source {:?}: {successes} succeeded; {:.0} s simulated in {:.0} s",
             args.n,
-            format!("{:?}", args.variant),
+            args.variant,
             args.seed,
             args.stage_source,
             virtual_s,
