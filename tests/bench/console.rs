@@ -126,6 +126,11 @@ fn main() {
         l1["tick_p99_ms"].as_f64().unwrap(),
         l1["max_tick_ms"].as_f64().unwrap()
     );
+    println!(
+        "  the control thread's own CPU time per tick (work without preemption), last 1024 ticks: p50 {:.3} ms, p99 {:.3} ms",
+        l1["tick_cpu_p50_ms"].as_f64().unwrap(),
+        l1["tick_cpu_p99_ms"].as_f64().unwrap()
+    );
     println!("  viewers: {viewer_ticks} ticks received, {viewer_missed} missed (lagged), {frames} camera frames");
     println!(
         "  camera, simulator capture → viewer: p50 {:.1} ms, p99 {:.1} ms ({} samples)",

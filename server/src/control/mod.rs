@@ -220,6 +220,11 @@ pub struct LoopHealth {
     pub tick_p50_ms: f64,
     /// See `tick_p50_ms`.
     pub tick_p99_ms: f64,
+    /// The same over the control thread's own CPU time per tick: the console's work without the
+    /// time other threads held the core (wall-clock work minus preemption), ms.
+    pub tick_cpu_p50_ms: f64,
+    /// See `tick_cpu_p50_ms`.
+    pub tick_cpu_p99_ms: f64,
     /// Last inference, ms.
     pub inference_ms: f64,
     /// Ticks with no action from the scheduler while running.
@@ -371,6 +376,8 @@ struct Loop {
     /// Tick work of the last `WORK_WINDOW` ticks, ms (a ring), and a scratch copy for percentiles.
     work: Box<[f64; WORK_WINDOW]>,
     work_sorted: Box<[f64; WORK_WINDOW]>,
+    /// The same for the thread's CPU time per tick.
+    work_cpu: Box<[f64; WORK_WINDOW]>,
 }
 
 /// Ticks the work percentiles cover.
@@ -527,6 +534,7 @@ fn build(
         last_velocity: [0.0; 3],
         work: Box::new([0.0; WORK_WINDOW]),
         work_sorted: Box::new([0.0; WORK_WINDOW]),
+        work_cpu: Box::new([0.0; WORK_WINDOW]),
     };
     Ok((l, tx, outputs))
 }
@@ -554,8 +562,12 @@ impl Loop {
                 next += period * missed as u32;
             }
             self.health.max_lateness_ms = self.health.max_lateness_ms.max(ms(lateness));
+            let cpu = cpu_time::ThreadTime::try_now().ok();
             self.step(woke, ms(lateness.min(period)));
             let work = woke.elapsed();
+            if let Some(cpu) = cpu.and_then(|c| c.try_elapsed().ok()) {
+                self.work_cpu[(self.tick as usize) % WORK_WINDOW] = ms(cpu);
+            }
             self.health.tick_ms = ms(work);
             self.health.max_tick_ms = self.health.max_tick_ms.max(ms(work));
             self.work[(self.tick as usize) % WORK_WINDOW] = ms(work);
@@ -710,6 +722,10 @@ impl Loop {
             sorted.sort_unstable_by(f64::total_cmp);
             self.health.tick_p50_ms = sorted[n / 2];
             self.health.tick_p99_ms = sorted[(n * 99 / 100).min(n - 1)];
+            sorted.copy_from_slice(&self.work_cpu[..n]);
+            sorted.sort_unstable_by(f64::total_cmp);
+            self.health.tick_cpu_p50_ms = sorted[n / 2];
+            self.health.tick_cpu_p99_ms = sorted[(n * 99 / 100).min(n - 1)];
         }
         let stats = self.scheduler.stats();
         self.health.chunks_refused = stats.chunks_stale + stats.chunks_other_stage;

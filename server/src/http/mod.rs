@@ -257,6 +257,12 @@ async fn metrics(State(state): State<Arc<AppState>>) -> Response {
         "99th percentile of control tick work over the last 1024 ticks, ms.",
         l.tick_p99_ms,
     );
+    metric(
+        "tick_cpu_p99_ms",
+        "gauge",
+        "99th percentile of the control thread's CPU time per tick over the last 1024 ticks, ms.",
+        l.tick_cpu_p99_ms,
+    );
     metric("tick_lateness_max_ms", "gauge", "Largest tick start lateness so far, ms.", l.max_lateness_ms);
     metric("inference_ms", "gauge", "Last inference duration, ms.", l.inference_ms);
     metric("scheduler_starved_total", "counter", "Running ticks without an action.", l.starved as f64);
