@@ -59,7 +59,7 @@ impl LockstepRobot {
     }
 
     /// Applies the current command (arms at weight 1 while engaged; the velocity held for
-    /// [`VELOCITY_HOLD_S`], as the bridge's SetVelocity) and advances physics by `dt`.
+    /// 0.3 s, as the bridge's SetVelocity) and advances physics by `dt`.
     pub fn advance(&self, dt: Duration) {
         let arms = lock(&self.arms);
         let mut sim = lock(&self.sim);
