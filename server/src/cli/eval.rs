@@ -102,7 +102,11 @@ fn start_message(args: &EvalArgs, episode: u64) -> anyhow::Result<ClientMessage>
 /// Runs `stageact eval`.
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.n > 0, "--n: expected at least one episode");
-    anyhow::ensure!(args.timeout > 0.0, "--timeout: expected seconds > 0, found {}", args.timeout);
+    anyhow::ensure!(
+        args.timeout.is_finite() && args.timeout > 0.0,
+        "--timeout: expected a finite number of seconds > 0, found {}",
+        args.timeout
+    );
     let (policy, model_name) = match &args.model {
         Some(p) => (Policy::load(p, &LoadOptions::default())?, p.display().to_string()),
         None => {

@@ -282,13 +282,14 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
             episode_seed: None,
             epoch,
             epoch_unix,
+            t: epoch.elapsed().as_secs_f64(),
         }))
     };
-    let record = |n: u64| {
+    let record = |run: u64, n: u64| {
         let tick = Tick {
             tick: n,
             t: epoch.elapsed().as_secs_f64(),
-            run: Some(1),
+            run: Some(run),
             state: RunState::Running,
             stage: Some(crate::stage::Stage::S2),
             q: [0.1; BODY_JOINTS],
@@ -318,7 +319,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     let d0 = dropped();
     for n in 0..args.ticks as u64 {
         let t = Instant::now();
-        tx.send(record(n));
+        tx.send(record(1, n));
         cost_ns.push(t.elapsed().as_nanos() as f64);
         std::thread::sleep(Duration::from_millis(1));
     }
@@ -336,7 +337,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
     let mut sent = 0u64;
     while t0.elapsed().as_secs_f64() < args.flood_seconds {
-        tx.send(record(sent));
+        tx.send(record(2, sent));
         sent += 1;
         if sent.is_multiple_of(64) {
             std::thread::sleep(Duration::from_micros(200));

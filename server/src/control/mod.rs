@@ -378,6 +378,9 @@ struct Loop {
     work_sorted: Box<[f64; WORK_WINDOW]>,
     /// The same for the thread's CPU time per tick.
     work_cpu: Box<[f64; WORK_WINDOW]>,
+    /// Run starts, ends and marks the recorder's full queue refused, retried in order each tick
+    /// (empty, and never allocating, unless the queue was full).
+    pending: std::collections::VecDeque<Record>,
 }
 
 /// Ticks the work percentiles cover.
@@ -535,6 +538,7 @@ fn build(
         work: Box::new([0.0; WORK_WINDOW]),
         work_sorted: Box::new([0.0; WORK_WINDOW]),
         work_cpu: Box::new([0.0; WORK_WINDOW]),
+        pending: std::collections::VecDeque::new(),
     };
     Ok((l, tx, outputs))
 }
@@ -675,6 +679,7 @@ impl Loop {
             self.last_velocity = [0.0; 3];
         }
 
+        self.retry_control();
         let active = self.run.as_ref().filter(|r| r.state != RunState::Idle);
         let tick = Tick {
             tick: self.tick,
@@ -782,7 +787,8 @@ impl Loop {
                     };
                     if let Some(rec) = &self.cfg.recorder {
                         let inference_ms = ms(o.elapsed);
-                        rec.send(Record::Chunk { tick: self.tick, obs_tick: ticket.obs_tick, inference_ms, result });
+                        let t = self.t(now);
+                        rec.send(Record::Chunk { tick: self.tick, t, obs_tick: ticket.obs_tick, inference_ms, result });
                     }
                 }
             }
@@ -873,6 +879,26 @@ impl Loop {
         }
     }
 
+    /// Hands a run start, end or mark to the recorder; kept and retried if its queue is full.
+    fn send_control(&mut self, r: Record) {
+        let Some(rec) = &self.cfg.recorder else { return };
+        if !self.pending.is_empty() {
+            self.pending.push_back(r);
+        } else if let Some(r) = rec.try_send(r) {
+            self.pending.push_back(r);
+        }
+    }
+
+    fn retry_control(&mut self) {
+        let Some(rec) = &self.cfg.recorder else { return };
+        while let Some(r) = self.pending.pop_front() {
+            if let Some(r) = rec.try_send(r) {
+                self.pending.push_front(r);
+                break;
+            }
+        }
+    }
+
     fn set_stage_vec(&mut self, stage: Stage) {
         let i = self.contract.stage_names.iter().position(|n| n == stage.name()).unwrap_or(stage.index());
         if self.contract.num_stages > 0 {
@@ -908,8 +934,8 @@ impl Loop {
         });
         self.event(now, kind, None, source, detail.clone());
         self.event(now, EventKind::RunFinished, None, source, detail);
-        if let (Some(rec), Some(r)) = (&self.cfg.recorder, record) {
-            rec.send(r);
+        if let Some(r) = record {
+            self.send_control(r);
         }
     }
 
@@ -1045,14 +1071,16 @@ impl Loop {
                     Some(seed) => format!("stage source {stage_source:?}, simulator episode seed {seed}"),
                     None => format!("stage source {stage_source:?}"),
                 };
-                if let Some(rec) = &self.cfg.recorder {
-                    rec.send(Record::Start(Box::new(RunStart {
+                if self.cfg.recorder.is_some() {
+                    let t = self.t(now);
+                    self.send_control(Record::Start(Box::new(RunStart {
                         id,
                         stage_source,
                         sequence: recorded_sequence,
                         episode_seed,
                         epoch: self.outputs.epoch,
                         epoch_unix: self.outputs.epoch_unix,
+                        t,
                     })));
                 }
                 self.event(now, EventKind::RunStarted, None, &by, detail);
@@ -1107,8 +1135,13 @@ impl Loop {
                     self.finish(now, RunEnd::Marked { success, failed_stage }, EventKind::Outcome, &by, detail);
                 } else {
                     run.truth = self.sim.as_ref().and_then(|o| o.truth()).or(run.truth.take());
-                    if let (Some(rec), Some(outcome)) = (&self.cfg.recorder, run.outcome.clone()) {
-                        rec.send(Record::Outcome { id: run.id, outcome, truth: run.truth.clone() });
+                    let mark = run.outcome.clone().map(|outcome| Record::Outcome {
+                        id: run.id,
+                        outcome,
+                        truth: run.truth.clone(),
+                    });
+                    if let Some(r) = mark.filter(|_| self.cfg.recorder.is_some()) {
+                        self.send_control(r);
                     }
                     self.event(now, EventKind::Outcome, None, &by, detail);
                 }

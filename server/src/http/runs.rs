@@ -236,6 +236,9 @@ pub async fn mcap(State(state): State<Arc<AppState>>, Path(id): Path<String>) ->
         Err(e) => return Err(ReviewError::Internal(format!("opening {}: {e}", path.display()))),
     };
     let len = file.metadata().await.map(|m| m.len()).ok();
+    // The run may still be recording: send the bytes there were when the request came, exactly
+    // as many as Content-Length says.
+    let file = tokio::io::AsyncReadExt::take(file, len.unwrap_or(u64::MAX));
     let stream = futures_util::stream::unfold(file, |mut f| async move {
         use tokio::io::AsyncReadExt;
         let mut buf = vec![0u8; 256 * 1024];

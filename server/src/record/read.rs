@@ -406,7 +406,9 @@ pub fn rewrite_recovered(path: &Path, kept: &Path) -> Result<Recovered, String> 
         last = last.max(m.log_time);
     }
     w.finish().map_err(|e| format!("finishing {}: {e}", tmp.display()))?;
-    drop(w);
+    // Flush and sync the rewritten file before it replaces anything.
+    let file = w.into_inner().into_inner().map_err(|e| format!("flushing {}: {}", tmp.display(), e.error()))?;
+    file.sync_all().map_err(|e| format!("syncing {}: {e}", tmp.display()))?;
     r.last_t = last.saturating_sub(first.unwrap_or(last)) as f64 / 1e9;
     fs::rename(path, kept).map_err(|e| format!("keeping the original as {}: {e}", kept.display()))?;
     fs::rename(&tmp, path).map_err(|e| format!("moving {} into place: {e}", tmp.display()))?;

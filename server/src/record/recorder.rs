@@ -83,6 +83,8 @@ pub struct RunStart {
     pub epoch: Instant,
     /// The same moment on the wall clock, seconds since the Unix epoch.
     pub epoch_unix: f64,
+    /// When the run started, seconds since `epoch` (the loop's clock, virtual in lockstep).
+    pub t: f64,
 }
 
 /// One tick as recorded: the telemetry tick plus what only the recording keeps.
@@ -115,6 +117,8 @@ pub enum Record {
     Chunk {
         /// When (control tick).
         tick: u64,
+        /// When, seconds since the loop's epoch.
+        t: f64,
         /// The observation's tick.
         obs_tick: u64,
         /// How long the inference took, ms.
@@ -182,11 +186,18 @@ pub struct RecorderTx {
 impl RecorderTx {
     /// Hands a record over without waiting; a full queue drops it (counted).
     pub fn send(&self, r: Record) {
+        if self.try_send(r).is_some() {
+            self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Hands a record over without waiting; gives it back when the queue is full (the loop keeps
+    /// run starts, ends and marks and retries them; nothing else is worth a retry).
+    pub fn try_send(&self, r: Record) -> Option<Record> {
         match self.tx.try_send(r) {
-            Ok(()) => {}
-            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
-                self.shared.dropped.fetch_add(1, Ordering::Relaxed);
-            }
+            Ok(()) => None,
+            Err(TrySendError::Full(r)) => Some(r),
+            Err(TrySendError::Disconnected(_)) => None,
         }
     }
 
@@ -226,6 +237,7 @@ impl Recorder {
             shared: Arc::clone(&shared),
             open: None,
             last: None,
+            late_reported: None,
             proto: Proto::default(),
             buf: Vec::new(),
         };
@@ -327,6 +339,8 @@ struct Open {
     epoch_unix: f64,
     stage: Option<Stage>,
     bytes: Arc<AtomicU64>,
+    /// The process-wide drop count when the run began (the summary gets this run's share).
+    dropped_at_start: u64,
 }
 
 struct Worker {
@@ -335,8 +349,10 @@ struct Worker {
     rx: Receiver<Record>,
     shared: Arc<Shared>,
     open: Option<Open>,
-    /// The last closed run (late outcome marks and events go to its summary).
-    last: Option<RunSummary>,
+    /// The last closed run (late outcome marks and events go to its summary on disk).
+    last: Option<u64>,
+    /// The last late-save error reported (each is reported once, not on every retry).
+    late_reported: Option<String>,
     proto: Proto,
     buf: Vec<u8>,
 }
@@ -562,9 +578,9 @@ impl Worker {
         match r {
             Record::Start(s) => self.begin(*s),
             Record::Tick(t) => self.tick(&t),
-            Record::Chunk { tick, obs_tick, inference_ms, result } => {
+            Record::Chunk { tick, t, obs_tick, inference_ms, result } => {
                 let Some(open) = self.open.as_mut() else { return };
-                let ns = unix_ns(open.epoch_unix) + (open.epoch.elapsed().as_nanos() as u64);
+                let ns = unix_ns(open.epoch_unix + t);
                 self.buf.clear();
                 let m = ChunkMsg { timestamp: stamp(ns), tick, obs_tick, inference_ms, result };
                 if serde_json::to_writer(&mut self.buf, &m).is_ok() {
@@ -577,26 +593,35 @@ impl Worker {
             Record::Event(e) => self.event(e),
             Record::Finish { end, outcome, truth } => self.close(Some(end), outcome, truth, None),
             Record::Outcome { id, outcome, truth } => {
-                let Some(s) = self.last.as_mut().filter(|s| s.id == id) else { return };
-                s.outcome = Some(outcome);
-                if truth.is_some() {
-                    s.truth = truth;
+                if self.last != Some(id) {
+                    return;
                 }
-                let success = s.success();
-                if let Some(m) = s.metrics.as_mut() {
-                    m.success = success;
-                    m.completion_s = if success == Some(true) { s.duration_s } else { None };
-                    m.stages = metrics::stage_results(&super::store::stage_entries(&s.events), success);
-                }
-                if let Err(e) = self.cfg.store.save(s) {
+                // From disk, under the store's lock: a review edit made meanwhile stays.
+                let r = self.cfg.store.update(id, |s| {
+                    s.outcome = Some(outcome);
+                    if truth.is_some() {
+                        s.truth = truth;
+                    }
+                    let success = s.success();
+                    if let Some(m) = s.metrics.as_mut() {
+                        m.success = success;
+                        m.completion_s = if success == Some(true) { s.duration_s } else { None };
+                        m.stages = metrics::stage_results(&super::store::stage_entries(&s.events), success);
+                    }
+                });
+                if let Err(e) = r {
                     self.report_late(&e);
                 }
             }
         }
     }
 
-    fn report_late(&self, e: &dyn std::error::Error) {
+    fn report_late(&mut self, e: &dyn std::error::Error) {
         let msg = format!("saving a run summary: {}", chain(e));
+        if self.late_reported.as_ref() == Some(&msg) {
+            return;
+        }
+        self.late_reported = Some(msg.clone());
         lock(&self.shared.status).error = Some(msg.clone());
         *lock(&self.shared.fault) = Some(msg);
         self.shared.fault_flag.store(true, Ordering::Release);
@@ -606,7 +631,7 @@ impl Worker {
         if self.open.is_some() {
             self.close(None, None, None, Some("a new run started before this one closed"));
         }
-        let started_unix = s.epoch_unix + s.epoch.elapsed().as_secs_f64();
+        let started_unix = s.epoch_unix + s.t;
         let dir = self.cfg.store.run_dir(s.id);
         let summary = RunSummary {
             id: s.id,
@@ -648,6 +673,7 @@ impl Worker {
             epoch_unix: s.epoch_unix,
             stage: None,
             bytes: Arc::new(AtomicU64::new(0)),
+            dropped_at_start: self.shared.dropped.load(Ordering::Relaxed),
         };
         let result = fs::create_dir_all(&dir)
             .map_err(mcap::McapError::from)
@@ -674,7 +700,8 @@ impl Worker {
 
     fn tick(&mut self, r: &TickRecord) {
         let Some(open) = self.open.as_mut() else { return };
-        if open.writer.is_none() {
+        // A tick of another run (its start was lost, or it is the next run's) is not this one's.
+        if open.writer.is_none() || r.tick.run != Some(open.summary.id) {
             return;
         }
         let t = &r.tick;
@@ -751,13 +778,14 @@ impl Worker {
 
     fn event(&mut self, e: Event) {
         let Some(open) = self.open.as_mut() else {
-            // After the run closed: a late event for it goes into its summary.
-            if let Some(s) = self.last.as_mut().filter(|s| e.run == Some(s.id)) {
-                s.events.push(e);
-                let s = s.clone();
-                if let Err(err) = self.cfg.store.save(&s) {
-                    self.report_late(&err);
-                }
+            // After the run closed: a late event for it goes into its summary (from disk, under
+            // the store's lock). The recorder's own faults are not added: a disk that refuses the
+            // save would otherwise fault again on every retry.
+            if let Some(id) = self.last.filter(|id| e.run == Some(*id))
+                && !(e.kind == crate::protocol::EventKind::RecordingFault && e.source == "recorder")
+                && let Err(err) = self.cfg.store.update(id, |s| s.events.push(e))
+            {
+                self.report_late(&err);
             }
             return;
         };
@@ -838,14 +866,14 @@ impl Worker {
         let id = open.summary.id;
         let path = self.cfg.store.mcap_path(id);
         if let Some(mut w) = open.writer.take() {
-            match w.finish() {
-                Ok(_) => {}
-                Err(e) => {
-                    self.open = Some(open);
-                    self.fault("finishing", &e);
-                    let Some(o) = self.open.take() else { return };
-                    open = o;
-                }
+            // Finish (summary and footer), then flush the buffer and sync the file: only then is
+            // the run `complete`.
+            let result = w.finish().map(|_| ()).and_then(|()| w.into_inner().flush().map_err(mcap::McapError::from));
+            if let Err(e) = result {
+                self.open = Some(open);
+                self.fault("finishing", &e);
+                let Some(o) = self.open.take() else { return };
+                open = o;
             }
         }
         let s = &mut open.summary;
@@ -859,7 +887,7 @@ impl Worker {
             s.recording.recovered = Some(why.to_owned());
         }
         s.recording.bytes = fs::metadata(&path).map_or(0, |m| m.len());
-        s.recording.dropped = self.shared.dropped.load(Ordering::Relaxed);
+        s.recording.dropped = self.shared.dropped.load(Ordering::Relaxed).saturating_sub(open.dropped_at_start);
         match super::read::run_data(&path) {
             Ok(data) => {
                 s.duration_s = data.ticks.last().map(|t| t.t);
@@ -877,10 +905,16 @@ impl Worker {
             st.recording = None;
             st.bytes = s.recording.bytes;
         }
-        if let Err(e) = self.cfg.store.save(s) {
+        let summary = open.summary.clone();
+        let saved = match self.cfg.store.update(id, |d| *d = summary) {
+            // The start's save failed (the fault said so): write it whole now.
+            Err(super::store::StoreError::NotFound(_)) => self.cfg.store.save(&open.summary),
+            r => r.map(|_| ()),
+        };
+        if let Err(e) = saved {
             self.report_late(&e);
         }
-        self.last = Some(open.summary);
+        self.last = Some(id);
     }
 }
 

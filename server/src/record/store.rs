@@ -262,19 +262,28 @@ pub fn parse_id(s: &str) -> Result<u64, StoreError> {
     }
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file in the same directory, synced, then
-/// renamed over the target.
+/// Writes `bytes` to `path` atomically: a temporary file in the same directory (named for this
+/// process and write, so concurrent writers never share one), synced, then renamed over the
+/// target.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
-    let tmp = path.with_extension("json.tmp");
+    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = path.with_extension(format!("json.tmp-{}-{n}", std::process::id()));
     let mut f = fs::File::create(&tmp).map_err(io("creating", &tmp))?;
-    f.write_all(bytes).and_then(|()| f.sync_all()).map_err(io("writing", &tmp))?;
+    if let Err(e) = f.write_all(bytes).and_then(|()| f.sync_all()) {
+        let _ = fs::remove_file(&tmp);
+        return Err(StoreError::Io { what: "writing", path: tmp, source: e });
+    }
     fs::rename(&tmp, path).map_err(io("renaming into place", path))
 }
 
-/// The runs under a data directory.
+/// The runs under a data directory. Clones share one lock, held around every read-modify-write
+/// of a summary (the recorder's late updates and the review API's edits), so neither loses the
+/// other's change.
 #[derive(Debug, Clone)]
 pub struct RunStore {
     runs: PathBuf,
+    edits: std::sync::Arc<std::sync::Mutex<()>>,
 }
 
 impl RunStore {
@@ -282,7 +291,16 @@ impl RunStore {
     pub fn open(data_dir: &Path) -> Result<RunStore, StoreError> {
         let runs = data_dir.join("runs");
         fs::create_dir_all(&runs).map_err(io("creating the runs directory", &runs))?;
-        Ok(RunStore { runs })
+        Ok(RunStore { runs, edits: std::sync::Arc::default() })
+    }
+
+    /// Reads run `id`'s summary from disk, applies `f` and saves it, under the edit lock.
+    pub fn update(&self, id: u64, f: impl FnOnce(&mut RunSummary)) -> Result<RunSummary, StoreError> {
+        let _guard = crate::sync::lock(&self.edits);
+        let mut s = self.summary(id)?;
+        f(&mut s);
+        self.save(&s)?;
+        Ok(s)
     }
 
     /// Recovers the runs a crash left unfinished (`status: recording`) and says what it did, one
@@ -370,6 +388,7 @@ impl RunStore {
 
     /// Applies an edit and saves; a new outcome is also appended as an `outcome` event.
     pub fn edit(&self, id: u64, edit: RunEdit, by: &str) -> Result<RunSummary, StoreError> {
+        let _guard = crate::sync::lock(&self.edits);
         let mut s = self.summary(id)?;
         if let Some(o) = edit.outcome {
             let detail = match (o.success, o.failed_stage) {
