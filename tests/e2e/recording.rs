@@ -160,6 +160,20 @@ fn a_simulator_run_is_recorded_to_mcap_and_reads_back_in_rust_python_and_the_rev
     let (code, edited) = api(&c, "PATCH", &format!("/api/runs/{id}"), r#"{"tags": ["e2e"], "notes": "door 3"}"#);
     assert_eq!(code, 200, "{edited}");
     assert_eq!(api(&c, "GET", "/api/runs?tag=e2e", "").1.as_array().unwrap().len(), 1);
+    // A late event (the arms' release) is added to the summary without undoing the edit.
+    op.send(&json!({"type": "release"}));
+    op.until("released", Duration::from_secs(10), |v| event(v, "released"));
+    let end = Instant::now() + Duration::from_secs(5);
+    let after = loop {
+        let s = api(&c, "GET", &format!("/api/runs/{id}"), "").1;
+        if s["events"].as_array().unwrap().iter().any(|e| e["kind"] == "released") || Instant::now() > end {
+            break s;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(after["events"].as_array().unwrap().iter().any(|e| e["kind"] == "released"), "{after}");
+    assert_eq!(after["tags"], json!(["e2e"]), "the edit survived the late event: {after}");
+    assert_eq!(after["notes"], "door 3");
     assert_eq!(api(&c, "GET", "/api/runs?tag=other", "").1, json!([]));
     let (code, t) = api(&c, "GET", &format!("/api/tables?runs={id}"), "");
     assert_eq!(code, 200, "{t}");
