@@ -69,6 +69,23 @@ pub struct Observation {
     pub arm_weight: f32,
 }
 
+impl Observation {
+    /// Copies a `LowState_`'s body joints, IMU, modes, tick and remote bytes in (the ages are the
+    /// caller's to set).
+    pub fn set_lowstate(&mut self, s: &crate::robot::LowState) {
+        for (i, m) in s.motor_state.iter().take(BODY_JOINTS).enumerate() {
+            self.body_q[i] = m.q;
+            self.body_dq[i] = m.dq;
+            self.body_tau[i] = m.tau_est;
+        }
+        self.imu = s.imu_state;
+        self.mode_machine = s.mode_machine;
+        self.mode_pr = s.mode_pr;
+        self.tick = s.tick;
+        self.wireless_remote = s.wireless_remote;
+    }
+}
+
 impl Default for Observation {
     fn default() -> Self {
         Observation {

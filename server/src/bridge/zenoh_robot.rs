@@ -160,17 +160,7 @@ impl Shared {
         };
         let now = Instant::now();
         let mut slot = lock(&self.state);
-        let obs = &mut slot.obs;
-        for (i, m) in s.motor_state.iter().take(BODY_JOINTS).enumerate() {
-            obs.body_q[i] = m.q;
-            obs.body_dq[i] = m.dq;
-            obs.body_tau[i] = m.tau_est;
-        }
-        obs.imu = s.imu_state;
-        obs.mode_machine = s.mode_machine;
-        obs.mode_pr = s.mode_pr;
-        obs.tick = s.tick;
-        obs.wireless_remote = s.wireless_remote;
+        slot.obs.set_lowstate(&s);
         slot.lowstate_at = Some(now);
         drop(slot);
         bump(&self.counters.lowstate.received);

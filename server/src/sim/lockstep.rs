@@ -85,15 +85,7 @@ impl Robot for LockstepRobot {
         let mut low = lock(&self.low);
         let mut sim = lock(&self.sim);
         sim.lowstate(&mut low);
-        for (i, m) in low.motor_state.iter().take(BODY_JOINTS).enumerate() {
-            out.body_q[i] = m.q;
-            out.body_dq[i] = m.dq;
-            out.body_tau[i] = m.tau_est;
-        }
-        out.imu = low.imu_state;
-        out.mode_machine = low.mode_machine;
-        out.mode_pr = low.mode_pr;
-        out.tick = low.tick;
+        out.set_lowstate(&low);
         for side in Side::BOTH {
             let h = sim.hand_state(side);
             for (i, m) in h.motor_state.iter().take(HAND_JOINTS).enumerate() {
