@@ -143,6 +143,13 @@ pub enum RunState {
     Releasing,
 }
 
+impl RunState {
+    /// Arming, running or paused: the run holds the robot and can still end (abort, fault, mark).
+    pub fn in_progress(self) -> bool {
+        matches!(self, RunState::Arming | RunState::Running | RunState::Paused)
+    }
+}
+
 /// How a run ended.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "result", rename_all = "snake_case")]

@@ -12,14 +12,14 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Args;
 use serde_json::json;
-use stageact_policy::{LoadOptions, ModelFile, Policy, Sidecar};
 
 use stageact_policy::ColorOrder;
 
 use crate::camera::{CameraFeed, CameraFrame};
-use crate::control::{self, LoopConfig, SimHooks as _};
+use crate::control::{self, LoopConfig};
 use crate::protocol::{Advance, ClientMessage, EventKind, RunState, StageSourceKind};
 use crate::record::metrics::{self, RunInput, RunMetrics, Sample, TableRow};
+use crate::record::store::stage_entries;
 use crate::sim::lockstep::{LockstepHooks, LockstepRobot};
 use crate::sim::{DoorVariant, EpisodeParams, HeadCamera, Sim};
 use crate::stage::Stage;
@@ -107,15 +107,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         "--timeout: expected a finite number of seconds > 0, found {}",
         args.timeout
     );
-    let (policy, model_name) = match &args.model {
-        Some(p) => (Policy::load(p, &LoadOptions::default())?, p.display().to_string()),
-        None => {
-            let name = super::serve::BUNDLED_MODEL_NAME;
-            let file =
-                ModelFile::from_bytes(super::serve::BUNDLED_MODEL, std::path::Path::new(name), &Sidecar::Ignore)?;
-            (Policy::from_file(file, LoadOptions::default().threads)?, name.to_owned())
-        }
-    };
+    let (policy, model_name, _) = super::serve::load_model(args.model.as_deref())?;
     let contract = policy.contract().clone();
     let sim = Arc::new(Mutex::new(Sim::new(EpisodeParams::from_seed(args.seed, args.variant))));
     let robot = Arc::new(LockstepRobot::new(Arc::clone(&sim)));
@@ -129,7 +121,6 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         .map_err(anyhow::Error::msg)?;
     let mut ticks = lockstep.outputs().ticks.subscribe();
     let mut events = lockstep.outputs().events.subscribe();
-    let oracle_hooks = LockstepHooks::new(Arc::clone(&sim), args.variant, args.seed);
 
     let mut frame_id = 0u64;
     let mut publish = |sim: &Sim, t: f64| -> anyhow::Result<()> {
@@ -165,8 +156,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         let seed = args.seed + episode;
         publish(&lock(&sim), lockstep.time())?;
         lockstep.message(start_message(args, episode)?).map_err(|e| anyhow::anyhow!("episode {seed}: {e}"))?;
-        let (mut samples, mut entries) = (Vec::<Sample>::new(), Vec::<(f64, Stage)>::new());
-        let mut started_t = None;
+        let (mut samples, mut run_events) = (Vec::<Sample>::new(), Vec::new());
         let mut running_since = None;
         let mut ended = None;
         let episode_wall = Instant::now();
@@ -175,17 +165,10 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
             publish(&lock(&sim), lockstep.time())?;
             lockstep.step();
             while let Ok(e) = events.try_recv() {
-                if e.kind == EventKind::RunStarted {
-                    started_t = Some(e.t);
-                }
-                if matches!(e.kind, EventKind::RunStarted | EventKind::StageChange)
-                    && let Some(st) = e.stage
-                {
-                    entries.push((e.t - started_t.unwrap_or(e.t), st));
-                }
                 if matches!(e.kind, EventKind::Abort | EventKind::Fault) {
                     ended = Some(format!("{:?}: {}", e.kind, e.detail));
                 }
+                run_events.push(e);
             }
             while let Ok(t) = ticks.try_recv() {
                 if t.state == RunState::Running
@@ -204,33 +187,29 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
             }
             let s = lockstep.status();
             let run = s.run.as_ref();
-            let truth = lock(&sim).truth().clone();
-            let elapsed = run.map_or(0.0, |r| r.elapsed_s);
             if run.is_some_and(|r| r.state == RunState::Finished) {
                 break;
             }
-            if truth.success {
+            // The ground truth's success ends the episode; so does the time limit, failed at the
+            // oracle's stage.
+            let (succeeded, oracle) = {
+                let sim = lock(&sim);
+                (sim.truth().success, sim.oracle_stage())
+            };
+            let mark = if succeeded {
+                Some((true, None, "ground truth"))
+            } else if run.map_or(0.0, |r| r.elapsed_s) >= args.timeout {
+                Some((false, Some(oracle), "time limit"))
+            } else {
+                None
+            };
+            if let Some((success, failed_stage, note)) = mark {
                 lockstep
-                    .message(ClientMessage::MarkOutcome {
-                        success: true,
-                        failed_stage: None,
-                        note: "ground truth".into(),
-                    })
+                    .message(ClientMessage::MarkOutcome { success, failed_stage, note: note.into() })
                     .map_err(|e| anyhow::anyhow!("episode {seed}: {e}"))?;
-                continue;
-            }
-            if elapsed >= args.timeout {
-                let failed = oracle_hooks.oracle();
-                lockstep
-                    .message(ClientMessage::MarkOutcome {
-                        success: false,
-                        failed_stage: failed,
-                        note: "time limit".into(),
-                    })
-                    .map_err(|e| anyhow::anyhow!("episode {seed}: {e}"))?;
-                continue;
             }
         }
+        let entries = stage_entries(&run_events);
         let s = lockstep.status();
         let run = s.run.context("the run vanished")?;
         let success = run.outcome.as_ref().map(|o| o.success).unwrap_or(false);

@@ -359,10 +359,9 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
     let bytes = s2.recording.bytes as f64;
     let frames = s2.recording.messages.get(crate::record::schema::topic::CAMERA).copied().unwrap_or(0);
     let ticks_written = s2.recording.messages.get(crate::record::schema::topic::TIMING).copied().unwrap_or(0);
-    cost_ns.sort_by(f64::total_cmp);
-    let pct = |p: f64| cost_ns[((cost_ns.len() as f64 * p) as usize).min(cost_ns.len() - 1)] / 1e3;
+    let cost_us = crate::record::metrics::Percentiles::of(cost_ns.iter().map(|ns| ns / 1e3));
     let out = serde_json::json!({
-        "paced": {"ticks": args.ticks, "send_us_p50": pct(0.5), "send_us_p99": pct(0.99), "send_us_max": pct(1.0), "dropped": paced_dropped},
+        "paced": {"ticks": args.ticks, "send_us_p50": cost_us.p50, "send_us_p99": cost_us.p99, "send_us_max": cost_us.max, "dropped": paced_dropped},
         "flood": {"seconds": flood_s, "wall_s": wall, "ticks_sent": sent, "ticks_written": ticks_written, "dropped": flood_dropped,
                    "frames_written": frames, "frame_bytes": jpeg.len(), "bytes": bytes, "mb_per_s": bytes / wall / 1e6,
                    "ticks_per_s": ticks_written as f64 / wall, "frames_per_s": frames as f64 / wall},

@@ -138,6 +138,25 @@ pub fn data_dir(flag: Option<&std::path::Path>) -> PathBuf {
         .unwrap_or_else(|| PathBuf::from("stageact-data"))
 }
 
+/// The `--model` file (read once: parsed and hashed from the same bytes), or the bundled model:
+/// (policy, where it came from, SHA-256 of its bytes).
+pub fn load_model(model: Option<&std::path::Path>) -> anyhow::Result<(Policy, String, String)> {
+    let options = LoadOptions::default();
+    match model {
+        Some(p) => {
+            let bytes = std::fs::read(p).with_context(|| format!("reading --model {}", p.display()))?;
+            let policy = Policy::from_file(ModelFile::from_bytes(&bytes, p, &options.sidecar)?, options.threads)?;
+            Ok((policy, p.display().to_string(), sha256_hex(&bytes)))
+        }
+        None => {
+            let file =
+                ModelFile::from_bytes(BUNDLED_MODEL, std::path::Path::new(BUNDLED_MODEL_NAME), &Sidecar::Ignore)?;
+            let policy = Policy::from_file(file, options.threads)?;
+            Ok((policy, BUNDLED_MODEL_NAME.to_owned(), sha256_hex(BUNDLED_MODEL)))
+        }
+    }
+}
+
 /// SHA-256 of `bytes`, lowercase hex.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     use sha2::Digest;
@@ -194,18 +213,7 @@ impl Console {
             None => auth::generate_token().map_err(anyhow::Error::msg)?,
         };
 
-        let (policy, model_path, model_hash) = match &args.model {
-            Some(p) => {
-                let bytes = std::fs::read(p).with_context(|| format!("reading --model {}", p.display()))?;
-                (Policy::load(p, &LoadOptions::default())?, p.display().to_string(), sha256_hex(&bytes))
-            }
-            None => {
-                let file =
-                    ModelFile::from_bytes(BUNDLED_MODEL, std::path::Path::new(BUNDLED_MODEL_NAME), &Sidecar::Ignore)?;
-                let policy = Policy::from_file(file, LoadOptions::default().threads)?;
-                (policy, BUNDLED_MODEL_NAME.to_owned(), sha256_hex(BUNDLED_MODEL))
-            }
-        };
+        let (policy, model_path, model_hash) = load_model(args.model.as_deref())?;
         let contract = policy.contract().clone();
 
         // Recording: open the store first, so runs a crash left behind are recovered before any

@@ -201,6 +201,19 @@ pub struct Outcome {
     pub by: String,
 }
 
+impl Outcome {
+    /// The mark in words for the `outcome` event: `success`, `failed at S3`, `failed`, then
+    /// `: note` when there is one.
+    pub fn detail(&self) -> String {
+        let verdict = match (self.success, self.failed_stage) {
+            (true, _) => "success".to_owned(),
+            (false, Some(s)) => format!("failed at {s}"),
+            (false, None) => "failed".to_owned(),
+        };
+        if self.note.is_empty() { verdict } else { format!("{verdict}: {}", self.note) }
+    }
+}
+
 /// Loop health.
 #[derive(Debug, Clone, Copy, Default, Serialize)]
 pub struct LoopHealth {
@@ -543,6 +556,14 @@ fn build(
     Ok((l, tx, outputs))
 }
 
+/// Median and 99th percentile of `values` (not empty), sorted in the preallocated `scratch`.
+fn p50_p99(values: &[f64], scratch: &mut [f64]) -> (f64, f64) {
+    let n = values.len();
+    scratch.copy_from_slice(values);
+    scratch.sort_unstable_by(f64::total_cmp);
+    (scratch[n / 2], scratch[(n * 99 / 100).min(n - 1)])
+}
+
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
@@ -577,8 +598,7 @@ impl Loop {
             self.work[(self.tick as usize) % WORK_WINDOW] = ms(work);
             next += period;
         }
-        if self.run.as_ref().is_some_and(|r| matches!(r.state, RunState::Arming | RunState::Running | RunState::Paused))
-        {
+        if self.run.as_ref().is_some_and(|r| r.state.in_progress()) {
             self.robot.stop();
         }
     }
@@ -695,7 +715,7 @@ impl Loop {
             lateness_ms,
         };
         if let Some(rec) = &self.cfg.recorder {
-            if active.is_some_and(|r| matches!(r.state, RunState::Arming | RunState::Running | RunState::Paused)) {
+            if active.is_some_and(|r| r.state.in_progress()) {
                 self.map.fill_state(&self.obs, &mut self.qpos);
                 let mut state = [0.0f32; MAX_ACTION];
                 let n = self.qpos.len().min(MAX_ACTION);
@@ -722,15 +742,9 @@ impl Loop {
     fn publish_status(&mut self, now: Instant, camera_age: Option<Duration>) {
         let n = (self.tick as usize).min(WORK_WINDOW);
         if n > 0 {
-            let sorted = &mut self.work_sorted[..n];
-            sorted.copy_from_slice(&self.work[..n]);
-            sorted.sort_unstable_by(f64::total_cmp);
-            self.health.tick_p50_ms = sorted[n / 2];
-            self.health.tick_p99_ms = sorted[(n * 99 / 100).min(n - 1)];
-            sorted.copy_from_slice(&self.work_cpu[..n]);
-            sorted.sort_unstable_by(f64::total_cmp);
-            self.health.tick_cpu_p50_ms = sorted[n / 2];
-            self.health.tick_cpu_p99_ms = sorted[(n * 99 / 100).min(n - 1)];
+            (self.health.tick_p50_ms, self.health.tick_p99_ms) = p50_p99(&self.work[..n], &mut self.work_sorted[..n]);
+            (self.health.tick_cpu_p50_ms, self.health.tick_cpu_p99_ms) =
+                p50_p99(&self.work_cpu[..n], &mut self.work_sorted[..n]);
         }
         let stats = self.scheduler.stats();
         self.health.chunks_refused = stats.chunks_stale + stats.chunks_other_stage;
@@ -821,7 +835,7 @@ impl Loop {
 
     fn watchdogs(&mut self, now: Instant, camera_age: Option<Duration>) {
         let Some(state) = self.run.as_ref().map(|r| r.state) else { return };
-        if !matches!(state, RunState::Arming | RunState::Running | RunState::Paused) {
+        if !state.in_progress() {
             return;
         }
         if let Some(reason) = self.stale_stream(camera_age) {
@@ -920,7 +934,7 @@ impl Loop {
 
     fn finish(&mut self, now: Instant, end: RunEnd, kind: EventKind, source: &str, detail: String) {
         let Some(run) = self.run.as_mut() else { return };
-        if !matches!(run.state, RunState::Arming | RunState::Running | RunState::Paused) {
+        if !run.state.in_progress() {
             return;
         }
         self.robot.stop();
@@ -1016,7 +1030,7 @@ impl Loop {
             ClientMessage::Abort => {
                 self.robot.stop();
                 match &self.run {
-                    Some(r) if matches!(r.state, RunState::Arming | RunState::Running | RunState::Paused) => {
+                    Some(r) if r.state.in_progress() => {
                         self.abort(now, &by, format!("aborted by {name}"));
                     }
                     _ => {}
@@ -1124,14 +1138,10 @@ impl Loop {
                 if run.state == RunState::Idle {
                     return Err("mark_outcome: no run to mark".into());
                 }
-                run.outcome = Some(Outcome { success, failed_stage, note: note.clone(), by: name.to_owned() });
-                let detail = match (success, failed_stage) {
-                    (true, _) => "success".to_owned(),
-                    (false, Some(s)) => format!("failed at {s}"),
-                    (false, None) => "failed".to_owned(),
-                };
-                let detail = if note.is_empty() { detail } else { format!("{detail}: {note}") };
-                if matches!(run.state, RunState::Arming | RunState::Running | RunState::Paused) {
+                let outcome = Outcome { success, failed_stage, note, by: name.to_owned() };
+                let detail = outcome.detail();
+                run.outcome = Some(outcome);
+                if run.state.in_progress() {
                     self.finish(now, RunEnd::Marked { success, failed_stage }, EventKind::Outcome, &by, detail);
                 } else {
                     run.truth = self.sim.as_ref().and_then(|o| o.truth()).or(run.truth.take());
@@ -1161,7 +1171,7 @@ impl Loop {
 
     fn active(&mut self, what: &str) -> Result<&mut ActiveRun, String> {
         match self.run.as_mut() {
-            Some(r) if matches!(r.state, RunState::Arming | RunState::Running | RunState::Paused) => Ok(r),
+            Some(r) if r.state.in_progress() => Ok(r),
             Some(r) => Err(format!("{what}: the run is {:?}", r.state)),
             None => Err(format!("{what}: no run; start one first")),
         }

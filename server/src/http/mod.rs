@@ -184,6 +184,16 @@ fn error(code: StatusCode, message: &str) -> Response {
     (code, Json(json!({"ok": false, "error": message}))).into_response()
 }
 
+/// A REST caller's display name: its `X-Client-Name` header (1–64 bytes), else `rest`.
+pub fn client_name(headers: &HeaderMap) -> String {
+    headers
+        .get("x-client-name")
+        .and_then(|v| v.to_str().ok())
+        .filter(|n| !n.is_empty() && n.len() <= 64)
+        .unwrap_or("rest")
+        .to_owned()
+}
+
 /// Hands a message to the loop and waits (up to 1 s) for its answer.
 pub async fn submit(state: &AppState, client: u64, name: &str, msg: ClientMessage) -> Result<(), String> {
     if msg == ClientMessage::Abort {
@@ -216,12 +226,7 @@ async fn api_commands(State(state): State<Arc<AppState>>, headers: HeaderMap, bo
             );
         }
     };
-    let name = headers
-        .get("x-client-name")
-        .and_then(|v| v.to_str().ok())
-        .filter(|n| !n.is_empty() && n.len() <= 64)
-        .unwrap_or("rest")
-        .to_owned();
+    let name = client_name(&headers);
     match submit(&state, REST_CLIENT, &name, msg).await {
         Ok(()) => Json(json!({"ok": true})).into_response(),
         Err(e) => {

@@ -142,6 +142,7 @@ pub fn series_json(d: &read::RunData, width: usize) -> serde_json::Value {
     let step = n.div_ceil(width).max(1);
     let rows: Vec<&read::TickRow> = d.ticks.iter().step_by(step).collect();
     let col = |f: &dyn Fn(&read::TickRow) -> serde_json::Value| rows.iter().map(|r| f(r)).collect::<Vec<_>>();
+    let started = d.events.iter().find(|e| e.kind == crate::protocol::EventKind::RunStarted).map_or(0.0, |s| s.t);
     let per = |names: &[String], f: &dyn Fn(&read::TickRow) -> &[f32]| {
         names
             .iter()
@@ -169,7 +170,7 @@ pub fn series_json(d: &read::RunData, width: usize) -> serde_json::Value {
         // Event times as seconds into the run, like `t` (recorded events count from server start).
         "events": d.events.iter().map(|e| {
             let mut v = serde_json::to_value(e).unwrap_or_default();
-            v["t"] = json!(e.t - d.events.iter().find(|e| e.kind == crate::protocol::EventKind::RunStarted).map_or(0.0, |s| s.t));
+            v["t"] = json!(e.t - started);
             v
         }).collect::<Vec<_>>(),
         "frames": d.frames.iter().map(|f| f.0).collect::<Vec<_>>(),
@@ -198,9 +199,10 @@ pub async fn frame(
         let id = store::parse_id(&id)?;
         let s = store.summary(id)?;
         let path = store.mcap_path(id);
+        // The run's time origin, as the series count it: the `run_started` event is logged at
+        // exactly the summary's start (both come from the loop's clock at that tick).
         let start_ns = (s.started_unix * 1e9) as u64;
-        let start = start_of(&path).unwrap_or(start_ns);
-        match read::frame_near(&path, start, q.t) {
+        match read::frame_near(&path, start_ns, q.t) {
             Ok(Some((t, jpeg))) => Ok((
                 [(header::CONTENT_TYPE, "image/jpeg".to_owned()), (header::CACHE_CONTROL, "no-cache".to_owned())],
                 [("x-frame-time", format!("{t:.3}"))],
@@ -212,16 +214,6 @@ pub async fn frame(
         }
     })
     .await
-}
-
-/// The run's time origin as the series use it (the `run_started` event's log time).
-fn start_of(path: &std::path::Path) -> Option<u64> {
-    let mut start = None;
-    let _ = read::for_each_message(path, Some(&[crate::record::schema::topic::EVENTS]), None, |_, ns, _, _| {
-        start.get_or_insert(ns);
-        Err("done".into())
-    });
-    start
 }
 
 /// `GET /api/runs/{id}/mcap`: the recording, streamed.
@@ -272,12 +264,7 @@ pub async fn edit(
     let edit: RunEdit = serde_json::from_slice(&body).map_err(|e| {
         ReviewError::Bad(format!("body: expected {{\"outcome\": {{\"success\": bool, \"failed_stage\": \"S3\"|null, \"note\": \"\"}}, \"notes\": \"\", \"tags\": []}}: {e}"))
     })?;
-    let by = headers
-        .get("x-client-name")
-        .and_then(|v| v.to_str().ok())
-        .filter(|n| !n.is_empty() && n.len() <= 64)
-        .unwrap_or("rest")
-        .to_owned();
+    let by = super::client_name(&headers);
     let store = store_of(&state);
     blocking(move || {
         let id = store::parse_id(&id)?;

@@ -443,7 +443,13 @@ fn put(
         publish_time: publish_ns,
     };
     w.write_to_known_channel(&header, data)?;
-    *open.summary.recording.messages.entry(topic_of(&open.ch, ch).to_owned()).or_insert(0) += 1;
+    let topic = topic_of(&open.ch, ch);
+    match open.summary.recording.messages.get_mut(topic) {
+        Some(n) => *n += 1,
+        None => {
+            open.summary.recording.messages.insert(topic.to_owned(), 1);
+        }
+    }
     Ok(())
 }
 
@@ -598,16 +604,10 @@ impl Worker {
                 }
                 // From disk, under the store's lock: a review edit made meanwhile stays.
                 let r = self.cfg.store.update(id, |s| {
-                    s.outcome = Some(outcome);
                     if truth.is_some() {
                         s.truth = truth;
                     }
-                    let success = s.success();
-                    if let Some(m) = s.metrics.as_mut() {
-                        m.success = success;
-                        m.completion_s = if success == Some(true) { s.duration_s } else { None };
-                        m.stages = metrics::stage_results(&super::store::stage_entries(&s.events), success);
-                    }
+                    s.set_outcome(outcome);
                 });
                 if let Err(e) = r {
                     self.report_late(&e);

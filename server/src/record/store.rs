@@ -183,6 +183,19 @@ impl RunSummary {
         self.truth.as_ref().and_then(|t| t.get("success")).and_then(serde_json::Value::as_bool)
     }
 
+    /// Sets the operator's mark and brings the metrics that depend on it up to date (success,
+    /// completion time, the per-stage results).
+    pub fn set_outcome(&mut self, outcome: Outcome) {
+        self.outcome = Some(outcome);
+        let success = self.success();
+        let entries = stage_entries(&self.events);
+        if let Some(m) = self.metrics.as_mut() {
+            m.success = success;
+            m.completion_s = if success == Some(true) { self.duration_s } else { None };
+            m.stages = super::metrics::stage_results(&entries, success);
+        }
+    }
+
     /// The outcome as a filter word: `success`, `failed`, `aborted`, `faulted`, `interrupted`,
     /// `unmarked`.
     pub fn outcome_word(&self) -> &'static str {
@@ -391,33 +404,20 @@ impl RunStore {
         let _guard = crate::sync::lock(&self.edits);
         let mut s = self.summary(id)?;
         if let Some(o) = edit.outcome {
-            let detail = match (o.success, o.failed_stage) {
-                (true, _) => "success".to_owned(),
-                (false, Some(st)) => format!("failed at {st}"),
-                (false, None) => "failed".to_owned(),
-            };
-            let t = s.events.last().map_or(0.0, |e| e.t);
-            s.events.push(Event {
+            let outcome = Outcome { success: o.success, failed_stage: o.failed_stage, note: o.note, by: by.to_owned() };
+            let last = s.events.last();
+            let event = Event {
                 kind: crate::protocol::EventKind::Outcome,
-                t,
-                tick: s.events.last().map_or(0, |e| e.tick),
+                t: last.map_or(0.0, |e| e.t),
+                tick: last.map_or(0, |e| e.tick),
                 run: Some(id),
                 stage: o.failed_stage,
                 previous: None,
                 source: format!("review:{by}"),
-                detail: if o.note.is_empty() { detail } else { format!("{detail}: {}", o.note) },
-            });
-            s.outcome =
-                Some(Outcome { success: o.success, failed_stage: o.failed_stage, note: o.note, by: by.to_owned() });
-            if let Some(m) = s.metrics.as_mut() {
-                m.success = s.outcome.as_ref().map(|o| o.success);
-                if m.success != Some(true) {
-                    m.completion_s = None;
-                } else if m.completion_s.is_none() {
-                    m.completion_s = s.duration_s;
-                }
-                m.stages = super::metrics::stage_results(&stage_entries(&s.events), m.success);
-            }
+                detail: outcome.detail(),
+            };
+            s.events.push(event);
+            s.set_outcome(outcome);
         }
         if let Some(n) = edit.notes {
             s.notes = n;
