@@ -16,8 +16,11 @@ fn textured(h: usize, w: usize) -> Vec<u8> {
 }
 
 fn bundled(threads: usize) -> Policy {
-    Policy::load(&models_dir().join("stageact_tiny.onnx"), &LoadOptions { threads, sidecar: Sidecar::Ignore })
-        .expect("bundled model loads")
+    Policy::load(
+        &models_dir().join("stageact_tiny.onnx"),
+        &LoadOptions { threads, sidecar: Sidecar::Ignore, rewrites: true },
+    )
+    .expect("bundled model loads")
 }
 
 fn preprocess(c: &mut Criterion) {

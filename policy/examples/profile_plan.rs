@@ -1,7 +1,7 @@
 //! Per-node profile of tract's optimised plan for a model: where the inference time goes.
 //!
 //! ```sh
-//! cargo run --release -p stageact-policy --example profile_plan -- policy/models/stageact_tiny.onnx [RUNS]
+//! cargo run --release -p stageact-policy --example profile_plan -- policy/models/stageact_tiny.onnx [RUNS] [THREADS]
 //! ```
 //!
 //! Loads the model as `Policy::load` does (concrete input facts, `into_optimized`), runs it RUNS
@@ -18,6 +18,7 @@ fn main() -> TractResult<()> {
     let args: Vec<String> = std::env::args().collect();
     let path = args.get(1).map_or("policy/models/stageact_tiny.onnx", String::as_str);
     let runs: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(200);
+    let threads: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(1);
     let mut model = onnx().model_for_path(path)?;
     let n_inputs = model.input_outlets()?.len();
     let mut inputs = TVec::new();
@@ -33,7 +34,8 @@ fn main() -> TractResult<()> {
         inputs.push(Tensor::zero::<f32>(&shape)?);
     }
     let typed = model.into_optimized()?;
-    let plan = typed.into_runnable()?;
+    let executor = (threads > 1).then(|| multithread::Executor::multithread_with_name(threads, "profile"));
+    let plan = typed.into_runnable_with_options(&RunOptions { executor, ..RunOptions::default() })?;
     let mut state = plan.spawn()?;
     let inputs: TVec<TValue> = inputs.into_iter().map(|t| t.into_tvalue()).collect();
     for _ in 0..10 {

@@ -11,6 +11,7 @@
 //! - [`preprocess`]: camera frame (u8 RGB/BGR, any size) → normalised NCHW tensor;
 //! - [`runner`]: loading with tract (concrete shapes, optimised, planned once, state reused) and
 //!   [`Policy::run`];
+//! - [`tune`]: load-time kernel choices where tract's cost model is slow for small policy nets;
 //! - [`scheduler`]: [`ActionScheduler`], temporal ensembling or chunked execution with latency
 //!   alignment and stage-change flushes.
 //!
@@ -35,6 +36,7 @@ pub mod norm;
 pub mod preprocess;
 pub mod runner;
 pub mod scheduler;
+pub mod tune;
 
 pub use contract::{ColorOrder, Contract, ImageSpec, ResizeFilter};
 pub use error::{PolicyError, Result};

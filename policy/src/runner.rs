@@ -3,12 +3,14 @@
 //! [`ModelFile::open`] reads the file, its `stageact.*` metadata and sidecar, and checks the
 //! contract against the graph's declared inputs and outputs (cheap: no tract optimisation).
 //! [`Policy::load`] then fixes every input to its concrete shape, lets tract type and optimise the
-//! graph, checks the inferred output shape, and builds the plan and its state **once**; every
+//! graph (with the kernel choices of [`crate::tune`] between tract's declutter and codegen),
+//! checks the inferred output shape, and builds the plan and its state **once**; every
 //! [`Policy::run`] reuses them, as well as the pre-processing and output buffers.
 //!
 //! Threads: tract runs single-threaded unless `tract-linalg`'s `multithread-mm` feature is on
 //! (this crate turns it on) and the plan gets a multi-threaded executor; [`LoadOptions::threads`]
-//! picks the pool size.
+//! picks the pool size. The policy owns that rayon pool and starts each run on it, so the
+//! thread that calls [`Policy::infer`] waits once per run rather than once per parallel node.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -39,11 +41,13 @@ pub struct LoadOptions {
     pub threads: usize,
     /// Sidecar selection.
     pub sidecar: Sidecar,
+    /// Apply the load-time kernel choices of [`crate::tune`] (on by default; off to A/B them).
+    pub rewrites: bool,
 }
 
 impl Default for LoadOptions {
     fn default() -> Self {
-        LoadOptions { threads: 1, sidecar: Sidecar::Auto }
+        LoadOptions { threads: 1, sidecar: Sidecar::Auto, rewrites: true }
     }
 }
 
@@ -167,6 +171,8 @@ pub struct Policy {
     path: PathBuf,
     contract: Contract,
     state: TypedSimpleState,
+    /// The kernels' pool when `threads` > 1; each run is started on it (see [`Policy::infer`]).
+    pool: Option<Arc<rayon::ThreadPool>>,
     slots: Vec<Slot>,
     tensors: Vec<Arc<Tensor>>,
     pre: ImagePreprocessor,
@@ -189,11 +195,12 @@ impl std::fmt::Debug for Policy {
 impl Policy {
     /// Loads and prepares the model at `path`.
     pub fn load(path: &Path, options: &LoadOptions) -> Result<Policy> {
-        Self::from_file(ModelFile::open(path, &options.sidecar)?, options.threads)
+        Self::from_file(ModelFile::open(path, &options.sidecar)?, options)
     }
 
-    /// Prepares an opened model file for running with `threads` kernel threads.
-    pub fn from_file(file: ModelFile, threads: usize) -> Result<Policy> {
+    /// Prepares an opened model file for running (`options.sidecar` is not read again).
+    pub fn from_file(file: ModelFile, options: &LoadOptions) -> Result<Policy> {
+        let threads = options.threads;
         let path = file.path.clone();
         let contract = file.contract.clone();
         let prepare_err = |e: TractError| PolicyError::Prepare { message: format!("{e:#}"), path: path.clone() };
@@ -227,7 +234,11 @@ impl Policy {
             });
             tensors.push(Arc::new(Tensor::zero::<f32>(shape).map_err(prepare_err)?));
         }
-        let typed = model.into_optimized().map_err(prepare_err)?;
+        let mut typed = model.into_typed().and_then(TypedModel::into_decluttered).map_err(prepare_err)?;
+        if options.rewrites {
+            crate::tune::direct_convs_for_few_inputs(&mut typed).map_err(prepare_err)?;
+        }
+        let typed = typed.into_optimized().map_err(prepare_err)?;
         let expected = contract.output_shape();
         let found = typed.output_fact(0).map_err(prepare_err)?.shape.as_concrete().map(<[usize]>::to_vec);
         if found.as_deref() != Some(expected.as_slice()) {
@@ -242,8 +253,20 @@ impl Policy {
                 path,
             });
         }
-        let executor =
-            if threads > 1 { Some(multithread::Executor::multithread_with_name(threads, "policy")) } else { None };
+        let pool = if threads > 1 {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(|i| format!("policy-{i}"))
+                .build()
+                .map_err(|e| PolicyError::Prepare {
+                    message: format!("a {threads}-thread pool: {e}"),
+                    path: path.clone(),
+                })?;
+            Some(Arc::new(pool))
+        } else {
+            None
+        };
+        let executor = pool.clone().map(multithread::Executor::MultiThread);
         let options = RunOptions { executor, ..RunOptions::default() };
         let plan = typed.into_runnable_with_options(&options).map_err(prepare_err)?;
         let state = plan.spawn().map_err(prepare_err)?;
@@ -261,6 +284,7 @@ impl Policy {
             path: file.path,
             contract,
             state,
+            pool,
             slots,
             tensors,
             threads,
@@ -360,7 +384,15 @@ impl Policy {
     /// `[chunk_size][action_dim]`. A non-finite value is an error that names its position.
     pub fn infer(&mut self) -> Result<&[f32]> {
         let inputs: TVec<TValue> = self.tensors.iter().map(|t| Arc::clone(t).into_tvalue()).collect();
-        let outputs = self.state.run(inputs).map_err(|e| run_err(&self.path, e))?;
+        // With a pool, the whole plan runs on one of its workers: the kernels' parallel loops
+        // then split work with the other workers by stealing, instead of waking the pool and
+        // parking the caller once per node (measured: 0.5 ms of a 4–5 ms run at 2 threads).
+        let state = &mut self.state;
+        let outputs = match &self.pool {
+            Some(pool) => pool.install(|| state.run(inputs)),
+            None => state.run(inputs),
+        }
+        .map_err(|e| run_err(&self.path, e))?;
         let Some(out) = outputs.first() else {
             return Err(PolicyError::Run { message: "the graph returned no output".into(), path: self.path.clone() });
         };

@@ -26,8 +26,11 @@ fn check_golden(stem: &str, threads: usize) {
         serde_json::from_str(&std::fs::read_to_string(model(&format!("{stem}.golden.json"))).unwrap()).unwrap();
     let tol = doc["tolerance_abs"].as_f64().unwrap() as f32;
     assert!(tol <= 1e-4);
-    let mut policy =
-        Policy::load(&model(&format!("{stem}.onnx")), &LoadOptions { threads, sidecar: Sidecar::Ignore }).unwrap();
+    let mut policy = Policy::load(
+        &model(&format!("{stem}.onnx")),
+        &LoadOptions { threads, sidecar: Sidecar::Ignore, rewrites: true },
+    )
+    .unwrap();
     let (chunk, dims) = (policy.contract().chunk_size, policy.contract().action_dim);
     for (ci, case) in doc["cases"].as_array().unwrap().iter().enumerate() {
         policy.reset();

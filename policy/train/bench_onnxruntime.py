@@ -1,11 +1,22 @@
-"""onnxruntime's inference latency on a StageACT ONNX file, to compare with `stageact model bench`.
+"""onnxruntime's inference latency on a StageACT ONNX file, alone or interleaved with tract's.
 
 Both sides time the network alone (inputs already in model space), batch 1, after 5 warm-up runs,
 with the same thread counts (onnxruntime: intra-op threads = N, inter-op 1, sequential execution).
 
     python policy/train/bench_onnxruntime.py policy/models/stageact_tiny.onnx --runs 200 --threads 1,2
 
-Prints JSON: {"model": ..., "onnxruntime": version, "results": [{"threads", "median_ms", "p99_ms", "min_ms"}]}.
+With `--tract BIN` it measures both engines in alternating rounds, so that the drift of a noisy
+machine hits them alike: each round runs onnxruntime `--runs` times in this process and
+`BIN model bench MODEL --runs N --threads T --json` once (its inference-only median), the order
+swapping every round. It reports, per thread count, the median over rounds of each side's
+per-round median and the median of the per-round ratios tract / onnxruntime.
+
+    python policy/train/bench_onnxruntime.py policy/models/stageact_tiny.onnx \\
+        --tract target/release/stageact --rounds 15 --runs 50 --threads 1,2
+
+Prints JSON: {"model", "onnxruntime": version, "runs", "results": [{"threads", "median_ms",
+"p99_ms", "min_ms"}]}; interleaved, each result also has "tract_median_ms", "ratio_median",
+"ratios" and the per-round medians.
 """
 
 from __future__ import annotations
@@ -13,6 +24,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -26,12 +40,44 @@ def percentile(sorted_ms: list[float], p: float) -> float:
     return sorted_ms[min(max(math.ceil(p * n), 1), n) - 1]
 
 
+def session(model: str, threads: int) -> ort.InferenceSession:
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
+
+
+def time_ort(sess: ort.InferenceSession, feeds: dict, runs: int) -> list[float]:
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        sess.run(None, feeds)
+        times.append((time.perf_counter() - t) * 1e3)
+    times.sort()
+    return times
+
+
+def tract_median(binary: str, extra: list[str], model: str, runs: int, threads: int) -> float:
+    args = [binary, "model", "bench", model, "--runs", str(runs), "--threads", str(threads), "--json", *extra]
+    done = subprocess.run(args, capture_output=True, text=True)
+    if done.returncode != 0:
+        sys.exit(f"{' '.join(args)} exited with {done.returncode}: {done.stderr.strip()}")
+    return json.loads(done.stdout)["results"][0]["infer_median_ms"]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("model")
-    parser.add_argument("--runs", type=int, default=200)
+    parser.add_argument("--runs", type=int, default=200, help="timed runs per engine (per round with --tract)")
     parser.add_argument("--threads", default="1,2")
+    parser.add_argument("--tract", metavar="BIN", help="the stageact binary: interleave its `model bench` with onnxruntime")
+    parser.add_argument("--tract-arg", action="append", default=[], help="an extra argument for `model bench` (repeatable)")
+    parser.add_argument("--rounds", type=int, default=10, help="alternating rounds with --tract")
     args = parser.parse_args()
+    if args.runs < 1 or args.rounds < 1:
+        sys.exit(f"--runs {args.runs} --rounds {args.rounds}: expected at least 1 each")
 
     proto = onnx.load(args.model)
     rng = np.random.default_rng(0)
@@ -42,24 +88,43 @@ def main() -> None:
 
     results = []
     for threads in [int(t) for t in args.threads.split(",")]:
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        sess = ort.InferenceSession(args.model, opts, providers=["CPUExecutionProvider"])
+        sess = session(args.model, threads)
         for _ in range(5):
             sess.run(None, feeds)
-        times = []
-        for _ in range(args.runs):
-            t = time.perf_counter()
-            sess.run(None, feeds)
-            times.append((time.perf_counter() - t) * 1e3)
-        times.sort()
+        if not args.tract:
+            times = time_ort(sess, feeds, args.runs)
+            results.append(
+                {"threads": threads, "median_ms": percentile(times, 0.5), "p99_ms": percentile(times, 0.99), "min_ms": times[0]}
+            )
+            continue
+        ort_rounds, tract_rounds, pooled = [], [], []
+        for r in range(args.rounds):
+            if r % 2:
+                tract_rounds.append(tract_median(args.tract, args.tract_arg, args.model, args.runs, threads))
+            times = time_ort(sess, feeds, args.runs)
+            pooled += times
+            ort_rounds.append(percentile(times, 0.5))
+            if not r % 2:
+                tract_rounds.append(tract_median(args.tract, args.tract_arg, args.model, args.runs, threads))
+        ratios = sorted(t / o for t, o in zip(tract_rounds, ort_rounds))
+        pooled.sort()
         results.append(
-            {"threads": threads, "median_ms": percentile(times, 0.5), "p99_ms": percentile(times, 0.99), "min_ms": times[0]}
+            {
+                "threads": threads,
+                "median_ms": statistics.median(ort_rounds),
+                "p99_ms": percentile(pooled, 0.99),
+                "min_ms": pooled[0],
+                "tract_median_ms": statistics.median(tract_rounds),
+                "ratio_median": statistics.median(ratios),
+                "ratios": [round(x, 3) for x in ratios],
+                "onnxruntime_round_medians_ms": [round(x, 3) for x in ort_rounds],
+                "tract_round_medians_ms": [round(x, 3) for x in tract_rounds],
+            }
         )
-    print(json.dumps({"model": args.model, "onnxruntime": ort.__version__, "runs": args.runs, "results": results}, indent=2))
+    doc = {"model": args.model, "onnxruntime": ort.__version__, "runs": args.runs, "results": results}
+    if args.tract:
+        doc |= {"tract": " ".join([args.tract, *args.tract_arg]), "rounds": args.rounds}
+    print(json.dumps(doc, indent=2))
 
 
 if __name__ == "__main__":

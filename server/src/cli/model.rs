@@ -91,6 +91,9 @@ pub struct BenchArgs {
     /// Frame size fed to the model, HxW (the robot's camera is 480x640; it is resized).
     #[arg(long, default_value = "480x640", value_name = "HxW")]
     pub frame: String,
+    /// Load without the kernel choices of `stageact_policy::tune` (to measure what they save).
+    #[arg(long)]
+    pub no_rewrites: bool,
     /// Print the results as JSON.
     #[arg(long)]
     pub json: bool,
@@ -111,7 +114,7 @@ fn inspect(a: &InspectArgs) -> anyhow::Result<()> {
     let file = ModelFile::open(&a.model, &Sidecar::from(&a.sidecar))?;
     let summary = describe(&file);
     let started = Instant::now();
-    let policy = Policy::from_file(file, 1)?;
+    let policy = Policy::from_file(file, &stageact_policy::LoadOptions::default())?;
     let prepare_ms = started.elapsed().as_secs_f64() * 1e3;
     if a.json {
         let doc = serde_json::json!({
@@ -207,7 +210,7 @@ fn stage_index(c: &Contract, given: Option<&str>) -> anyhow::Result<usize> {
 fn run_once(a: &RunArgs) -> anyhow::Result<()> {
     let mut policy = Policy::load(
         &a.model,
-        &stageact_policy::LoadOptions { threads: a.threads, sidecar: Sidecar::from(&a.sidecar) },
+        &stageact_policy::LoadOptions { threads: a.threads, sidecar: Sidecar::from(&a.sidecar), rewrites: true },
     )?;
     let c = policy.contract().clone();
     let qpos: Vec<f32> = serde_json::from_str(&a.qpos)
@@ -255,8 +258,9 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     contract.one_hot(0, &mut stage);
     for &threads in &a.threads {
         let t0 = Instant::now();
-        let mut policy =
-            Policy::load(&a.model, &stageact_policy::LoadOptions { threads, sidecar: Sidecar::from(&a.sidecar) })?;
+        let options =
+            stageact_policy::LoadOptions { threads, sidecar: Sidecar::from(&a.sidecar), rewrites: !a.no_rewrites };
+        let mut policy = Policy::load(&a.model, &options)?;
         let this_load = t0.elapsed().as_secs_f64() * 1e3;
         let obs = Observation { frame: Frame::rgb(&pixels, w, h), qpos: &qpos, stage: &stage };
         for _ in 0..5 {
@@ -280,6 +284,7 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         let (infer_median, infer_p99, infer_min) = percentiles(&mut infer);
         results.push(serde_json::json!({
             "threads": threads,
+            "rewrites": !a.no_rewrites,
             "load_ms": this_load,
             "runs": a.runs,
             "median_ms": median,

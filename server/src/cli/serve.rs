@@ -145,13 +145,13 @@ pub fn load_model(model: Option<&std::path::Path>) -> anyhow::Result<(Policy, St
     match model {
         Some(p) => {
             let bytes = std::fs::read(p).with_context(|| format!("reading --model {}", p.display()))?;
-            let policy = Policy::from_file(ModelFile::from_bytes(&bytes, p, &options.sidecar)?, options.threads)?;
+            let policy = Policy::from_file(ModelFile::from_bytes(&bytes, p, &options.sidecar)?, &options)?;
             Ok((policy, p.display().to_string(), sha256_hex(&bytes)))
         }
         None => {
             let file =
                 ModelFile::from_bytes(BUNDLED_MODEL, std::path::Path::new(BUNDLED_MODEL_NAME), &Sidecar::Ignore)?;
-            let policy = Policy::from_file(file, options.threads)?;
+            let policy = Policy::from_file(file, &options)?;
             Ok((policy, BUNDLED_MODEL_NAME.to_owned(), sha256_hex(BUNDLED_MODEL)))
         }
     }

@@ -1,0 +1,115 @@
+//! Kernel choices made at load, between tract's declutter and its codegen, where tract's own
+//! cost model picks a slow path for the small networks a 30 Hz policy uses.
+//!
+//! There is one rewrite so far, [`direct_convs_for_few_inputs`]. It is exact up to float
+//! rounding: each rewritten node runs tract's own kernel on the same weights. `Policy::load`
+//! applies it unless [`crate::LoadOptions::rewrites`] is off, so a user can A/B it with
+//! `stageact model bench --no-rewrites`.
+//!
+//! Why it helps, measured on the bundled model (BENCHMARKS.md): the first conv of an image
+//! backbone sees 3 input channels, so its im2col matrix product has `k` = 27 and tract gathers
+//! the input 3 columns at a time through lazy im2col, at about a tenth of its usual matmul
+//! speed. tract has a direct convolution (`DirectSpatialConv`: a filter along W, four output
+//! channels at a time) that suits exactly this case, but only takes it when an output row is at
+//! least 128 points wide; a 160-wide input at stride 2 gives 80.
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::ops::cnn::conv::{Conv, DirectSpatialConv};
+use tract_onnx::tract_core::ops::cnn::wire_reshape_bias_for_bin;
+use tract_onnx::tract_core::ops::nn::DataFormat;
+
+/// The most inputs per output point (input channels × kernel taps) a convolution may have to be
+/// run directly; tract's own limit for its direct convolution. Past it im2col's matrix product
+/// reuses each load over more output channels, which `convs 2–4` of the bundled model confirm
+/// (the direct form is slower for them).
+pub const MAX_DIRECT_K: usize = 64;
+
+/// Runs every f32 2-D convolution with at most [`MAX_DIRECT_K`] inputs per output point as
+/// tract's `DirectSpatialConv`, whatever its output row length. Returns how many nodes it
+/// rewired. Call it on a decluttered model, before `into_optimized`.
+///
+/// Eligible: one group, NCHW, f32, concrete input shape, at least two kernel taps, a stride along
+/// W of at most 2, output channels a multiple of 4, and a host with tract's `conv_w4` kernel.
+pub fn direct_convs_for_few_inputs(model: &mut TypedModel) -> TractResult<usize> {
+    if tract_linalg::routines::conv_w4_f32().is_none() {
+        return Ok(0);
+    }
+    let mut rewired = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some(conv) = node.op_as::<Conv>() else { continue };
+        let x_fact = model.outlet_fact(node.inputs[0])?;
+        let Some(x_shape) = x_fact.shape.as_concrete().map(<[usize]>::to_vec) else { continue };
+        let spec = &conv.pool_spec;
+        let taps: usize = spec.kernel_shape.iter().product();
+        if conv.q_params.is_some()
+            || x_fact.datum_type != f32::datum_type()
+            || spec.data_format != DataFormat::NCHW
+            || conv.group != 1
+            || spec.rank() != 2
+            || taps < 2
+            || conv.input_channels() * taps > MAX_DIRECT_K
+            || spec.stride(1) > 2
+            || !conv.output_channels().is_multiple_of(4)
+        {
+            continue;
+        }
+        let (conv, name, inputs, rank) = (conv.clone(), node.name.clone(), node.inputs.clone(), x_fact.rank());
+        let geometry = conv.pool_spec.compute_geo(&x_fact.shape.to_tvec())?.to_concrete(&x_shape)?.into_owned();
+        let c_axis = conv.pool_spec.data_format.shape(x_shape.as_slice())?.c_axis();
+
+        let mut patch = TypedModelPatch::new(format!("direct conv for {name}"));
+        let wires = patch.taps(model, &inputs)?;
+        let kernel = conv.wire_kernel_as_g_o_ihw(&mut patch, &name, wires[1])?[0];
+        let bias = wire_reshape_bias_for_bin(&mut patch, &name, wires[2], rank, c_axis, conv.output_channels())?[0];
+        let op = DirectSpatialConv::new(geometry.patch, geometry.input_shape, geometry.output_shape);
+        let out = patch.wire_node(&name, op, &[wires[0], kernel, bias])?[0];
+        patch.shunt_outside(model, OutletId::new(id, 0), out)?;
+        patch.obliterate(id)?;
+        patch.apply(model)?;
+        rewired += 1;
+    }
+    Ok(rewired)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The bundled model's first conv (3 → 32, 3×3, stride 2) is rewired and nothing else; the
+    /// rewritten model computes the same chunk within float rounding.
+    #[test]
+    fn rewires_the_three_channel_stem_only_and_keeps_the_output() {
+        let path = crate::models_dir().join("stageact_tiny.onnx");
+        let load = || -> TractResult<TypedModel> {
+            let mut model = onnx().model_for_path(&path)?;
+            for (ix, shape) in [[1usize, 3, 120, 160].as_slice(), &[1, 29], &[1, 5]].into_iter().enumerate() {
+                model.set_input_fact(ix, f32::fact(shape).into())?;
+            }
+            model.into_typed()?.into_decluttered()
+        };
+        let mut tuned = load().unwrap();
+        if tract_linalg::routines::conv_w4_f32().is_none() {
+            return; // No direct kernel on this host: nothing to rewire, nothing to check.
+        }
+        assert_eq!(direct_convs_for_few_inputs(&mut tuned).unwrap(), 1);
+        assert_eq!(tuned.nodes().iter().filter(|n| n.op_is::<DirectSpatialConv>()).count(), 1);
+        assert_eq!(tuned.nodes().iter().filter(|n| n.op_is::<Conv>()).count(), 3, "convs 2-4 keep im2col");
+
+        let inputs: TVec<TValue> = [vec![1usize, 3, 120, 160], vec![1, 29], vec![1, 5]]
+            .iter()
+            .map(|shape| {
+                let n: usize = shape.iter().product();
+                let data: Vec<f32> = (0..n).map(|i| ((i * 2_654_435_761) >> 13) as u8 as f32 / 128.0 - 1.0).collect();
+                Tensor::from_shape(shape, &data).unwrap().into_tvalue()
+            })
+            .collect();
+        let run = |m: TypedModel| -> Vec<f32> {
+            let out = m.into_optimized().unwrap().into_runnable().unwrap().run(inputs.clone()).unwrap();
+            out[0].try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec()
+        };
+        let (a, b) = (run(load().unwrap()), run(tuned));
+        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "rewired model differs by {worst}");
+    }
+}
