@@ -4,9 +4,11 @@
 //! cargo run --release -p stageact-policy --example profile_plan -- policy/models/stageact_tiny.onnx [RUNS] [THREADS]
 //! ```
 //!
-//! Loads the model as `Policy::load` does (concrete input facts, `into_optimized`), runs it RUNS
-//! times (default 200, after 10 warm-ups) with a timing wrapper around every node's eval, and
-//! prints the median whole-run time, the top nodes by summed time, and the time per op kind.
+//! Loads the model as `Policy::load` does (concrete input facts, the `tune` rewrites unless
+//! `NO_REWRITES` is set, `into_optimized`, a THREADS-worker pool each run starts on; default 1),
+//! runs it RUNS times (default 200, after 10 warm-ups) with a timing wrapper around every node's
+//! eval, and prints the median whole-run time, the top nodes by summed time, and the time per op
+//! kind.
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -33,8 +35,14 @@ fn main() -> TractResult<()> {
         model.set_input_fact(ix, InferenceFact::dt_shape(f32::datum_type(), shape.clone()))?;
         inputs.push(Tensor::zero::<f32>(&shape)?);
     }
-    let typed = model.into_optimized()?;
-    let executor = (threads > 1).then(|| multithread::Executor::multithread_with_name(threads, "profile"));
+    let mut typed = model.into_typed()?.into_decluttered()?;
+    if std::env::var_os("NO_REWRITES").is_none() {
+        stageact_policy::tune::direct_convs_for_few_inputs(&mut typed)?;
+    }
+    let typed = typed.into_optimized()?;
+    let pool =
+        if threads > 1 { Some(Arc::new(rayon::ThreadPoolBuilder::new().num_threads(threads).build()?)) } else { None };
+    let executor = pool.clone().map(multithread::Executor::MultiThread);
     let plan = typed.into_runnable_with_options(&RunOptions { executor, ..RunOptions::default() })?;
     let mut state = plan.spawn()?;
     let inputs: TVec<TValue> = inputs.into_iter().map(|t| t.into_tvalue()).collect();
@@ -46,13 +54,20 @@ fn main() -> TractResult<()> {
     let mut totals = Vec::with_capacity(runs);
     for _ in 0..runs {
         let t0 = Instant::now();
-        state.run_plan_with_eval(inputs.clone(), |ctx, op_state, node, input| {
-            let t = Instant::now();
-            let r = eval(ctx, op_state, node, input);
-            *per_node.entry(node.id).or_default() += t.elapsed().as_secs_f64();
-            labels.entry(node.id).or_insert_with(|| (node.op().name().to_string(), node.name.clone()));
-            r
-        })?;
+        // As `Policy::infer` does: the whole plan runs on a pool worker when there is a pool.
+        let mut run = || {
+            state.run_plan_with_eval(inputs.clone(), |ctx, op_state, node, input| {
+                let t = Instant::now();
+                let r = eval(ctx, op_state, node, input);
+                *per_node.entry(node.id).or_default() += t.elapsed().as_secs_f64();
+                labels.entry(node.id).or_insert_with(|| (node.op().name().to_string(), node.name.clone()));
+                r
+            })
+        };
+        match &pool {
+            Some(pool) => pool.install(|| stageact_policy::tune::with_awake_workers(run)),
+            None => run(),
+        }?;
         totals.push(t0.elapsed().as_secs_f64() * 1e3);
     }
     totals.sort_by(f64::total_cmp);

@@ -9,8 +9,9 @@
 //!
 //! Threads: tract runs single-threaded unless `tract-linalg`'s `multithread-mm` feature is on
 //! (this crate turns it on) and the plan gets a multi-threaded executor; [`LoadOptions::threads`]
-//! picks the pool size. The policy owns that rayon pool and starts each run on it, so the
-//! thread that calls [`Policy::infer`] waits once per run rather than once per parallel node.
+//! picks the pool size. The policy owns that rayon pool and starts each run on it, with the other
+//! workers kept awake for that run, so the thread that calls [`Policy::infer`] waits once per run
+//! and no parallel node waits for a sleeping worker.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -384,12 +385,9 @@ impl Policy {
     /// `[chunk_size][action_dim]`. A non-finite value is an error that names its position.
     pub fn infer(&mut self) -> Result<&[f32]> {
         let inputs: TVec<TValue> = self.tensors.iter().map(|t| Arc::clone(t).into_tvalue()).collect();
-        // With a pool, the whole plan runs on one of its workers: the kernels' parallel loops
-        // then split work with the other workers by stealing, instead of waking the pool and
-        // parking the caller once per node (measured: 0.5 ms of a 4–5 ms run at 2 threads).
         let state = &mut self.state;
         let outputs = match &self.pool {
-            Some(pool) => pool.install(|| state.run(inputs)),
+            Some(pool) => pool.install(|| crate::tune::with_awake_workers(|| state.run(inputs))),
             None => state.run(inputs),
         }
         .map_err(|e| run_err(&self.path, e))?;

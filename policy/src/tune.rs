@@ -1,8 +1,9 @@
 //! Kernel choices made at load, between tract's declutter and its codegen, where tract's own
 //! cost model picks a slow path for the small networks a 30 Hz policy uses.
 //!
-//! There is one rewrite so far, [`direct_convs_for_few_inputs`]. It is exact up to float
-//! rounding: each rewritten node runs tract's own kernel on the same weights. `Policy::load`
+//! There is one graph rewrite so far, [`direct_convs_for_few_inputs`], and one way of running
+//! on a pool, [`with_awake_workers`]. The rewrite is exact up to float rounding: each rewritten
+//! node runs tract's own kernel on the same weights. `Policy::load`
 //! applies it unless [`crate::LoadOptions::rewrites`] is off, so a user can A/B it with
 //! `stageact model bench --no-rewrites`.
 //!
@@ -72,9 +73,67 @@ pub fn direct_convs_for_few_inputs(model: &mut TypedModel) -> TractResult<usize>
     Ok(rewired)
 }
 
+/// Runs `run` (one inference, started on a worker of the kernels' pool by `install`) while the
+/// pool's other workers stay awake for it.
+///
+/// Two costs of tract's per-node dispatch are avoided this way (measured on the bundled model at
+/// 2 threads, 0.5 ms each of a 4–5 ms run; BENCHMARKS.md). Started from outside the pool, every
+/// parallel node would wake a worker and park the caller; run on a worker, the kernels' parallel
+/// loops split with the other workers by stealing. And a worker that found no work for a moment
+/// goes to sleep, so the next parallel node waits for the OS (on a VM, for a vCPU) to wake it;
+/// here each other worker runs a job that keeps taking the run's pending work
+/// (`rayon::yield_now`) and spins between pieces until the run ends, as onnxruntime's intra-op
+/// pool spins. The spinning lasts for one run only: the workers sleep between runs and take no
+/// time from the control loop then.
+///
+/// Outside a pool (no current rayon worker) it just calls `run`.
+pub fn with_awake_workers<R: Send>(run: impl FnOnce() -> R + Send) -> R {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let Some(runner) = rayon::current_thread_index() else { return run() };
+    let done = AtomicBool::new(false);
+    rayon::scope(|scope| {
+        for _ in 1..rayon::current_num_threads() {
+            scope.spawn(|_| {
+                // The runner may pop this job itself while it waits inside a parallel loop;
+                // spinning there would wait for the end of the run it is part of.
+                if rayon::current_thread_index() == Some(runner) {
+                    return;
+                }
+                while !done.load(Ordering::Acquire) {
+                    if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                        std::hint::spin_loop();
+                    }
+                }
+            });
+        }
+        let out = run();
+        done.store(true, Ordering::Release);
+        out
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rayon::prelude::*;
+
+    /// Runs with nested parallel loops finish, give the serial result, and leave no spinner
+    /// behind (the next run would hang on a busy pool otherwise), at 2 and 3 workers and
+    /// outside any pool.
+    #[test]
+    fn awake_workers_runs_finish_with_the_serial_result() {
+        let work = || {
+            (0..4096u64).into_par_iter().map(|i| (0..64u64).into_par_iter().map(|j| i ^ j).sum::<u64>()).sum::<u64>()
+        };
+        let serial: u64 = (0..4096u64).map(|i| (0..64u64).map(|j| i ^ j).sum::<u64>()).sum();
+        for threads in [2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            for _ in 0..200 {
+                assert_eq!(pool.install(|| with_awake_workers(work)), serial);
+            }
+        }
+        assert_eq!(with_awake_workers(|| 7), 7);
+    }
 
     /// The bundled model's first conv (3 → 32, 3×3, stride 2) is rewired and nothing else; the
     /// rewritten model computes the same chunk within float rounding.

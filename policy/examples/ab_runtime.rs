@@ -1,0 +1,132 @@
+//! Interleaved A/B of the ways `Policy` can load and run one model with tract, for a noisy
+//! machine: what each step of `stageact_policy::tune` and the pool handling buys.
+//!
+//! ```sh
+//! cargo run --release -p stageact-policy --example ab_runtime -- MODEL ROUNDS RUNS VARIANT@THREADS ...
+//! # e.g. policy/models/stageact_tiny.onnx 10 25 plain@1 direct@1 plain@2 direct@2 install@2 awake@2
+//! ```
+//!
+//! Variants, each adding to the one before:
+//! - `plain`: concrete inputs, `into_optimized`, a tract executor the caller dispatches to;
+//! - `direct`: + `tune::direct_convs_for_few_inputs` between declutter and codegen;
+//! - `install`: + each run started on the pool (`ThreadPool::install`);
+//! - `awake`: + `tune::with_awake_workers` inside it (what `Policy` does).
+//!
+//! Every round runs each variant RUNS times in turn (after 10 warm-ups each), so load drift hits
+//! them alike. Prints each variant's median and p10 over all rounds, and its largest difference
+//! from the first variant's output.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use stageact_policy::tune;
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::bail;
+
+#[derive(Clone, Copy, PartialEq, PartialOrd)]
+enum Variant {
+    Plain,
+    Direct,
+    Install,
+    Awake,
+}
+
+struct Loaded {
+    label: String,
+    variant: Variant,
+    state: TypedSimpleState,
+    pool: Option<Arc<rayon::ThreadPool>>,
+    times: Vec<f64>,
+}
+
+fn load(
+    path: &str,
+    variant: Variant,
+    threads: usize,
+) -> TractResult<(TypedSimpleState, Option<Arc<rayon::ThreadPool>>)> {
+    let mut model = onnx().model_for_path(path)?;
+    for ix in 0..model.input_outlets()?.len() {
+        let name = model.node(model.input_outlets()?[ix].node).name.clone();
+        let shape: &[usize] = match name.as_str() {
+            "image" => &[1, 3, 120, 160],
+            "qpos" => &[1, 29],
+            "stage" => &[1, 5],
+            other => bail!("unknown input {other}"),
+        };
+        model.set_input_fact(ix, f32::fact(shape).into())?;
+    }
+    let mut typed = model.into_typed()?.into_decluttered()?;
+    if variant >= Variant::Direct {
+        tune::direct_convs_for_few_inputs(&mut typed)?;
+    }
+    let pool =
+        if threads > 1 { Some(Arc::new(rayon::ThreadPoolBuilder::new().num_threads(threads).build()?)) } else { None };
+    let executor = pool.clone().map(multithread::Executor::MultiThread);
+    let plan = typed.into_optimized()?.into_runnable_with_options(&RunOptions { executor, ..RunOptions::default() })?;
+    Ok((plan.spawn()?, pool))
+}
+
+fn run(m: &mut Loaded, inputs: &TVec<TValue>) -> TractResult<TVec<TValue>> {
+    let state = &mut m.state;
+    match (&m.pool, m.variant) {
+        (Some(pool), Variant::Awake) => pool.install(|| tune::with_awake_workers(|| state.run(inputs.clone()))),
+        (Some(pool), Variant::Install) => pool.install(|| state.run(inputs.clone())),
+        _ => state.run(inputs.clone()),
+    }
+}
+
+fn main() -> TractResult<()> {
+    let args: Vec<String> = std::env::args().collect();
+    if args.len() < 5 {
+        bail!("usage: ab_runtime MODEL ROUNDS RUNS VARIANT@THREADS ... (variants: plain direct install awake)");
+    }
+    let (path, rounds, runs): (&str, usize, usize) = (&args[1], args[2].parse()?, args[3].parse()?);
+    let inputs: TVec<TValue> = [&[1usize, 3, 120, 160][..], &[1, 29], &[1, 5]]
+        .iter()
+        .map(|shape| {
+            let n: usize = shape.iter().product();
+            let data: Vec<f32> = (0..n).map(|i| ((i * 2_654_435_761) >> 13) as u8 as f32 / 128.0 - 1.0).collect();
+            Ok(Tensor::from_shape(shape, &data)?.into_tvalue())
+        })
+        .collect::<TractResult<_>>()?;
+    let mut models = Vec::new();
+    for spec in &args[4..] {
+        let (name, threads) = spec.split_once('@').unwrap_or((spec, "1"));
+        let variant = match name {
+            "plain" => Variant::Plain,
+            "direct" => Variant::Direct,
+            "install" => Variant::Install,
+            "awake" => Variant::Awake,
+            other => bail!("{spec}: unknown variant {other} (plain, direct, install, awake)"),
+        };
+        let (state, pool) = load(path, variant, threads.parse()?)?;
+        models.push(Loaded { label: spec.clone(), variant, state, pool, times: Vec::with_capacity(rounds * runs) });
+    }
+    let mut first: Option<Vec<f32>> = None;
+    for m in &mut models {
+        let out = run(m, &inputs)?;
+        let values = out[0].try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+        let diff =
+            first.as_ref().map_or(0.0, |f| f.iter().zip(&values).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max));
+        first.get_or_insert(values);
+        println!("{:<12} max |diff| vs {}: {diff:e}", m.label, args[4]);
+        for _ in 0..10 {
+            run(m, &inputs)?;
+        }
+    }
+    for _ in 0..rounds {
+        for m in &mut models {
+            for _ in 0..runs {
+                let t = Instant::now();
+                run(m, &inputs)?;
+                m.times.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+    }
+    for m in &mut models {
+        m.times.sort_by(f64::total_cmp);
+        let n = m.times.len();
+        println!("{:<12} median {:.3} ms  p10 {:.3} ms", m.label, m.times[n / 2], m.times[n / 10]);
+    }
+    Ok(())
+}
