@@ -10,7 +10,13 @@
 //! - `plain`: concrete inputs, `into_optimized`, a tract executor the caller dispatches to;
 //! - `direct`: + `tune::direct_convs_for_few_inputs` between declutter and codegen;
 //! - `install`: + each run started on the pool (`ThreadPool::install`);
-//! - `awake`: + `tune::with_awake_workers` inside it (what `Policy` does).
+//! - `awake`: + `tune::with_awake_workers` inside it and the threading gate at
+//!   `tune::THREADING_PANELS` (what `Policy` does).
+//!
+//! A `/P` suffix (`awake@2/16`) sets tract's threading panel threshold to P for that variant's
+//! runs (`multithread::set_threading_panel_threshold`; default 64, `tune::THREADING_PANELS` for
+//! `awake`), and `/P:E` its element
+//! threshold too (`set_threading_element_threshold`; default 32768).
 //!
 //! Every round runs each variant RUNS times in turn (after 10 warm-ups each), so load drift hits
 //! them alike. Prints each variant's median and p10 over all rounds, and its largest difference
@@ -36,6 +42,8 @@ struct Loaded {
     variant: Variant,
     state: TypedSimpleState,
     pool: Option<Arc<rayon::ThreadPool>>,
+    panels: usize,
+    elements: usize,
     times: Vec<f64>,
 }
 
@@ -91,7 +99,11 @@ fn main() -> TractResult<()> {
         .collect::<TractResult<_>>()?;
     let mut models = Vec::new();
     for spec in &args[4..] {
-        let (name, threads) = spec.split_once('@').unwrap_or((spec, "1"));
+        let (spec_main, gates) = spec.split_once('/').unwrap_or((spec.as_str(), ""));
+        let (name, threads) = spec_main.split_once('@').unwrap_or((spec_main, "1"));
+        let default_panels = if name == "awake" { tune::THREADING_PANELS } else { 64 };
+        let (panels, elements) = gates.split_once(':').unwrap_or((gates, "32768"));
+        let panels = if panels.is_empty() { default_panels.to_string() } else { panels.to_string() };
         let variant = match name {
             "plain" => Variant::Plain,
             "direct" => Variant::Direct,
@@ -100,7 +112,15 @@ fn main() -> TractResult<()> {
             other => bail!("{spec}: unknown variant {other} (plain, direct, install, awake)"),
         };
         let (state, pool) = load(path, variant, threads.parse()?)?;
-        models.push(Loaded { label: spec.clone(), variant, state, pool, times: Vec::with_capacity(rounds * runs) });
+        models.push(Loaded {
+            label: spec.clone(),
+            variant,
+            state,
+            pool,
+            panels: panels.parse()?,
+            elements: elements.parse()?,
+            times: Vec::with_capacity(rounds * runs),
+        });
     }
     let mut first: Option<Vec<f32>> = None;
     for m in &mut models {
@@ -116,6 +136,8 @@ fn main() -> TractResult<()> {
     }
     for _ in 0..rounds {
         for m in &mut models {
+            multithread::set_threading_panel_threshold(m.panels);
+            multithread::set_threading_element_threshold(m.elements);
             for _ in 0..runs {
                 let t = Instant::now();
                 run(m, &inputs)?;

@@ -5,7 +5,8 @@
 //! ```
 //!
 //! Loads the model as `Policy::load` does (concrete input facts, the `tune` rewrites unless
-//! `NO_REWRITES` is set, `into_optimized`, a THREADS-worker pool each run starts on; default 1),
+//! `NO_REWRITES` is set, `into_optimized`, a THREADS-worker pool each run starts on with the
+//! other workers awake and tune's threading gate; default 1),
 //! runs it RUNS times (default 200, after 10 warm-ups) with a timing wrapper around every node's
 //! eval, and prints the median whole-run time, the top nodes by summed time, and the time per op
 //! kind.
@@ -40,8 +41,12 @@ fn main() -> TractResult<()> {
         stageact_policy::tune::direct_convs_for_few_inputs(&mut typed)?;
     }
     let typed = typed.into_optimized()?;
-    let pool =
-        if threads > 1 { Some(Arc::new(rayon::ThreadPoolBuilder::new().num_threads(threads).build()?)) } else { None };
+    let pool = if threads > 1 {
+        stageact_policy::tune::set_threading_gate();
+        Some(Arc::new(rayon::ThreadPoolBuilder::new().num_threads(threads).build()?))
+    } else {
+        None
+    };
     let executor = pool.clone().map(multithread::Executor::MultiThread);
     let plan = typed.into_runnable_with_options(&RunOptions { executor, ..RunOptions::default() })?;
     let mut state = plan.spawn()?;

@@ -263,6 +263,7 @@ impl Policy {
                     message: format!("a {threads}-thread pool: {e}"),
                     path: path.clone(),
                 })?;
+            crate::tune::set_threading_gate();
             Some(Arc::new(pool))
         } else {
             None

@@ -2,7 +2,7 @@
 //! cost model picks a slow path for the small networks a 30 Hz policy uses.
 //!
 //! There is one graph rewrite so far, [`direct_convs_for_few_inputs`], and one way of running
-//! on a pool, [`with_awake_workers`]. The rewrite is exact up to float rounding: each rewritten
+//! on a pool, [`with_awake_workers`] with its threading gate [`set_threading_gate`]. The rewrite is exact up to float rounding: each rewritten
 //! node runs tract's own kernel on the same weights. `Policy::load`
 //! applies it unless [`crate::LoadOptions::rewrites`] is off, so a user can A/B it with
 //! `stageact model bench --no-rewrites`.
@@ -71,6 +71,21 @@ pub fn direct_convs_for_few_inputs(model: &mut TypedModel) -> TractResult<usize>
         rewired += 1;
     }
     Ok(rewired)
+}
+
+/// The matmul size, in kernel tiles (panels), from which tract splits a matmul over the pool, set
+/// by [`set_threading_gate`] (tract's default is 64).
+///
+/// tract's default prices a wake of a sleeping worker; with the workers kept awake by
+/// [`with_awake_workers`] a split costs a steal, and the transformer's 83–100-row matmuls
+/// are worth splitting too: the bundled model at 2 threads runs 7 % faster with 16 (8 and 32
+/// are within noise of 16, 256 is 30 % slower; BENCHMARKS.md).
+pub const THREADING_PANELS: usize = 16;
+
+/// Sets tract's threading gate to [`THREADING_PANELS`]. The gate is process-wide in tract, so it
+/// applies to every pooled tract plan in the process; single-threaded plans never read it.
+pub fn set_threading_gate() {
+    multithread::set_threading_panel_threshold(THREADING_PANELS);
 }
 
 /// Runs `run` (one inference, started on a worker of the kernels' pool by `install`) while the
