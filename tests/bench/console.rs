@@ -144,23 +144,38 @@ fn main() {
     let watch = console::watch_velocity(&c);
     let rx = &watch.rx;
     let mut lat = Vec::new();
-    for _ in 0..aborts {
+    let stops_sent = || console::api(&c, "GET", "/api/status", "").1["bridge"]["stop_sent"].as_u64();
+    for i in 0..aborts {
         op.send(&json!({"type": "start", "stage_source": "constant", "stage": "S4"}));
         op.until("running", Duration::from_secs(10), |v| v["type"] == "tick" && v["state"] == "running");
         std::thread::sleep(Duration::from_millis(300));
         while rx.try_recv().is_ok() {}
+        let stops_before = stops_sent();
         let sent = Instant::now();
         op.send(&json!({"type": "abort"}));
         let end = Instant::now() + Duration::from_millis(500);
+        let mut seen = Vec::new();
         while Instant::now() < end {
-            if let Ok((at, v)) = rx.recv_timeout(Duration::from_millis(10))
-                && v.iter().all(|x| *x == 0.0)
-            {
-                lat.push(at.duration_since(sent).as_secs_f64() * 1e3);
-                break;
+            if let Ok((at, v)) = rx.recv_timeout(Duration::from_millis(10)) {
+                seen.push((at.duration_since(sent).as_secs_f64() * 1e3, v));
+                if v.iter().all(|x| *x == 0.0) {
+                    lat.push(at.duration_since(sent).as_secs_f64() * 1e3);
+                    break;
+                }
             }
         }
-        op.until("aborted", Duration::from_secs(2), |v| v["type"] == "event" && v["kind"] == "abort");
+        let ended = op.until("aborted", Duration::from_secs(2), |v| v["type"] == "event" && v["kind"] == "abort");
+        if seen.last().is_none_or(|(_, v)| v.iter().any(|x| *x != 0.0)) {
+            // Say what the watcher and the bridge saw, so that a miss can be told apart: no
+            // StopMove published, or one published but not delivered to this subscriber.
+            println!(
+                "  abort {i}: no zero velocity seen within 500 ms; StopMove count {stops_before:?} → {:?}; \
+                 watcher got {} requests after the abort {:?}; abort event {ended}",
+                stops_sent(),
+                seen.len(),
+                seen.iter().take(4).collect::<Vec<_>>()
+            );
+        }
     }
     let n = lat.len();
     println!(

@@ -163,6 +163,73 @@ fn abort_puts_zero_velocity_on_the_wire_within_one_tick_every_time() {
     );
 }
 
+/// A client whose downlink is full (it stopped reading; the server's sends to it block) still
+/// aborts at once: the server reads a client's messages apart from writing to it.
+#[test]
+fn a_client_that_does_not_read_still_aborts_at_once() {
+    let c = console::start(&[]);
+    let watch = console::watch_velocity(&c);
+    let rx = &watch.rx;
+    let mut op = ws(&c, "erin");
+    op.send(&json!({"type": "acquire_control"}));
+    op.send(&json!({"type": "start", "stage_source": "constant", "stage": "S4"}));
+    op.until("running", Duration::from_secs(10), running);
+    let mut stalled = console::ws_stalled(&c, "stalled");
+    // Camera frames (tens of KiB each, 15–30 a second) fill its 4 KiB window and then the
+    // server's socket buffer, which grows to about 3 MiB here (`ss -tn` showed 2.8 MB queued after
+    // 6–7 s in a release build); from then on the server's sends to it block.
+    let end = Instant::now() + Duration::from_secs(12);
+    while Instant::now() < end {
+        op.send(&json!({"type": "heartbeat"}));
+        op.next(Duration::from_millis(100));
+    }
+    assert!(
+        op.until("a tick", Duration::from_secs(1), |v| is(v, "tick"))["state"] == "running",
+        "the run is still going"
+    );
+    let end = Instant::now() + Duration::from_secs(5);
+    loop {
+        assert!(Instant::now() < end, "no non-zero velocity commanded");
+        if let Ok((_, v)) = rx.recv_timeout(Duration::from_millis(100))
+            && v.iter().any(|x| *x != 0.0)
+        {
+            break;
+        }
+    }
+    while rx.try_recv().is_ok() {}
+    let sent = Instant::now();
+    stalled.send(tungstenite::Message::text(json!({"type": "abort"}).to_string())).unwrap();
+    let mut stopped = None;
+    while sent.elapsed() < Duration::from_secs(2) {
+        if let Ok((at, v)) = rx.recv_timeout(Duration::from_millis(20))
+            && v.iter().all(|x| *x == 0.0)
+        {
+            stopped = Some(at.duration_since(sent));
+            break;
+        }
+    }
+    let stopped = stopped.expect("no zero velocity within 2 s of the stalled client's abort");
+    assert!(stopped < Duration::from_millis(100), "zero velocity {stopped:?} after the stalled client's abort");
+    let e = op.until("the run ends aborted", Duration::from_secs(2), |v| event(v, "abort"));
+    assert!(e["source"].as_str().unwrap().contains("stalled"), "{e}");
+    // The premise: the server was blocked sending to it. Once it reads again, the ticks the
+    // server could not send while blocked are counted as lagged (the tick queue holds ~2 s).
+    stalled.get_ref().set_read_timeout(Some(Duration::from_millis(100))).unwrap();
+    let end = Instant::now() + Duration::from_secs(3);
+    while Instant::now() < end {
+        let _ = stalled.read();
+    }
+    let (_, _, metrics) = console::get_bytes(&c, "/metrics");
+    let metrics = String::from_utf8(metrics).unwrap();
+    let lagged: f64 = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("stageact_ws_lagged_messages_total "))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no stageact_ws_lagged_messages_total in /metrics:\n{metrics}"));
+    assert!(lagged > 0.0, "the stalled client's sends never blocked (no lagged ticks); the test proves nothing");
+    eprintln!("a stalled client's abort → zero velocity on the wire: {stopped:?} ({lagged} ticks lagged)");
+}
+
 #[test]
 fn losing_the_heartbeat_pauses_and_stale_state_faults() {
     let cfg = console::config("heartbeat", "[safety]\nheartbeat_timeout = 400\n");

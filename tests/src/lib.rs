@@ -101,6 +101,19 @@ pub mod console {
         Ws { socket, frames: Vec::new(), last_heartbeat: Instant::now() }
     }
 
+    /// A WebSocket client with a 4 KiB receive buffer that its test does not read: its downlink
+    /// fills within a second of camera frames, so the server's sends to it block, as they do for
+    /// a browser on a congested link. Its sends still go through.
+    pub fn ws_stalled(console: &Console, name: &str) -> tungstenite::WebSocket<TcpStream> {
+        let url = format!("ws://{}/ws?token={}&name={name}", console.addr(), console.token());
+        let socket = socket2::Socket::new(socket2::Domain::IPV4, socket2::Type::STREAM, None).unwrap();
+        socket.set_recv_buffer_size(4096).unwrap();
+        socket.connect(&console.addr().into()).unwrap();
+        let (ws, _) =
+            tungstenite::client(url, TcpStream::from(socket)).unwrap_or_else(|e| panic!("WebSocket handshake: {e}"));
+        ws
+    }
+
     impl Ws {
         /// Sends a JSON text message.
         pub fn send(&mut self, v: &Value) {

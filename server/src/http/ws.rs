@@ -1,8 +1,10 @@
-//! One task per WebSocket client. It sends `hello`, then `status` at 5 Hz, every `tick` and
-//! `event`, and camera frames as binary messages (latest wins: a frame replaced before this client
-//! could take it is skipped and counted); it reads client messages, refusing malformed, oversized
-//! or too frequent ones with an `error` reply while the connection stays up. Abort is never
-//! rate-limited and stops the robot from this task at once.
+//! One task per WebSocket client, with its reading and its writing as two futures polled apart,
+//! so that a client whose downlink is full (the server's sends to it wait) is still heard. The
+//! writer sends `hello`, then `status` at 5 Hz, every `tick` and `event`, and camera frames as
+//! binary messages (latest wins: a frame replaced before this client could take it is skipped and
+//! counted). The reader takes client messages, refusing malformed, oversized or too frequent ones
+//! with an `error` reply (queued for the writer) while the connection stays up. Abort is never
+//! rate-limited and stops the robot from the reader at once.
 
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -63,7 +65,72 @@ fn text(v: &serde_json::Value) -> Message {
 async fn client(socket: WebSocket, state: Arc<AppState>, id: u64, name: String) {
     state.stats.clients.fetch_add(1, Ordering::Relaxed);
     state.stats.connections.fetch_add(1, Ordering::Relaxed);
-    let (mut tx, mut rx) = socket.split();
+    let (tx, rx) = socket.split();
+    let (replies, reply_rx) = tokio::sync::mpsc::channel(REPLY_QUEUE);
+    // Reading and writing are two futures of this task, polled apart: a send that waits on a
+    // full downlink never keeps the next client message (an abort above all) from being read.
+    tokio::select! {
+        () = read_messages(rx, &state, id, &name, replies) => {}
+        () = write_messages(tx, &state, id, &name, reply_rx) => {}
+    }
+    let _ = state.control.send(Input::Disconnected(id));
+    state.stats.clients.fetch_sub(1, Ordering::Relaxed);
+}
+
+/// Error replies waiting for the writer; past this, a reply to a client that does not read is
+/// dropped and counted as lagged.
+const REPLY_QUEUE: usize = 16;
+
+/// Reads the client's messages until it closes: an abort stops the robot at once, other messages
+/// are rate-limited and submitted, refusals go to the writer as `error` replies.
+async fn read_messages(
+    mut rx: futures_util::stream::SplitStream<WebSocket>,
+    state: &AppState,
+    id: u64,
+    name: &str,
+    replies: tokio::sync::mpsc::Sender<Message>,
+) {
+    let mut bucket = BURST;
+    let mut refilled = Instant::now();
+    while let Some(Ok(msg)) = rx.next().await {
+        let reply = match msg {
+            Message::Text(body) => match serde_json::from_str::<ClientMessage>(body.as_str()) {
+                Ok(ClientMessage::Abort) => state.control.abort(id, name).err(),
+                Ok(m) => {
+                    let now = Instant::now();
+                    bucket = (bucket + now.duration_since(refilled).as_secs_f64() * RATE).min(BURST);
+                    refilled = now;
+                    if bucket < 1.0 {
+                        Some(format!("{}: rate limited ({RATE:.0} messages/s); dropped", m.kind()))
+                    } else {
+                        bucket -= 1.0;
+                        submit(state, id, name, m).await.err()
+                    }
+                }
+                Err(e) => Some(format!("expected a client message like {{\"type\": \"heartbeat\"}}: {e}")),
+            },
+            Message::Close(_) => return,
+            Message::Binary(_) => Some("binary messages are not accepted; send JSON text".to_owned()),
+            _ => None,
+        };
+        if let Some(message) = reply {
+            state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
+            if replies.try_send(text(&json!({"type": "error", "message": message}))).is_err() {
+                state.stats.lagged_messages.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+}
+
+/// Sends `hello`, then ticks, events, camera frames, `status` at 5 Hz and the reader's replies,
+/// until a send fails.
+async fn write_messages(
+    mut tx: futures_util::stream::SplitSink<WebSocket, Message>,
+    state: &AppState,
+    id: u64,
+    name: &str,
+    mut replies: tokio::sync::mpsc::Receiver<Message>,
+) {
     let outputs = Arc::clone(state.control.outputs());
     let mut ticks = outputs.ticks.subscribe();
     let mut events = outputs.events.subscribe();
@@ -95,81 +162,53 @@ async fn client(socket: WebSocket, state: Arc<AppState>, id: u64, name: String) 
         "action_names": c.action_names,
         "stage_names": if c.stage_names.is_empty() { Stage::ALL.iter().map(|s| s.name().to_owned()).collect() } else { c.stage_names.clone() },
     });
-    let mut bucket = BURST;
-    let mut refilled = Instant::now();
+    if tx.send(text(&hello)).await.is_err() {
+        return;
+    }
     let mut last_frame_version = 0u64;
-    if tx.send(text(&hello)).await.is_ok() {
-        loop {
-            tokio::select! {
-                incoming = rx.next() => {
-                    let Some(Ok(msg)) = incoming else { break };
-                    let body = match msg {
-                        Message::Text(t) => t,
-                        Message::Close(_) => break,
-                        Message::Binary(_) => {
-                            state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
-                            if tx.send(text(&json!({"type": "error", "message": "binary messages are not accepted; send JSON text"}))).await.is_err() { break }
-                            continue;
-                        }
-                        _ => continue,
-                    };
-                    let parsed = serde_json::from_str::<ClientMessage>(body.as_str());
-                    let reply = match parsed {
-                        Ok(ClientMessage::Abort) => state.control.abort(id, &name).err(),
-                        Ok(m) => {
-                            let now = Instant::now();
-                            bucket = (bucket + now.duration_since(refilled).as_secs_f64() * RATE).min(BURST);
-                            refilled = now;
-                            if bucket < 1.0 {
-                                Some(format!("{}: rate limited ({RATE:.0} messages/s); dropped", m.kind()))
-                            } else {
-                                bucket -= 1.0;
-                                submit(&state, id, &name, m).await.err()
-                            }
-                        }
-                        Err(e) => Some(format!("expected a client message like {{\"type\": \"heartbeat\"}}: {e}")),
-                    };
-                    if let Some(message) = reply {
-                        state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
-                        if tx.send(text(&json!({"type": "error", "message": message}))).await.is_err() { break }
-                    }
-                }
-                t = ticks.recv() => match t {
-                    Ok(t) => {
-                        let Ok(s) = serde_json::to_string(&t) else { continue };
-                        if tx.send(Message::Text(Utf8Bytes::from(s))).await.is_err() { break }
-                    }
-                    Err(RecvError::Lagged(n)) => { state.stats.lagged_messages.fetch_add(n, Ordering::Relaxed); }
-                    Err(RecvError::Closed) => break,
+    loop {
+        let msg = tokio::select! {
+            reply = replies.recv() => match reply {
+                Some(m) => m,
+                None => return,
+            },
+            t = ticks.recv() => match t {
+                Ok(t) => match serde_json::to_string(&t) {
+                    Ok(s) => Message::Text(Utf8Bytes::from(s)),
+                    Err(_) => continue,
                 },
-                e = events.recv() => match e {
-                    Ok(e) => {
-                        let mut v = serde_json::to_value(&e).unwrap_or_default();
-                        if let Some(o) = v.as_object_mut() { o.insert("type".into(), "event".into()); }
-                        if tx.send(text(&v)).await.is_err() { break }
-                    }
-                    Err(RecvError::Lagged(n)) => { state.stats.lagged_messages.fetch_add(n, Ordering::Relaxed); }
-                    Err(RecvError::Closed) => break,
-                },
-                changed = camera.changed() => {
-                    if changed.is_err() { break }
-                    let frame = camera.borrow_and_update().clone();
-                    if let Some(bytes) = frame {
-                        let version = u64::from(u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]));
-                        if last_frame_version != 0 && version > last_frame_version + 1 {
-                            state.stats.camera_skipped.fetch_add(version - last_frame_version - 1, Ordering::Relaxed);
-                        }
-                        last_frame_version = version;
-                        if tx.send(Message::Binary(bytes)).await.is_err() { break }
-                    }
+                Err(RecvError::Lagged(n)) => {
+                    state.stats.lagged_messages.fetch_add(n, Ordering::Relaxed);
+                    continue;
                 }
-                _ = status_every.tick() => {
-                    let s = status(&outputs);
-                    if tx.send(text(&status_json(&state, &s, Some(id)))).await.is_err() { break }
+                Err(RecvError::Closed) => return,
+            },
+            e = events.recv() => match e {
+                Ok(e) => {
+                    let mut v = serde_json::to_value(&e).unwrap_or_default();
+                    if let Some(o) = v.as_object_mut() { o.insert("type".into(), "event".into()); }
+                    text(&v)
                 }
+                Err(RecvError::Lagged(n)) => {
+                    state.stats.lagged_messages.fetch_add(n, Ordering::Relaxed);
+                    continue;
+                }
+                Err(RecvError::Closed) => return,
+            },
+            changed = camera.changed() => {
+                if changed.is_err() { return }
+                let Some(bytes) = camera.borrow_and_update().clone() else { continue };
+                let version = u64::from(u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]));
+                if last_frame_version != 0 && version > last_frame_version + 1 {
+                    state.stats.camera_skipped.fetch_add(version - last_frame_version - 1, Ordering::Relaxed);
+                }
+                last_frame_version = version;
+                Message::Binary(bytes)
             }
+            _ = status_every.tick() => text(&status_json(state, &status(&outputs), Some(id))),
+        };
+        if tx.send(msg).await.is_err() {
+            return;
         }
     }
-    let _ = state.control.send(Input::Disconnected(id));
-    state.stats.clients.fetch_sub(1, Ordering::Relaxed);
 }
