@@ -144,6 +144,7 @@ fn main() {
     let watch = console::watch_velocity(&c);
     let rx = &watch.rx;
     let mut lat = Vec::new();
+    let mut slowest = Vec::new();
     let stops_sent = || console::api(&c, "GET", "/api/status", "").1["bridge"]["stop_sent"].as_u64();
     for i in 0..aborts {
         op.send(&json!({"type": "start", "stage_source": "constant", "stage": "S4"}));
@@ -160,6 +161,7 @@ fn main() {
                 seen.push((at.duration_since(sent).as_secs_f64() * 1e3, v));
                 if v.iter().all(|x| *x == 0.0) {
                     lat.push(at.duration_since(sent).as_secs_f64() * 1e3);
+                    slowest.push((at.duration_since(sent).as_secs_f64() * 1e3, i));
                     break;
                 }
             }
@@ -178,9 +180,11 @@ fn main() {
         }
     }
     let n = lat.len();
+    slowest.sort_by(|a, b| b.0.total_cmp(&a.0));
     println!(
-        "  abort → zero velocity on rt/api/sport/request: median {:.2} ms, max {:.2} ms ({n} of {aborts})",
+        "  abort → zero velocity on rt/api/sport/request: median {:.2} ms, max {:.2} ms ({n} of {aborts}); slowest (ms, abort): {:.2?}",
         pct(&mut lat, 0.5),
-        pct(&mut lat, 1.0)
+        pct(&mut lat, 1.0),
+        &slowest[..slowest.len().min(3)]
     );
 }

@@ -1,5 +1,5 @@
-//! One task per WebSocket client, with its reading and its writing as two futures polled apart,
-//! so that a client whose downlink is full (the server's sends to it wait) is still heard. The
+//! Two tasks per WebSocket client, one reading and one writing, so that a client whose downlink is
+//! full (the server's sends to it wait) is still heard at once. The
 //! writer sends `hello`, then `status` at 5 Hz, every `tick` and `event`, and camera frames as
 //! binary messages (latest wins: a frame replaced before this client could take it is skipped and
 //! counted). The reader takes client messages, refusing malformed, oversized or too frequent ones
@@ -67,12 +67,15 @@ async fn client(socket: WebSocket, state: Arc<AppState>, id: u64, name: String) 
     state.stats.connections.fetch_add(1, Ordering::Relaxed);
     let (tx, rx) = socket.split();
     let (replies, reply_rx) = tokio::sync::mpsc::channel(REPLY_QUEUE);
-    // Reading and writing are two futures of this task, polled apart: a send that waits on a
-    // full downlink never keeps the next client message (an abort above all) from being read.
+    // Writing is a task of its own, reading stays on this one: a send that waits on a full
+    // downlink, or a writer draining a backlog, never keeps the next client message (an abort
+    // above all) from being read.
+    let mut writer = tokio::spawn(write_messages(tx, Arc::clone(&state), id, name.clone(), reply_rx));
     tokio::select! {
         () = read_messages(rx, &state, id, &name, replies) => {}
-        () = write_messages(tx, &state, id, &name, reply_rx) => {}
+        _ = &mut writer => {}
     }
+    writer.abort();
     let _ = state.control.send(Input::Disconnected(id));
     state.stats.clients.fetch_sub(1, Ordering::Relaxed);
 }
@@ -126,9 +129,9 @@ async fn read_messages(
 /// until a send fails.
 async fn write_messages(
     mut tx: futures_util::stream::SplitSink<WebSocket, Message>,
-    state: &AppState,
+    state: Arc<AppState>,
     id: u64,
-    name: &str,
+    name: String,
     mut replies: tokio::sync::mpsc::Receiver<Message>,
 ) {
     let outputs = Arc::clone(state.control.outputs());
@@ -205,7 +208,7 @@ async fn write_messages(
                 last_frame_version = version;
                 Message::Binary(bytes)
             }
-            _ = status_every.tick() => text(&status_json(state, &status(&outputs), Some(id))),
+            _ = status_every.tick() => text(&status_json(&state, &status(&outputs), Some(id))),
         };
         if tx.send(msg).await.is_err() {
             return;
