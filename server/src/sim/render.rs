@@ -148,7 +148,7 @@ pub enum RenderError {
     Readback(String),
     /// JPEG encoding failed.
     #[error("JPEG encoding failed: {0}")]
-    Jpeg(#[from] jpeg_encoder::EncodingError),
+    Jpeg(#[from] stageact_jpeg::EncodingError),
 }
 
 const SHADER: &str = r"
@@ -567,8 +567,7 @@ impl JpegWriter {
     pub fn encode(&mut self, prefix: &[u8], rgba: &[u8]) -> Result<&[u8], RenderError> {
         self.out.clear();
         self.out.extend_from_slice(prefix);
-        let encoder = jpeg_encoder::Encoder::new(&mut self.out, self.quality);
-        encoder.encode(rgba, WIDTH as u16, HEIGHT as u16, jpeg_encoder::ColorType::Rgba)?;
+        stageact_jpeg::encode_rgba(&mut self.out, rgba, WIDTH as u16, HEIGHT as u16, self.quality)?;
         Ok(&self.out)
     }
 }
