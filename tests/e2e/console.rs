@@ -101,6 +101,21 @@ fn a_skip_latch_sequence_advances_on_next() {
     assert!(err["message"].as_str().unwrap().contains("last stage"), "{err}");
 }
 
+/// Waits (5 s at most) for the policy to command a non-zero velocity on the wire, then drops
+/// what the watcher has queued, so that what it receives next came after this call.
+fn wait_until_moving(rx: &std::sync::mpsc::Receiver<(Instant, [f32; 3])>, what: &str) {
+    let end = Instant::now() + Duration::from_secs(5);
+    loop {
+        assert!(Instant::now() < end, "{what}: no non-zero velocity commanded");
+        if let Ok((_, v)) = rx.recv_timeout(Duration::from_millis(100))
+            && v.iter().any(|x| *x != 0.0)
+        {
+            break;
+        }
+    }
+    while rx.try_recv().is_ok() {}
+}
+
 #[test]
 fn abort_puts_zero_velocity_on_the_wire_within_one_tick_every_time() {
     let c = console::start(&[]);
@@ -118,17 +133,7 @@ fn abort_puts_zero_velocity_on_the_wire_within_one_tick_every_time() {
             "every run is a fresh episode: {started}"
         );
         op.until("running", Duration::from_secs(10), running);
-        // Wait for the policy to command a non-zero velocity.
-        let end = Instant::now() + Duration::from_secs(5);
-        loop {
-            assert!(Instant::now() < end, "rep {rep}: no non-zero velocity commanded");
-            if let Ok((_, v)) = rx.recv_timeout(Duration::from_millis(100))
-                && v.iter().any(|x| *x != 0.0)
-            {
-                break;
-            }
-        }
-        while rx.try_recv().is_ok() {}
+        wait_until_moving(rx, &format!("rep {rep}"));
         let sent = Instant::now();
         op.send(&json!({"type": "abort"}));
         let mut first_zero = None;
@@ -187,16 +192,7 @@ fn a_client_that_does_not_read_still_aborts_at_once() {
         op.until("a tick", Duration::from_secs(1), |v| is(v, "tick"))["state"] == "running",
         "the run is still going"
     );
-    let end = Instant::now() + Duration::from_secs(5);
-    loop {
-        assert!(Instant::now() < end, "no non-zero velocity commanded");
-        if let Ok((_, v)) = rx.recv_timeout(Duration::from_millis(100))
-            && v.iter().any(|x| *x != 0.0)
-        {
-            break;
-        }
-    }
-    while rx.try_recv().is_ok() {}
+    wait_until_moving(rx, "stalled client");
     let sent = Instant::now();
     stalled.send(tungstenite::Message::text(json!({"type": "abort"}).to_string())).unwrap();
     let mut stopped = None;
