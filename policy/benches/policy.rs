@@ -18,7 +18,7 @@ fn textured(h: usize, w: usize) -> Vec<u8> {
 fn bundled(threads: usize) -> Policy {
     Policy::load(
         &models_dir().join("stageact_tiny.onnx"),
-        &LoadOptions { threads, sidecar: Sidecar::Ignore, rewrites: true },
+        &LoadOptions { threads, sidecar: Sidecar::Ignore, ..LoadOptions::default() },
     )
     .expect("bundled model loads")
 }

@@ -67,8 +67,7 @@ fn load(
     if variant >= Variant::Direct {
         tune::direct_convs_for_few_inputs(&mut typed)?;
     }
-    let pool =
-        if threads > 1 { Some(Arc::new(rayon::ThreadPoolBuilder::new().num_threads(threads).build()?)) } else { None };
+    let pool = tune::kernel_pool(threads)?;
     let executor = pool.clone().map(multithread::Executor::MultiThread);
     let plan = typed.into_optimized()?.into_runnable_with_options(&RunOptions { executor, ..RunOptions::default() })?;
     Ok((plan.spawn()?, pool))
@@ -77,7 +76,7 @@ fn load(
 fn run(m: &mut Loaded, inputs: &TVec<TValue>) -> TractResult<TVec<TValue>> {
     let state = &mut m.state;
     match (&m.pool, m.variant) {
-        (Some(pool), Variant::Awake) => pool.install(|| tune::with_awake_workers(|| state.run(inputs.clone()))),
+        (pool, Variant::Awake) => tune::run_on(pool.as_deref(), || state.run(inputs.clone())),
         (Some(pool), Variant::Install) => pool.install(|| state.run(inputs.clone())),
         _ => state.run(inputs.clone()),
     }

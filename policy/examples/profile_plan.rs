@@ -41,12 +41,7 @@ fn main() -> TractResult<()> {
         stageact_policy::tune::direct_convs_for_few_inputs(&mut typed)?;
     }
     let typed = typed.into_optimized()?;
-    let pool = if threads > 1 {
-        stageact_policy::tune::set_threading_gate();
-        Some(Arc::new(rayon::ThreadPoolBuilder::new().num_threads(threads).build()?))
-    } else {
-        None
-    };
+    let pool = stageact_policy::tune::kernel_pool(threads)?;
     let executor = pool.clone().map(multithread::Executor::MultiThread);
     let plan = typed.into_runnable_with_options(&RunOptions { executor, ..RunOptions::default() })?;
     let mut state = plan.spawn()?;
@@ -59,8 +54,7 @@ fn main() -> TractResult<()> {
     let mut totals = Vec::with_capacity(runs);
     for _ in 0..runs {
         let t0 = Instant::now();
-        // As `Policy::infer` does: the whole plan runs on a pool worker when there is a pool.
-        let mut run = || {
+        let run = || {
             state.run_plan_with_eval(inputs.clone(), |ctx, op_state, node, input| {
                 let t = Instant::now();
                 let r = eval(ctx, op_state, node, input);
@@ -69,10 +63,7 @@ fn main() -> TractResult<()> {
                 r
             })
         };
-        match &pool {
-            Some(pool) => pool.install(|| stageact_policy::tune::with_awake_workers(run)),
-            None => run(),
-        }?;
+        stageact_policy::tune::run_on(pool.as_deref(), run)?;
         totals.push(t0.elapsed().as_secs_f64() * 1e3);
     }
     totals.sort_by(f64::total_cmp);

@@ -254,20 +254,10 @@ impl Policy {
                 path,
             });
         }
-        let pool = if threads > 1 {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .thread_name(|i| format!("policy-{i}"))
-                .build()
-                .map_err(|e| PolicyError::Prepare {
-                    message: format!("a {threads}-thread pool: {e}"),
-                    path: path.clone(),
-                })?;
-            crate::tune::set_threading_gate();
-            Some(Arc::new(pool))
-        } else {
-            None
-        };
+        let pool = crate::tune::kernel_pool(threads).map_err(|e| PolicyError::Prepare {
+            message: format!("a {threads}-thread pool: {e}"),
+            path: path.clone(),
+        })?;
         let executor = pool.clone().map(multithread::Executor::MultiThread);
         let options = RunOptions { executor, ..RunOptions::default() };
         let plan = typed.into_runnable_with_options(&options).map_err(prepare_err)?;
@@ -387,11 +377,8 @@ impl Policy {
     pub fn infer(&mut self) -> Result<&[f32]> {
         let inputs: TVec<TValue> = self.tensors.iter().map(|t| Arc::clone(t).into_tvalue()).collect();
         let state = &mut self.state;
-        let outputs = match &self.pool {
-            Some(pool) => pool.install(|| crate::tune::with_awake_workers(|| state.run(inputs))),
-            None => state.run(inputs),
-        }
-        .map_err(|e| run_err(&self.path, e))?;
+        let outputs =
+            crate::tune::run_on(self.pool.as_deref(), || state.run(inputs)).map_err(|e| run_err(&self.path, e))?;
         let Some(out) = outputs.first() else {
             return Err(PolicyError::Run { message: "the graph returned no output".into(), path: self.path.clone() });
         };

@@ -1,9 +1,10 @@
 //! Kernel choices made at load, between tract's declutter and its codegen, where tract's own
 //! cost model picks a slow path for the small networks a 30 Hz policy uses.
 //!
-//! There is one graph rewrite so far, [`direct_convs_for_few_inputs`], and one way of running
-//! on a pool, [`with_awake_workers`] with its threading gate [`set_threading_gate`]. The rewrite is exact up to float rounding: each rewritten
-//! node runs tract's own kernel on the same weights. `Policy::load`
+//! There is one graph rewrite so far, [`direct_convs_for_few_inputs`], and one way of running on
+//! a pool: [`kernel_pool`] builds it (and lowers tract's threading gate for it), [`run_on`] starts
+//! a run on it with the other workers awake ([`with_awake_workers`]). The rewrite is exact up to
+//! float rounding: each rewritten node runs tract's own kernel on the same weights. `Policy::load`
 //! applies it unless [`crate::LoadOptions::rewrites`] is off, so a user can A/B it with
 //! `stageact model bench --no-rewrites`.
 //!
@@ -13,6 +14,8 @@
 //! speed. tract has a direct convolution (`DirectSpatialConv`: a filter along W, four output
 //! channels at a time) that suits exactly this case, but only takes it when an output row is at
 //! least 128 points wide; a 160-wide input at stride 2 gives 80.
+
+use std::sync::Arc;
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::ops::cnn::conv::{Conv, DirectSpatialConv};
@@ -74,7 +77,7 @@ pub fn direct_convs_for_few_inputs(model: &mut TypedModel) -> TractResult<usize>
 }
 
 /// The matmul size, in kernel tiles (panels), from which tract splits a matmul over the pool, set
-/// by [`set_threading_gate`] (tract's default is 64).
+/// by [`kernel_pool`] (tract's default is 64).
 ///
 /// tract's default prices a wake of a sleeping worker; with the workers kept awake by
 /// [`with_awake_workers`] a split costs a steal, and the transformer's 83–100-row matmuls
@@ -82,10 +85,27 @@ pub fn direct_convs_for_few_inputs(model: &mut TypedModel) -> TractResult<usize>
 /// are within noise of 16, 256 is 30 % slower; BENCHMARKS.md).
 pub const THREADING_PANELS: usize = 16;
 
-/// Sets tract's threading gate to [`THREADING_PANELS`]. The gate is process-wide in tract, so it
-/// applies to every pooled tract plan in the process; single-threaded plans never read it.
-pub fn set_threading_gate() {
+/// The kernels' pool for `threads` > 1 (workers named `policy-N`), `None` for one thread.
+///
+/// Building one sets tract's threading gate to [`THREADING_PANELS`]. The gate is process-wide in
+/// tract, so it applies to every pooled tract plan in the process; single-threaded plans never
+/// read it.
+pub fn kernel_pool(threads: usize) -> Result<Option<Arc<rayon::ThreadPool>>, rayon::ThreadPoolBuildError> {
+    if threads <= 1 {
+        return Ok(None);
+    }
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).thread_name(|i| format!("policy-{i}")).build()?;
     multithread::set_threading_panel_threshold(THREADING_PANELS);
+    Ok(Some(Arc::new(pool)))
+}
+
+/// Runs one inference as `Policy::infer` does: started on `pool` with its other workers awake
+/// ([`with_awake_workers`]), or on the caller when there is no pool.
+pub fn run_on<R: Send>(pool: Option<&rayon::ThreadPool>, run: impl FnOnce() -> R + Send) -> R {
+    match pool {
+        Some(pool) => pool.install(|| with_awake_workers(run)),
+        None => run(),
+    }
 }
 
 /// Runs `run` (one inference, started on a worker of the kernels' pool by `install`) while the

@@ -28,7 +28,7 @@ fn check_golden(stem: &str, threads: usize) {
     assert!(tol <= 1e-4);
     let mut policy = Policy::load(
         &model(&format!("{stem}.onnx")),
-        &LoadOptions { threads, sidecar: Sidecar::Ignore, rewrites: true },
+        &LoadOptions { threads, sidecar: Sidecar::Ignore, ..LoadOptions::default() },
     )
     .unwrap();
     let (chunk, dims) = (policy.contract().chunk_size, policy.contract().action_dim);

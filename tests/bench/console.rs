@@ -143,8 +143,8 @@ fn main() {
     // Abort latency on the wire.
     let watch = console::watch_velocity(&c);
     let rx = &watch.rx;
-    let mut lat = Vec::new();
-    let mut slowest = Vec::new();
+    // (ms from the abort to zero velocity on the wire, abort number)
+    let mut stops = Vec::new();
     let stops_sent = || console::api(&c, "GET", "/api/status", "").1["bridge"]["stop_sent"].as_u64();
     for i in 0..aborts {
         op.send(&json!({"type": "start", "stage_source": "constant", "stage": "S4"}));
@@ -158,10 +158,10 @@ fn main() {
         let mut seen = Vec::new();
         while Instant::now() < end {
             if let Ok((at, v)) = rx.recv_timeout(Duration::from_millis(10)) {
-                seen.push((at.duration_since(sent).as_secs_f64() * 1e3, v));
+                let ms = at.duration_since(sent).as_secs_f64() * 1e3;
+                seen.push((ms, v));
                 if v.iter().all(|x| *x == 0.0) {
-                    lat.push(at.duration_since(sent).as_secs_f64() * 1e3);
-                    slowest.push((at.duration_since(sent).as_secs_f64() * 1e3, i));
+                    stops.push((ms, i));
                     break;
                 }
             }
@@ -179,12 +179,13 @@ fn main() {
             );
         }
     }
+    stops.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mut lat: Vec<f64> = stops.iter().map(|s| s.0).collect();
     let n = lat.len();
-    slowest.sort_by(|a, b| b.0.total_cmp(&a.0));
     println!(
         "  abort → zero velocity on rt/api/sport/request: median {:.2} ms, max {:.2} ms ({n} of {aborts}); slowest (ms, abort): {:.2?}",
         pct(&mut lat, 0.5),
         pct(&mut lat, 1.0),
-        &slowest[..slowest.len().min(3)]
+        &stops[..n.min(3)]
     );
 }

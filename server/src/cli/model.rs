@@ -210,7 +210,7 @@ fn stage_index(c: &Contract, given: Option<&str>) -> anyhow::Result<usize> {
 fn run_once(a: &RunArgs) -> anyhow::Result<()> {
     let mut policy = Policy::load(
         &a.model,
-        &stageact_policy::LoadOptions { threads: a.threads, sidecar: Sidecar::from(&a.sidecar), rewrites: true },
+        &stageact_policy::LoadOptions { threads: a.threads, sidecar: Sidecar::from(&a.sidecar), ..Default::default() },
     )?;
     let c = policy.contract().clone();
     let qpos: Vec<f32> = serde_json::from_str(&a.qpos)
