@@ -8,7 +8,9 @@
 //!
 //! Variants, each adding to the one before:
 //! - `plain`: concrete inputs, `into_optimized`, a tract executor the caller dispatches to;
-//! - `direct`: + `tune::direct_convs_for_few_inputs` between declutter and codegen;
+//! - `direct`: + `tune::direct_convs_for_few_inputs` between declutter and codegen (the stem);
+//! - `tiled`: `tune::rewrite` instead (`TiledConv` for every conv it takes, the direct conv for
+//!   the rest);
 //! - `install`: + each run started on the pool (`ThreadPool::install`);
 //! - `awake`: + `tune::with_awake_workers` inside it and the threading gate at
 //!   `tune::THREADING_PANELS` (what `Policy` does).
@@ -33,6 +35,7 @@ use tract_onnx::tract_core::internal::bail;
 enum Variant {
     Plain,
     Direct,
+    Tiled,
     Install,
     Awake,
 }
@@ -64,8 +67,10 @@ fn load(
         model.set_input_fact(ix, f32::fact(shape).into())?;
     }
     let mut typed = model.into_typed()?.into_decluttered()?;
-    if variant >= Variant::Direct {
+    if variant == Variant::Direct {
         tune::direct_convs_for_few_inputs(&mut typed)?;
+    } else if variant >= Variant::Tiled {
+        tune::rewrite(&mut typed)?;
     }
     let pool = tune::kernel_pool(threads)?;
     let executor = pool.clone().map(multithread::Executor::MultiThread);
@@ -85,7 +90,7 @@ fn run(m: &mut Loaded, inputs: &TVec<TValue>) -> TractResult<TVec<TValue>> {
 fn main() -> TractResult<()> {
     let args: Vec<String> = std::env::args().collect();
     if args.len() < 5 {
-        bail!("usage: ab_runtime MODEL ROUNDS RUNS VARIANT@THREADS ... (variants: plain direct install awake)");
+        bail!("usage: ab_runtime MODEL ROUNDS RUNS VARIANT@THREADS ... (variants: plain direct tiled install awake)");
     }
     let (path, rounds, runs): (&str, usize, usize) = (&args[1], args[2].parse()?, args[3].parse()?);
     let inputs: TVec<TValue> = [&[1usize, 3, 120, 160][..], &[1, 29], &[1, 5]]
@@ -106,9 +111,10 @@ fn main() -> TractResult<()> {
         let variant = match name {
             "plain" => Variant::Plain,
             "direct" => Variant::Direct,
+            "tiled" => Variant::Tiled,
             "install" => Variant::Install,
             "awake" => Variant::Awake,
-            other => bail!("{spec}: unknown variant {other} (plain, direct, install, awake)"),
+            other => bail!("{spec}: unknown variant {other} (plain, direct, tiled, install, awake)"),
         };
         let (state, pool) = load(path, variant, threads.parse()?)?;
         models.push(Loaded {
@@ -121,6 +127,9 @@ fn main() -> TractResult<()> {
             times: Vec::with_capacity(rounds * runs),
         });
     }
+    // GAP_US: idle this long between timed runs, as a control loop does between its ticks
+    // (the pool's workers fall asleep then, and the next run pays for waking them).
+    let gap = std::time::Duration::from_micros(std::env::var("GAP_US").ok().and_then(|s| s.parse().ok()).unwrap_or(0));
     let mut first: Option<Vec<f32>> = None;
     for m in &mut models {
         let out = run(m, &inputs)?;
@@ -141,6 +150,9 @@ fn main() -> TractResult<()> {
                 let t = Instant::now();
                 run(m, &inputs)?;
                 m.times.push(t.elapsed().as_secs_f64() * 1e3);
+                if !gap.is_zero() {
+                    std::thread::sleep(gap);
+                }
             }
         }
     }

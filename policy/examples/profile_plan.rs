@@ -5,7 +5,7 @@
 //! ```
 //!
 //! Loads the model as `Policy::load` does (concrete input facts, the `tune` rewrites unless
-//! `NO_REWRITES` is set, `into_optimized`, a THREADS-worker pool each run starts on with the
+//! `NO_REWRITES` is set — `NO_TILED` keeps only the stem's direct conv —, `into_optimized`, a THREADS-worker pool each run starts on with the
 //! other workers awake and tune's threading gate; default 1),
 //! runs it RUNS times (default 200, after 10 warm-ups) with a timing wrapper around every node's
 //! eval, and prints the median whole-run time, the top nodes by summed time, and the time per op
@@ -38,6 +38,9 @@ fn main() -> TractResult<()> {
     }
     let mut typed = model.into_typed()?.into_decluttered()?;
     if std::env::var_os("NO_REWRITES").is_none() {
+        if std::env::var_os("NO_TILED").is_none() {
+            stageact_policy::tune::tiled_convs(&mut typed)?;
+        }
         stageact_policy::tune::direct_convs_for_few_inputs(&mut typed)?;
     }
     let typed = typed.into_optimized()?;

@@ -12,6 +12,8 @@
 //! - [`runner`]: loading with tract (concrete shapes, optimised, planned once, state reused) and
 //!   [`Policy::run`];
 //! - [`tune`]: load-time kernel choices where tract's cost model is slow for small policy nets;
+//! - [`tiled_conv`]: the direct AVX-512 convolution op `tune` puts in place of tract's im2col for
+//!   the backbone convolutions past the stem;
 //! - [`scheduler`]: [`ActionScheduler`], temporal ensembling or chunked execution with latency
 //!   alignment and stage-change flushes.
 //!
@@ -36,6 +38,7 @@ pub mod norm;
 pub mod preprocess;
 pub mod runner;
 pub mod scheduler;
+pub mod tiled_conv;
 pub mod tune;
 
 pub use contract::{ColorOrder, Contract, ImageSpec, ResizeFilter};

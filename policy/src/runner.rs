@@ -237,7 +237,7 @@ impl Policy {
         }
         let mut typed = model.into_typed().and_then(TypedModel::into_decluttered).map_err(prepare_err)?;
         if options.rewrites {
-            crate::tune::direct_convs_for_few_inputs(&mut typed).map_err(prepare_err)?;
+            crate::tune::rewrite(&mut typed).map_err(prepare_err)?;
         }
         let typed = typed.into_optimized().map_err(prepare_err)?;
         let expected = contract.output_shape();

@@ -18,9 +18,14 @@
 use std::sync::Arc;
 
 use tract_onnx::prelude::*;
+use tract_onnx::tract_core::ops::binary::TypedBinOp;
+use tract_onnx::tract_core::ops::cnn::KernelFormat;
 use tract_onnx::tract_core::ops::cnn::conv::{Conv, DirectSpatialConv};
 use tract_onnx::tract_core::ops::cnn::wire_reshape_bias_for_bin;
+use tract_onnx::tract_core::ops::math::Max;
 use tract_onnx::tract_core::ops::nn::DataFormat;
+
+use crate::tiled_conv::{Geometry, TiledConv};
 
 /// The most inputs per output point (input channels × kernel taps) a convolution may have to be
 /// run directly; tract's own limit for its direct convolution. Past it im2col's matrix product
@@ -74,6 +79,108 @@ pub fn direct_convs_for_few_inputs(model: &mut TypedModel) -> TractResult<usize>
         rewired += 1;
     }
     Ok(rewired)
+}
+
+/// The rewrites `Policy::load` applies between declutter and codegen: [`tiled_convs`], then
+/// [`direct_convs_for_few_inputs`] for the convolutions the first left (all of them on a host
+/// without AVX-512F). Returns how many nodes were rewired.
+pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
+    Ok(tiled_convs(model)? + direct_convs_for_few_inputs(model)?)
+}
+
+/// Runs every f32 2-D convolution that [`TiledConv`] takes as one, with the Relu that follows it
+/// folded in. Returns how many nodes it rewired. Call it on a decluttered model, before
+/// `into_optimized`.
+///
+/// Eligible: what [`TiledConv::new`] takes (an AVX-512F host, output channels a multiple of 16, a
+/// stride along W of 1 or 2), one group, NCHW, f32, batch 1, concrete input shape, dilation 1, at
+/// least two kernel taps, OIHW weights and a bias that are constants of the graph. The Relu is
+/// folded when it is the conv's only reader (`max(x, 0)` with a scalar constant 0).
+pub fn tiled_convs(model: &mut TypedModel) -> TractResult<usize> {
+    let mut rewired = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some(conv) = node.op_as::<Conv>() else { continue };
+        let x_fact = model.outlet_fact(node.inputs[0])?;
+        let Some(&[1, c, h, w]) = x_fact.shape.as_concrete() else { continue };
+        let spec = &conv.pool_spec;
+        let taps: usize = spec.kernel_shape.iter().product();
+        if conv.q_params.is_some()
+            || x_fact.datum_type != f32::datum_type()
+            || spec.data_format != DataFormat::NCHW
+            || conv.kernel_fmt != KernelFormat::OIHW
+            || conv.group != 1
+            || spec.rank() != 2
+            || taps < 2
+            || spec.dilations().iter().any(|&d| d != 1)
+            || node.inputs.len() != 3
+        {
+            continue;
+        }
+        let konst = |ix: usize| model.outlet_fact(node.inputs[ix]).ok().and_then(|f| f.konst.clone());
+        let (Some(kernel), Some(bias)) = (konst(1), konst(2)) else { continue };
+        let (oc, kh, kw) = (conv.output_channels(), spec.kernel_shape[0], spec.kernel_shape[1]);
+        if kernel.shape() != [oc, c, kh, kw] || kernel.datum_type() != f32::datum_type() {
+            continue;
+        }
+        let bias: Vec<f32> = match bias.cast_to::<f32>()?.try_as_plain_ram()?.as_slice::<f32>()? {
+            [] => vec![0.0; oc],
+            [b] => vec![*b; oc],
+            all if all.len() == oc => all.to_vec(),
+            _ => continue,
+        };
+        let pads = spec.computed_padding(&[h, w]);
+        let geo = Geometry {
+            c,
+            h,
+            w,
+            oc,
+            kh,
+            kw,
+            stride_h: spec.stride(0),
+            stride_w: spec.stride(1),
+            pad_top: pads[0].pad_before,
+            pad_left: pads[1].pad_before,
+            pad_bottom: pads[0].pad_after,
+            pad_right: pads[1].pad_after,
+        };
+        if pads[0].convoluted != geo.ho() || pads[1].convoluted != geo.wo() {
+            continue; // A padding convention the geometry does not describe.
+        }
+        let relu = relu_after(model, id);
+        let weights = kernel.try_as_plain_ram()?.as_slice::<f32>()?;
+        let Some(op) = TiledConv::new(geo, weights, &bias, relu.is_some()) else { continue };
+        let (name, x) = (node.name.clone(), node.inputs[0]);
+        let mut patch = TypedModelPatch::new(format!("tiled conv for {name}"));
+        let tap = patch.tap_model(model, x)?;
+        let out = patch.wire_node(&name, op, &[tap])?[0];
+        // With the Relu fused, the conv's output is the Relu's.
+        let replaced = relu.unwrap_or(id);
+        patch.shunt_outside(model, OutletId::new(replaced, 0), out)?;
+        patch.obliterate(id)?;
+        patch.obliterate(replaced)?;
+        patch.apply(model)?;
+        rewired += 1;
+    }
+    Ok(rewired)
+}
+
+/// The Relu node (`max(x, 0)` once decluttered) that is the only reader of node `id`'s output, if
+/// there is one: [`tiled_convs`] folds it into the conv.
+fn relu_after(model: &TypedModel, id: usize) -> Option<usize> {
+    let outlet = OutletId::new(id, 0);
+    let [next] = model.outlet_successors(outlet) else { return None };
+    if model.output_outlets().ok()?.contains(&outlet) {
+        return None;
+    }
+    let node = model.node(next.node);
+    let max = node.op_as::<TypedBinOp>().filter(|op| op.0.is::<Max>())?;
+    let _ = max;
+    let other = node.inputs.iter().find(|o| **o != outlet)?;
+    let zero = model.outlet_fact(*other).ok()?.konst.clone()?;
+    let zero = zero.cast_to::<f32>().ok()?;
+    let values = zero.try_as_plain_ram().ok()?.as_slice::<f32>().ok()?.to_vec();
+    (node.inputs.len() == 2 && values.iter().all(|v| *v == 0.0) && values.len() == 1).then_some(next.node)
 }
 
 /// The matmul size, in kernel tiles (panels), from which tract splits a matmul over the pool, set
@@ -205,5 +312,49 @@ mod tests {
         let (a, b) = (run(load().unwrap()), run(tuned));
         let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
         assert!(worst < 1e-4, "rewired model differs by {worst}");
+    }
+
+    /// `rewrite` on the bundled model: with AVX-512F all four backbone convs become `TiledConv`
+    /// with their Relus folded in (no `Conv` and no `max` left in the backbone), without it the
+    /// stem becomes the direct conv; either way the chunk matches the plain plan's.
+    #[test]
+    fn rewrite_tiles_the_backbone_and_keeps_the_output() {
+        let path = crate::models_dir().join("stageact_tiny.onnx");
+        let load = || -> TractResult<TypedModel> {
+            let mut model = onnx().model_for_path(&path)?;
+            for (ix, shape) in [[1usize, 3, 120, 160].as_slice(), &[1, 29], &[1, 5]].into_iter().enumerate() {
+                model.set_input_fact(ix, f32::fact(shape).into())?;
+            }
+            model.into_typed()?.into_decluttered()
+        };
+        let mut tuned = load().unwrap();
+        let rewired = rewrite(&mut tuned).unwrap();
+        let count = |pred: &dyn Fn(&TypedNode) -> bool| tuned.nodes().iter().filter(|n| pred(n)).count();
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            assert_eq!(rewired, 4);
+            assert_eq!(count(&|n| n.op_is::<TiledConv>()), 4);
+            assert_eq!(count(&|n| n.op_is::<Conv>()), 0);
+            let relus =
+                count(&|n| n.name.starts_with("/backbone") && n.op_as::<TypedBinOp>().is_some_and(|b| b.0.is::<Max>()));
+            assert_eq!(relus, 0, "every backbone Relu folded into its conv");
+        } else if tract_linalg::routines::conv_w4_f32().is_some() {
+            assert_eq!(count(&|n| n.op_is::<DirectSpatialConv>()), 1);
+        }
+
+        let inputs: TVec<TValue> = [vec![1usize, 3, 120, 160], vec![1, 29], vec![1, 5]]
+            .iter()
+            .map(|shape| {
+                let n: usize = shape.iter().product();
+                let data: Vec<f32> = (0..n).map(|i| ((i * 2_654_435_761) >> 13) as u8 as f32 / 128.0 - 1.0).collect();
+                Tensor::from_shape(shape, &data).unwrap().into_tvalue()
+            })
+            .collect();
+        let run = |m: TypedModel| -> Vec<f32> {
+            let out = m.into_optimized().unwrap().into_runnable().unwrap().run(inputs.clone()).unwrap();
+            out[0].try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec()
+        };
+        let (a, b) = (run(load().unwrap()), run(tuned));
+        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "rewritten model differs by {worst}");
     }
 }

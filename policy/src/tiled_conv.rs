@@ -1,0 +1,592 @@
+//! [`TiledConv`]: a tract op that runs a 2-D f32 convolution directly, register-tiled for
+//! AVX-512, in place of tract's lazy im2col and matrix product for the convolutions of an image
+//! backbone past its stem.
+//!
+//! Why it exists (measured on the bundled model, BENCHMARKS.md): tract runs a 3×3 stride-2 conv
+//! over 32–128 channels as a matrix product whose right operand it gathers from the image on the
+//! fly (lazy im2col) plus an explicit Pad node, at 20–30 GMAC/s on the project's AVX-512 VM where
+//! onnxruntime's direct NCHWc convolution reaches 40–50. This op computes the convolution
+//! straight from the (zero-padded) image: a tile holds 32 output channels × up to 10 output
+//! points of one row in 20 zmm accumulators, and each step of the reduction over (input channel,
+//! kernel row, kernel column) loads two 16-channel weight vectors and broadcasts one input value
+//! per output point — the input is read in place, never packed. Same sums as tract's (a
+//! different order of additions: results agree to float rounding).
+//!
+//! Scope: built only by [`crate::tune::tiled_convs_for_many_inputs`], for what the kernel is
+//! written for (one group, batch 1, NCHW, dilation 1, stride 1 or 2 along W, output channels a
+//! multiple of 16, constant weights and bias) and only on a host with AVX-512F; everything else
+//! stays with tract. Runs on the calling thread, or splits its rows over the current rayon pool
+//! when it runs on one (as `Policy` does with more than one thread).
+//!
+//! Unsafe code is confined to this module: the SIMD intrinsics and the pointer arithmetic of the
+//! tile kernel, whose bounds follow from [`Geometry`] (checked in [`TiledConv::new`] and
+//! exercised against a direct reference over odd shapes in the tests).
+
+#![allow(unsafe_code)]
+
+use std::sync::Arc;
+
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::internal::*;
+
+/// Output points of one row a tile covers at most (with 2 × 16 output channels: 20 accumulator
+/// registers of the 32, beside 2 weight vectors and the broadcast; 12 spills).
+const MAX_TILE_W: usize = 10;
+
+/// The shape of one convolution, all in elements. Input `[1, c, h, w]`, weights `[oc, c, kh, kw]`,
+/// output `[1, oc, ho, wo]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Geometry {
+    /// Input channels.
+    pub c: usize,
+    /// Input height.
+    pub h: usize,
+    /// Input width.
+    pub w: usize,
+    /// Output channels.
+    pub oc: usize,
+    /// Kernel height.
+    pub kh: usize,
+    /// Kernel width.
+    pub kw: usize,
+    /// Stride along H.
+    pub stride_h: usize,
+    /// Stride along W (1 or 2).
+    pub stride_w: usize,
+    /// Zero rows above the input.
+    pub pad_top: usize,
+    /// Zero columns left of the input.
+    pub pad_left: usize,
+    /// Zero rows below the input.
+    pub pad_bottom: usize,
+    /// Zero columns right of the input.
+    pub pad_right: usize,
+}
+
+impl Geometry {
+    fn padded_h(&self) -> usize {
+        self.h + self.pad_top + self.pad_bottom
+    }
+
+    fn padded_w(&self) -> usize {
+        self.w + self.pad_left + self.pad_right
+    }
+
+    /// Output height.
+    pub fn ho(&self) -> usize {
+        (self.padded_h() - self.kh) / self.stride_h + 1
+    }
+
+    /// Output width.
+    pub fn wo(&self) -> usize {
+        (self.padded_w() - self.kw) / self.stride_w + 1
+    }
+
+    fn padded_len(&self) -> usize {
+        self.c * self.padded_h() * self.padded_w()
+    }
+
+    /// Why the kernel cannot run this shape, if it cannot.
+    fn unsupported(&self) -> Option<&'static str> {
+        if self.c == 0 || self.h == 0 || self.w == 0 || self.kh == 0 || self.kw == 0 {
+            Some("an empty dimension")
+        } else if self.oc == 0 || !self.oc.is_multiple_of(16) {
+            Some("output channels not a multiple of 16")
+        } else if self.stride_h == 0 || !(1..=2).contains(&self.stride_w) {
+            Some("a stride along W other than 1 or 2")
+        } else if self.padded_h() < self.kh || self.padded_w() < self.kw {
+            Some("a kernel larger than the padded input")
+        } else {
+            None
+        }
+    }
+}
+
+/// A direct, register-tiled 2-D convolution (see the module docs). Its only input is the image;
+/// the weights (packed for the kernel) and the bias are part of the op.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TiledConv {
+    geo: Geometry,
+    /// `[oc / 16][c][kh][kw][16]`: one 16-channel vector per tap.
+    packed: Arc<Tensor>,
+    bias: Arc<Tensor>,
+    /// The output is `max(conv, 0)`: a Relu after the conv, folded in.
+    relu: bool,
+}
+
+impl TiledConv {
+    /// The op for `geo` with `weights` in OIHW order (`[oc, c, kh, kw]`) and one bias per output
+    /// channel, followed by a Relu when `relu`, or `None` when this host has no AVX-512F or the
+    /// kernel does not take the shape.
+    pub fn new(geo: Geometry, weights: &[f32], bias: &[f32], relu: bool) -> Option<TiledConv> {
+        if !host_supported()
+            || geo.unsupported().is_some()
+            || weights.len() != geo.oc * geo.c * geo.kh * geo.kw
+            || bias.len() != geo.oc
+        {
+            return None;
+        }
+        let taps = geo.kh * geo.kw;
+        let mut packed = vec![0.0f32; weights.len()];
+        for o in 0..geo.oc {
+            for i in 0..geo.c {
+                for t in 0..taps {
+                    packed[(((o / 16) * geo.c + i) * taps + t) * 16 + o % 16] = weights[(o * geo.c + i) * taps + t];
+                }
+            }
+        }
+        let packed = Tensor::from_shape(&[packed.len()], &packed).ok()?;
+        let bias = Tensor::from_shape(&[bias.len()], bias).ok()?;
+        Some(TiledConv { geo, packed: Arc::new(packed), bias: Arc::new(bias), relu })
+    }
+
+    /// The shape this op computes.
+    pub fn geometry(&self) -> Geometry {
+        self.geo
+    }
+
+    /// Computes the convolution of `input` (`[1, c, h, w]`, row-major) into `out` (`[1, oc, ho,
+    /// wo]`). `padded` is scratch of [`Self::scratch_len`] elements whose padding border must be
+    /// zero; it is left zero, so one buffer serves every run.
+    ///
+    /// # Panics
+    /// If a buffer has the wrong length.
+    pub fn run(&self, input: &[f32], padded: &mut [f32], out: &mut [f32]) {
+        let g = self.geo;
+        let (ho, wo) = (g.ho(), g.wo());
+        assert_eq!(input.len(), g.c * g.h * g.w, "TiledConv input length");
+        assert_eq!(padded.len(), g.padded_len(), "TiledConv scratch length");
+        assert_eq!(out.len(), g.oc * ho * wo, "TiledConv output length");
+        let (hp, wp) = (g.padded_h(), g.padded_w());
+        for ci in 0..g.c {
+            for y in 0..g.h {
+                let at = (ci * hp + y + g.pad_top) * wp + g.pad_left;
+                padded[at..at + g.w].copy_from_slice(&input[(ci * g.h + y) * g.w..][..g.w]);
+            }
+        }
+        let packed = self.packed.try_as_plain_ram().and_then(|t| t.as_slice::<f32>());
+        let bias = self.bias.try_as_plain_ram().and_then(|t| t.as_slice::<f32>());
+        let (Ok(packed), Ok(bias)) = (packed, bias) else { unreachable!("TiledConv holds f32 tensors") };
+        let job = Job { g, packed, bias, padded, relu: self.relu, out: Out(out.as_mut_ptr()) };
+        // Units of work: (pair of 16-channel blocks, output row). Pairs never overlap, so no two
+        // units write the same output element.
+        let units = g.oc.div_ceil(32) * ho;
+        if rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1 {
+            use rayon::prelude::*;
+            (0..units).into_par_iter().with_min_len(2).for_each(|u| job.unit(u));
+        } else {
+            (0..units).for_each(|u| job.unit(u));
+        }
+    }
+
+    /// Scratch elements [`Self::run`] needs: the zero-padded input.
+    pub fn scratch_len(&self) -> usize {
+        self.geo.padded_len()
+    }
+
+    fn eval_with(&self, padded: &mut [f32], inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let g = self.geo;
+        let input = inputs[0].try_as_plain_ram()?.as_slice::<f32>()?;
+        ensure!(
+            input.len() == g.c * g.h * g.w,
+            "TiledConv: input of {} values, expected {}",
+            input.len(),
+            g.c * g.h * g.w
+        );
+        // SAFETY: `run` writes every element: the channel pairs cover the output channels, the
+        // units every row of each pair, the tiles every point of each row.
+        let mut out = unsafe { Tensor::uninitialized::<f32>(&[1, g.oc, g.ho(), g.wo()])? };
+        self.run(input, padded, out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?);
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+fn host_supported() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// The output pointer, shared by the units of one run.
+#[derive(Clone, Copy)]
+struct Out(*mut f32);
+// SAFETY: the units of a run write disjoint output elements (see `TiledConv::run`), and the run
+// returns only after all of them.
+unsafe impl Send for Out {}
+unsafe impl Sync for Out {}
+
+struct Job<'a> {
+    g: Geometry,
+    packed: &'a [f32],
+    bias: &'a [f32],
+    padded: &'a [f32],
+    relu: bool,
+    out: Out,
+}
+
+impl Job<'_> {
+    /// Output row `u % ho` of the channel pair `u / ho`, in tiles of at most [`MAX_TILE_W`]
+    /// points, of balanced widths.
+    fn unit(&self, u: usize) {
+        let g = &self.g;
+        let (ho, wo) = (g.ho(), g.wo());
+        let (pair, y) = (u / ho, u % ho);
+        let oc0 = pair * 32;
+        let blocks = if g.oc - oc0 >= 32 { 2 } else { 1 };
+        let tiles = wo.div_ceil(MAX_TILE_W);
+        let (base, extra) = (wo / tiles, wo % tiles);
+        let mut x0 = 0;
+        for t in 0..tiles {
+            let nx = base + usize::from(t < extra);
+            self.tile(oc0, blocks, y, x0, nx);
+            x0 += nx;
+        }
+    }
+
+    fn tile(&self, oc0: usize, blocks: usize, y: usize, x0: usize, nx: usize) {
+        let g = &self.g;
+        let (hp, wp) = (g.padded_h(), g.padded_w());
+        let (ho, wo) = (g.ho(), g.wo());
+        // The tile reads padded rows y·sh .. y·sh + kh and columns x0·sw .. (x0 + nx - 1)·sw + kw
+        // of every channel, all inside the padded image since y < ho and x0 + nx ≤ wo; it writes
+        // `blocks` × 16 channels from oc0 × nx points from (y, x0), inside the output.
+        debug_assert!(y < ho && x0 + nx <= wo && oc0 + blocks * 16 <= g.oc && (1..=MAX_TILE_W).contains(&nx));
+        let src = (y * g.stride_h * wp + x0 * g.stride_w) as isize;
+        let dst = (oc0 * ho * wo + y * wo + x0) as isize;
+        let w = (oc0 / 16 * g.c * g.kh * g.kw * 16) as isize;
+        let args = TileArgs {
+            g: *g,
+            w: self.packed.as_ptr().wrapping_offset(w),
+            bias: self.bias.as_ptr().wrapping_add(oc0),
+            src: self.padded.as_ptr().wrapping_offset(src),
+            dst: self.out.0.wrapping_offset(dst),
+            plane_in: hp * wp,
+            row_in: wp,
+            plane_out: ho * wo,
+            relu: self.relu,
+        };
+        // SAFETY: `TiledConv::new` built this op only where AVX-512F is present, and the reads
+        // and writes stay in the bounds argued above.
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            dispatch(&args, blocks, nx)
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = args;
+    }
+}
+
+struct TileArgs {
+    g: Geometry,
+    /// Packed weights of the tile's first 16-channel block.
+    w: *const f32,
+    bias: *const f32,
+    /// Padded input at channel 0, row y·sh, column x0·sw.
+    src: *const f32,
+    /// Output at channel oc0, row y, column x0.
+    dst: *mut f32,
+    plane_in: usize,
+    row_in: usize,
+    plane_out: usize,
+    relu: bool,
+}
+
+/// Picks the tile kernel for a block count, a width and the stride along W.
+///
+/// # Safety
+/// AVX-512F is present and `a` describes reads and writes in bounds (see `Job::tile`).
+#[cfg(target_arch = "x86_64")]
+unsafe fn dispatch(a: &TileArgs, blocks: usize, nx: usize) {
+    macro_rules! by_width {
+        ($ob:literal, $sw:literal, $k3:literal) => {
+            match nx {
+                1 => tile::<$ob, 1, $sw, $k3>(a),
+                2 => tile::<$ob, 2, $sw, $k3>(a),
+                3 => tile::<$ob, 3, $sw, $k3>(a),
+                4 => tile::<$ob, 4, $sw, $k3>(a),
+                5 => tile::<$ob, 5, $sw, $k3>(a),
+                6 => tile::<$ob, 6, $sw, $k3>(a),
+                7 => tile::<$ob, 7, $sw, $k3>(a),
+                8 => tile::<$ob, 8, $sw, $k3>(a),
+                9 => tile::<$ob, 9, $sw, $k3>(a),
+                _ => tile::<$ob, 10, $sw, $k3>(a),
+            }
+        };
+    }
+    // SAFETY: forwarded from the caller.
+    unsafe {
+        match (blocks, a.g.stride_w, a.g.kh == 3 && a.g.kw == 3) {
+            (2, 1, true) => by_width!(2, 1, true),
+            (2, _, true) => by_width!(2, 2, true),
+            (_, 1, true) => by_width!(1, 1, true),
+            (_, _, true) => by_width!(1, 2, true),
+            (2, 1, false) => by_width!(2, 1, false),
+            (2, _, false) => by_width!(2, 2, false),
+            (_, 1, false) => by_width!(1, 1, false),
+            (_, _, false) => by_width!(1, 2, false),
+        }
+    }
+}
+
+/// One tile: `OB` × 16 output channels × `NX` output points of one row, stride `SW` along W;
+/// `K3`: the kernel is 3×3 (its tap loops then unroll, with the weight offsets as immediates).
+///
+/// # Safety
+/// AVX-512F is present and `a` describes reads and writes in bounds (see `Job::tile`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn tile<const OB: usize, const NX: usize, const SW: usize, const K3: bool>(a: &TileArgs) {
+    use std::arch::x86_64::*;
+    let g = &a.g;
+    let (kh, kw) = if K3 { (3, 3) } else { (g.kh, g.kw) };
+    let block = g.c * kh * kw * 16;
+    // SAFETY: every pointer below stays inside the buffers `a` was made from (see `Job::tile`).
+    unsafe {
+        let mut acc = [[_mm512_setzero_ps(); NX]; OB];
+        for (b, acc) in acc.iter_mut().enumerate() {
+            let v = _mm512_loadu_ps(a.bias.add(16 * b));
+            acc.fill(v);
+        }
+        let mut w = a.w;
+        for ci in 0..g.c {
+            let plane = a.src.add(ci * a.plane_in);
+            for ky in 0..kh {
+                let row = plane.add(ky * a.row_in);
+                for kx in 0..kw {
+                    let mut wv = [_mm512_setzero_ps(); OB];
+                    for (b, wv) in wv.iter_mut().enumerate() {
+                        *wv = _mm512_loadu_ps(w.add(b * block));
+                    }
+                    w = w.add(16);
+                    let px = row.add(kx);
+                    for j in 0..NX {
+                        let x = _mm512_set1_ps(*px.add(j * SW));
+                        for b in 0..OB {
+                            acc[b][j] = _mm512_fmadd_ps(wv[b], x, acc[b][j]);
+                        }
+                    }
+                }
+            }
+        }
+        // Accumulators hold 16 channels of one point; the output wants each channel's points
+        // side by side: through a small transposing buffer.
+        let mut t = [[0.0f32; 16]; NX];
+        for (b, acc) in acc.iter().enumerate() {
+            for j in 0..NX {
+                // Relu as tract's `max(x, 0)`: vmaxps gives its second operand for a NaN, 0 here.
+                let v = if a.relu { _mm512_max_ps(acc[j], _mm512_setzero_ps()) } else { acc[j] };
+                _mm512_storeu_ps(t[j].as_mut_ptr(), v);
+            }
+            for l in 0..16 {
+                let o = a.dst.add((16 * b + l) * a.plane_out);
+                for (j, t) in t.iter().enumerate() {
+                    *o.add(j) = t[l];
+                }
+            }
+        }
+    }
+}
+
+impl Op for TiledConv {
+    fn name(&self) -> StaticName {
+        "TiledConv".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        let g = &self.geo;
+        Ok(vec![format!(
+            "{}→{} {}×{} stride {}×{} on {}×{} → {}×{}{}",
+            g.c,
+            g.oc,
+            g.kh,
+            g.kw,
+            g.stride_h,
+            g.stride_w,
+            g.h,
+            g.w,
+            g.ho(),
+            g.wo(),
+            if self.relu { ", Relu" } else { "" }
+        )])
+    }
+
+    fn validation(&self) -> Validation {
+        Validation::Rounding
+    }
+
+    op_as_typed_op!();
+}
+
+impl EvalOp for TiledConv {
+    fn eval_out_of_plan(&self, inputs: TVec<TValue>) -> TractResult<Option<TVec<TValue>>> {
+        Ok(Some(self.eval_with(&mut vec![0.0; self.scratch_len()], inputs)?))
+    }
+
+    fn state(&self, _ctx: &EvalContext<'_>) -> TractResult<Option<Box<dyn OpState>>> {
+        Ok(Some(Box::new(Scratch(vec![0.0; self.scratch_len()]))))
+    }
+}
+
+/// The zero-padded input buffer, kept by the plan's state from run to run.
+#[derive(Debug, Clone)]
+struct Scratch(Vec<f32>);
+
+impl OpState for Scratch {
+    fn eval(&mut self, _ctx: &EvalContext<'_>, op: &dyn Op, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let op = op.downcast_ref::<TiledConv>().context("TiledConv state run with another op")?;
+        op.eval_with(&mut self.0, inputs)
+    }
+
+    fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {
+        Ok(())
+    }
+}
+
+impl TypedOp for TiledConv {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        let g = &self.geo;
+        ensure!(inputs.len() == 1, "TiledConv takes one input, found {}", inputs.len());
+        let expected = [1, g.c, g.h, g.w];
+        ensure!(
+            inputs[0].datum_type == f32::datum_type() && inputs[0].shape.as_concrete() == Some(&expected[..]),
+            "TiledConv expects f32 {expected:?}, found {:?}",
+            inputs[0]
+        );
+        Ok(tvec!(f32::fact([1, g.oc, g.ho(), g.wo()])))
+    }
+
+    fn cost(&self, _inputs: &[&TypedFact]) -> TractResult<TVec<(Cost, TDim)>> {
+        let g = &self.geo;
+        Ok(tvec!((Cost::FMA(f32::datum_type()), (g.oc * g.c * g.kh * g.kw * g.ho() * g.wo()).into())))
+    }
+
+    as_op!();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A direct six-loop convolution in f64, the reference.
+    fn reference(g: &Geometry, weights: &[f32], bias: &[f32], input: &[f32]) -> Vec<f32> {
+        let (ho, wo) = (g.ho(), g.wo());
+        let mut out = vec![0.0; g.oc * ho * wo];
+        for o in 0..g.oc {
+            for y in 0..ho {
+                for x in 0..wo {
+                    let mut acc = f64::from(bias[o]);
+                    for i in 0..g.c {
+                        for ky in 0..g.kh {
+                            for kx in 0..g.kw {
+                                let iy = (y * g.stride_h + ky) as isize - g.pad_top as isize;
+                                let ix = (x * g.stride_w + kx) as isize - g.pad_left as isize;
+                                if (0..g.h as isize).contains(&iy) && (0..g.w as isize).contains(&ix) {
+                                    let wv = weights[((o * g.c + i) * g.kh + ky) * g.kw + kx];
+                                    let xv = input[(i * g.h + iy as usize) * g.w + ix as usize];
+                                    acc += f64::from(wv) * f64::from(xv);
+                                }
+                            }
+                        }
+                    }
+                    out[(o * ho + y) * wo + x] = acc as f32;
+                }
+            }
+        }
+        out
+    }
+
+    fn values(n: usize, salt: usize) -> Vec<f32> {
+        (0..n).map(|i| (((i + salt) * 2_654_435_761) >> 7) as u16 as f32 / 32768.0 - 1.0).collect()
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn geo(
+        c: usize,
+        h: usize,
+        w: usize,
+        oc: usize,
+        k: (usize, usize),
+        s: (usize, usize),
+        pads: [usize; 4],
+    ) -> Geometry {
+        let [pad_top, pad_left, pad_bottom, pad_right] = pads;
+        Geometry {
+            c,
+            h,
+            w,
+            oc,
+            kh: k.0,
+            kw: k.1,
+            stride_h: s.0,
+            stride_w: s.1,
+            pad_top,
+            pad_left,
+            pad_bottom,
+            pad_right,
+        }
+    }
+
+    /// Matches the reference over shapes that reach every tile width, one and two channel
+    /// blocks, both strides, uneven padding, non-square kernels, with and without the Relu;
+    /// three times with one scratch buffer (the border must stay zero), serially and split over
+    /// a 3-worker pool.
+    #[test]
+    fn matches_a_direct_convolution() {
+        if !host_supported() {
+            eprintln!("no AVX-512F on this host: TiledConv is never built here");
+            return;
+        }
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
+        let shapes = [
+            geo(32, 60, 80, 64, (3, 3), (2, 2), [1, 1, 1, 1]),
+            geo(64, 30, 40, 128, (3, 3), (2, 2), [1, 1, 1, 1]),
+            geo(128, 15, 20, 128, (3, 3), (2, 2), [1, 1, 1, 1]),
+            geo(5, 9, 13, 48, (3, 3), (1, 1), [1, 1, 1, 1]),
+            geo(3, 7, 23, 16, (2, 5), (3, 2), [0, 2, 1, 0]),
+            geo(7, 11, 29, 32, (3, 1), (1, 1), [2, 0, 0, 0]),
+            geo(4, 5, 5, 16, (5, 5), (1, 2), [0, 0, 0, 0]),
+        ];
+        for (n, g) in shapes.iter().enumerate() {
+            let weights = values(g.oc * g.c * g.kh * g.kw, n);
+            let bias = values(g.oc, n + 100);
+            let input = values(g.c * g.h * g.w, n + 200);
+            let relu = n % 2 == 1;
+            let op = TiledConv::new(*g, &weights, &bias, relu).expect("supported shape");
+            let mut expected = reference(g, &weights, &bias, &input);
+            if relu {
+                expected.iter_mut().for_each(|v| *v = v.max(0.0));
+            }
+            let mut padded = vec![0.0; op.scratch_len()];
+            for pooled in [false, true, false] {
+                let mut out = vec![f32::NAN; expected.len()];
+                if pooled {
+                    pool.install(|| op.run(&input, &mut padded, &mut out));
+                } else {
+                    op.run(&input, &mut padded, &mut out);
+                }
+                let worst = out.iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                let scale = expected.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+                assert!(worst <= 1e-5 * scale, "{g:?} (pooled: {pooled}): off by {worst} (largest value {scale})");
+            }
+        }
+    }
+
+    #[test]
+    fn refuses_what_the_kernel_does_not_take() {
+        let ok = geo(8, 8, 8, 32, (3, 3), (1, 1), [1, 1, 1, 1]);
+        let w = |g: &Geometry| vec![0.0; g.oc * g.c * g.kh * g.kw];
+        let odd_oc = Geometry { oc: 24, ..ok };
+        assert!(TiledConv::new(odd_oc, &w(&odd_oc), &[0.0; 24], false).is_none());
+        let stride3 = Geometry { stride_w: 3, ..ok };
+        assert!(TiledConv::new(stride3, &w(&stride3), &[0.0; 32], false).is_none());
+        let too_big = Geometry { kh: 11, ..ok };
+        assert!(TiledConv::new(too_big, &w(&too_big), &[0.0; 32], false).is_none());
+        assert!(TiledConv::new(ok, &w(&ok)[1..], &[0.0; 32], false).is_none(), "short weights");
+        assert_eq!(TiledConv::new(ok, &w(&ok), &[0.0; 32], false).is_some(), host_supported());
+    }
+}
