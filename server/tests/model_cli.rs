@@ -201,6 +201,25 @@ fn bench_reports_latency_at_each_thread_count() {
     }
 }
 
+#[test]
+fn bench_times_the_network_alone_with_idle_gaps_on_request() {
+    let args = ["model", "bench", &model("stageact_tiny.onnx"), "--runs", "4", "--threads", "1", "--json"];
+    let started = std::time::Instant::now();
+    let out = stageact(&[&args[..], &["--infer-only", "--gap-ms", "25"]].concat());
+    let took = started.elapsed();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let r = &doc["results"][0];
+    assert_eq!(r["infer_only"], true);
+    assert_eq!(r["gap_ms"], 25.0);
+    assert!(r["infer_median_ms"].as_f64().unwrap() > 0.0 && r["preprocess_median_ms"].as_f64().unwrap() > 0.0);
+    // 4 pre-processing runs and 4 inferences, each after 25 ms idle.
+    assert!(took >= std::time::Duration::from_millis(200), "8 gaps of 25 ms took {took:?} in all");
+
+    let line = assert_one_line_failure(&stageact(&[&args[..], &["--gap-ms=-3"]].concat()));
+    assert!(line.contains("--gap-ms -3: expected 0 to 10000"), "{line}");
+}
+
 /// Removes every `metadata_props` entry (field 14 of ModelProto) from an ONNX file.
 fn strip_metadata(bytes: &[u8]) -> Vec<u8> {
     let mut out = Vec::with_capacity(bytes.len());

@@ -94,6 +94,16 @@ pub struct BenchArgs {
     /// Load without the kernel choices of `stageact_policy::tune` (to measure what they save).
     #[arg(long)]
     pub no_rewrites: bool,
+    /// Time the network alone, back to back: pre-process the frame once per run in a loop of its
+    /// own first, then run inference `--runs` times in a row (how onnxruntime's side of
+    /// `policy/train/bench_onnxruntime.py` is timed). Without it each run pre-processes, then
+    /// infers, as the console's inference thread does.
+    #[arg(long)]
+    pub infer_only: bool,
+    /// Idle this many milliseconds before each timed run, as a 30 Hz control loop leaves the
+    /// machine between two inferences (caches and idle pool workers go cold).
+    #[arg(long, default_value_t = 0.0, value_name = "MS")]
+    pub gap_ms: f64,
     /// Print the results as JSON.
     #[arg(long)]
     pub json: bool,
@@ -248,6 +258,15 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     if a.runs == 0 {
         bail!("--runs 0: expected at least 1");
     }
+    if !(0.0..=10_000.0).contains(&a.gap_ms) {
+        bail!("--gap-ms {}: expected 0 to 10000", a.gap_ms);
+    }
+    let gap = Duration::from_secs_f64(a.gap_ms / 1e3);
+    let idle = || {
+        if !gap.is_zero() {
+            std::thread::sleep(gap);
+        }
+    };
     let (h, w) = parse_hw(&a.frame)?;
     let contract = ModelFile::open(&a.model, &Sidecar::from(&a.sidecar))?.contract;
     let mut results = Vec::new();
@@ -266,25 +285,42 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         for _ in 0..5 {
             policy.run(&obs)?;
         }
-        let mut total = Vec::with_capacity(a.runs);
         let mut pre = Vec::with_capacity(a.runs);
         let mut infer = Vec::with_capacity(a.runs);
-        for _ in 0..a.runs {
-            let t = Instant::now();
-            policy.prepare(&obs)?;
-            let p = t.elapsed();
-            policy.infer()?;
-            let all = t.elapsed();
-            total.push(all);
-            pre.push(p);
-            infer.push(all - p);
+        if a.infer_only {
+            for _ in 0..a.runs {
+                idle();
+                let t = Instant::now();
+                policy.prepare(&obs)?;
+                pre.push(t.elapsed());
+            }
+            for _ in 0..a.runs {
+                idle();
+                let t = Instant::now();
+                policy.infer()?;
+                infer.push(t.elapsed());
+            }
+        } else {
+            for _ in 0..a.runs {
+                idle();
+                let t = Instant::now();
+                policy.prepare(&obs)?;
+                let p = t.elapsed();
+                policy.infer()?;
+                pre.push(p);
+                infer.push(t.elapsed() - p);
+            }
         }
+        // Per run, pre-processing + inference (with --infer-only, of the i-th of each loop).
+        let mut total: Vec<Duration> = pre.iter().zip(&infer).map(|(p, i)| *p + *i).collect();
         let (median, p99, min) = percentiles(&mut total);
         let (pre_median, pre_p99, _) = percentiles(&mut pre);
         let (infer_median, infer_p99, infer_min) = percentiles(&mut infer);
         results.push(serde_json::json!({
             "threads": threads,
             "rewrites": !a.no_rewrites,
+            "infer_only": a.infer_only,
+            "gap_ms": a.gap_ms,
             "load_ms": this_load,
             "runs": a.runs,
             "median_ms": median,
