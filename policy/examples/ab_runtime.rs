@@ -3,7 +3,7 @@
 //!
 //! ```sh
 //! cargo run --release -p stageact-policy --example ab_runtime -- MODEL ROUNDS RUNS VARIANT@THREADS ...
-//! # e.g. policy/models/stageact_tiny.onnx 10 25 plain@1 direct@1 plain@2 direct@2 install@2 awake@2
+//! # e.g. policy/models/stageact_tiny.onnx 10 25 plain@1 direct@1 tiled@1 plain@2 tiled@2 install@2 awake@2
 //! ```
 //!
 //! Variants, each adding to the one before:
@@ -21,7 +21,8 @@
 //! threshold too (`set_threading_element_threshold`; default 32768).
 //!
 //! Every round runs each variant RUNS times in turn (after 10 warm-ups each), so load drift hits
-//! them alike. Prints each variant's median and p10 over all rounds, and its largest difference
+//! them alike. `GAP_US=N` idles N µs after every timed run, as a control loop does between ticks.
+//! Prints each variant's median and p10 over all rounds, and its largest difference
 //! from the first variant's output.
 
 use std::sync::Arc;

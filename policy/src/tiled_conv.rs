@@ -12,7 +12,7 @@
 //! per output point — the input is read in place, never packed. Same sums as tract's (a
 //! different order of additions: results agree to float rounding).
 //!
-//! Scope: built only by [`crate::tune::tiled_convs_for_many_inputs`], for what the kernel is
+//! Scope: built only by [`crate::tune::tiled_convs`], for what the kernel is
 //! written for (one group, batch 1, NCHW, dilation 1, stride 1 or 2 along W, output channels a
 //! multiple of 16, constant weights and bias) and only on a host with AVX-512F; everything else
 //! stays with tract. Runs on the calling thread, or splits its rows over the current rayon pool
@@ -184,7 +184,7 @@ impl TiledConv {
         self.geo.padded_len()
     }
 
-    fn eval_with(&self, padded: &mut [f32], inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+    fn eval_with(&self, padded: &mut [f32], inputs: &[TValue]) -> TractResult<TVec<TValue>> {
         let g = self.geo;
         let input = inputs[0].try_as_plain_ram()?.as_slice::<f32>()?;
         ensure!(
@@ -340,6 +340,7 @@ unsafe fn dispatch(a: &TileArgs, blocks: usize, nx: usize) {
 /// AVX-512F is present and `a` describes reads and writes in bounds (see `Job::tile`).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
+#[allow(clippy::needless_range_loop)] // acc[b][j] with constant bounds stays in registers.
 unsafe fn tile<const OB: usize, const NX: usize, const SW: usize, const K3: bool>(a: &TileArgs) {
     use std::arch::x86_64::*;
     let g = &a.g;
@@ -424,7 +425,7 @@ impl Op for TiledConv {
 
 impl EvalOp for TiledConv {
     fn eval_out_of_plan(&self, inputs: TVec<TValue>) -> TractResult<Option<TVec<TValue>>> {
-        Ok(Some(self.eval_with(&mut vec![0.0; self.scratch_len()], inputs)?))
+        Ok(Some(self.eval_with(&mut vec![0.0; self.scratch_len()], &inputs)?))
     }
 
     fn state(&self, _ctx: &EvalContext<'_>) -> TractResult<Option<Box<dyn OpState>>> {
@@ -439,7 +440,7 @@ struct Scratch(Vec<f32>);
 impl OpState for Scratch {
     fn eval(&mut self, _ctx: &EvalContext<'_>, op: &dyn Op, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let op = op.downcast_ref::<TiledConv>().context("TiledConv state run with another op")?;
-        op.eval_with(&mut self.0, inputs)
+        op.eval_with(&mut self.0, &inputs)
     }
 
     fn reset_lanes(&mut self, _lanes: &[LaneId]) -> TractResult<()> {

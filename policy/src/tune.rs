@@ -1,19 +1,22 @@
 //! Kernel choices made at load, between tract's declutter and its codegen, where tract's own
 //! cost model picks a slow path for the small networks a 30 Hz policy uses.
 //!
-//! There is one graph rewrite so far, [`direct_convs_for_few_inputs`], and one way of running on
-//! a pool: [`kernel_pool`] builds it (and lowers tract's threading gate for it), [`run_on`] starts
-//! a run on it with the other workers awake ([`with_awake_workers`]). The rewrite is exact up to
-//! float rounding: each rewritten node runs tract's own kernel on the same weights. `Policy::load`
-//! applies it unless [`crate::LoadOptions::rewrites`] is off, so a user can A/B it with
-//! `stageact model bench --no-rewrites`.
+//! [`rewrite`] is what `Policy::load` applies (unless [`crate::LoadOptions::rewrites`] is off, so
+//! a user can A/B it with `stageact model bench --no-rewrites`): [`tiled_convs`] runs the image
+//! backbone's convolutions as [`TiledConv`], a direct AVX-512 convolution with the following Relu
+//! folded in, and [`direct_convs_for_few_inputs`] runs what it left with few inputs per output
+//! point (a 3-channel stem on a host without AVX-512) as tract's `DirectSpatialConv`. Both are
+//! exact up to float rounding. The pool side: [`kernel_pool`] builds the kernels' pool (and lowers
+//! tract's threading gate for it), [`run_on`] starts a run on it with the other workers awake
+//! ([`with_awake_workers`]).
 //!
-//! Why it helps, measured on the bundled model (BENCHMARKS.md): the first conv of an image
-//! backbone sees 3 input channels, so its im2col matrix product has `k` = 27 and tract gathers
-//! the input 3 columns at a time through lazy im2col, at about a tenth of its usual matmul
-//! speed. tract has a direct convolution (`DirectSpatialConv`: a filter along W, four output
-//! channels at a time) that suits exactly this case, but only takes it when an output row is at
-//! least 128 points wide; a 160-wide input at stride 2 gives 80.
+//! Why, measured on the bundled model (BENCHMARKS.md): tract lowers every convolution to a
+//! matrix product over an im2col operand it gathers on the fly (plus a Pad node), which on the
+//! project's AVX-512 VM reaches 20–30 GMAC/s for a 3×3 conv over 32–128 channels and a tenth of
+//! its usual speed for a 3-channel stem (`k` = 27, gathered 3 columns at a time); onnxruntime's
+//! direct NCHWc convolutions run the same layers at 40–50 GMAC/s. tract's own direct convolution
+//! suits the stem but is only taken for output rows of ≥ 128 points (a 160-wide input at stride 2
+//! gives 80), and is slower than im2col for the wider layers.
 
 use std::sync::Arc;
 

@@ -258,10 +258,10 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     if a.runs == 0 {
         bail!("--runs 0: expected at least 1");
     }
-    if !(0.0..=10_000.0).contains(&a.gap_ms) {
-        bail!("--gap-ms {}: expected 0 to 10000", a.gap_ms);
-    }
-    let gap = Duration::from_secs_f64(a.gap_ms / 1e3);
+    let gap = Duration::try_from_secs_f64(a.gap_ms / 1e3)
+        .ok()
+        .filter(|_| a.gap_ms <= 10_000.0)
+        .with_context(|| format!("--gap-ms {}: expected 0 to 10000", a.gap_ms))?;
     let idle = || {
         if !gap.is_zero() {
             std::thread::sleep(gap);
