@@ -1,26 +1,28 @@
 //! [`TiledConv`]: a tract op that runs a 2-D f32 convolution directly, register-tiled for
-//! AVX-512, in place of tract's lazy im2col and matrix product for the convolutions of an image
-//! backbone past its stem.
+//! AVX-512 (or AVX2), in place of tract's lazy im2col and matrix product for the convolutions of
+//! an image backbone.
 //!
 //! Why it exists (measured on the bundled model, BENCHMARKS.md): tract runs a 3×3 stride-2 conv
 //! over 32–128 channels as a matrix product whose right operand it gathers from the image on the
 //! fly (lazy im2col) plus an explicit Pad node, at 20–30 GMAC/s on the project's AVX-512 VM where
 //! onnxruntime's direct NCHWc convolution reaches 40–50. This op computes the convolution
-//! straight from the (zero-padded) image: a tile holds 32 output channels × up to 10 output
-//! points of one row in 20 zmm accumulators, and each step of the reduction over (input channel,
-//! kernel row, kernel column) loads two 16-channel weight vectors and broadcasts one input value
-//! per output point — the input is read in place, never packed. Same sums as tract's (a
-//! different order of additions: results agree to float rounding).
+//! straight from the (zero-padded) image: with AVX-512 a tile holds 32 output channels × up to
+//! 10 output points of one row in 20 zmm accumulators, and each step of the reduction over
+//! (input channel, kernel row, kernel column) loads two 16-channel weight vectors and broadcasts
+//! one input value per output point — the input is read in place, never packed. With AVX2 (no
+//! AVX-512: most laptops) the same kernel runs on 8-lane ymm registers, 16 channels × up to 6
+//! points ([`Isa`]). Same sums as tract's in a different order: results agree to float rounding.
 //!
-//! Scope: built only by [`crate::tune::tiled_convs`], for what the kernel is
-//! written for (one group, batch 1, NCHW, dilation 1, stride 1 or 2 along W, output channels a
-//! multiple of 16, constant weights and bias) and only on a host with AVX-512F; everything else
-//! stays with tract. Runs on the calling thread, or splits its rows over the current rayon pool
-//! when it runs on one (as `Policy` does with more than one thread).
+//! Scope: built only by [`crate::tune::tiled_convs`], for what the kernel is written for (one
+//! group, batch 1, NCHW, dilation 1, stride 1 or 2 along W, output channels a multiple of 16,
+//! constant weights and bias) and only on an x86-64 host with AVX-512F or AVX2 + FMA; everything
+//! else stays with tract. Runs on the calling thread, or splits its rows over the current rayon
+//! pool when it runs on one (as `Policy` does with more than one thread).
 //!
 //! Unsafe code is confined to this module: the SIMD intrinsics and the pointer arithmetic of the
-//! tile kernel, whose bounds follow from [`Geometry`] (checked in [`TiledConv::new`] and
-//! exercised against a direct reference over odd shapes in the tests).
+//! tile kernels, whose bounds follow from [`Geometry`] (checked in [`TiledConv::with_isa`] and
+//! exercised against a direct reference over odd shapes, for each instruction set, in the
+//! tests).
 
 #![allow(unsafe_code)]
 
@@ -29,9 +31,71 @@ use std::sync::Arc;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
 
-/// Output points of one row a tile covers at most (with 2 × 16 output channels: 20 accumulator
-/// registers of the 32, beside 2 weight vectors and the broadcast; 12 spills).
-const MAX_TILE_W: usize = 10;
+/// The vector instruction set a [`TiledConv`] runs with, the widest the host has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Isa {
+    /// 16 f32 lanes, 32 registers: tiles of 2 × 16 channels × up to 10 points (20 accumulators
+    /// beside 2 weight vectors and the broadcast; 12 points spill).
+    Avx512,
+    /// AVX2 + FMA, 8 lanes, 16 registers: tiles of 2 × 8 channels × up to 6 points (12
+    /// accumulators, 2 weight vectors, the broadcast).
+    Avx2,
+}
+
+impl Isa {
+    /// The widest one this host runs, if any. `STAGEACT_TILED_ISA=avx2` caps it at AVX2 and
+    /// `=off` gives none (to A/B against tract's own convolutions, or the AVX2 kernel on an
+    /// AVX-512 machine).
+    pub fn detect() -> Option<Isa> {
+        let cap = std::env::var("STAGEACT_TILED_ISA").unwrap_or_default();
+        if cap == "off" {
+            return None;
+        }
+        if cap == "avx2" {
+            return Isa::Avx2.supported().then_some(Isa::Avx2);
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Some(Isa::Avx512);
+            }
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                return Some(Isa::Avx2);
+            }
+        }
+        None
+    }
+
+    fn supported(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            match self {
+                Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+                Isa::Avx2 => std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"),
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
+    /// f32 lanes of a vector: the output channels of one block.
+    fn lanes(self) -> usize {
+        match self {
+            Isa::Avx512 => 16,
+            Isa::Avx2 => 8,
+        }
+    }
+
+    /// Output points of one row a tile covers at most.
+    fn max_tile_w(self) -> usize {
+        match self {
+            Isa::Avx512 => 10,
+            Isa::Avx2 => 6,
+        }
+    }
+}
 
 /// The shape of one convolution, all in elements. Input `[1, c, h, w]`, weights `[oc, c, kh, kw]`,
 /// output `[1, oc, ho, wo]`.
@@ -107,7 +171,8 @@ impl Geometry {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TiledConv {
     geo: Geometry,
-    /// `[oc / 16][c][kh][kw][16]`: one 16-channel vector per tap.
+    isa: Isa,
+    /// `[oc / L][c][kh][kw][L]` for L lanes: one L-channel vector per tap.
     packed: Arc<Tensor>,
     bias: Arc<Tensor>,
     /// The output is `max(conv, 0)`: a Relu after the conv, folded in.
@@ -116,33 +181,43 @@ pub struct TiledConv {
 
 impl TiledConv {
     /// The op for `geo` with `weights` in OIHW order (`[oc, c, kh, kw]`) and one bias per output
-    /// channel, followed by a Relu when `relu`, or `None` when this host has no AVX-512F or the
-    /// kernel does not take the shape.
+    /// channel, followed by a Relu when `relu`, for the widest [`Isa`] of this host; `None` when
+    /// the host has neither or the kernel does not take the shape.
     pub fn new(geo: Geometry, weights: &[f32], bias: &[f32], relu: bool) -> Option<TiledConv> {
-        if !host_supported()
+        TiledConv::with_isa(Isa::detect()?, geo, weights, bias, relu)
+    }
+
+    /// [`Self::new`] for a chosen instruction set (`None` if the host lacks it).
+    pub fn with_isa(isa: Isa, geo: Geometry, weights: &[f32], bias: &[f32], relu: bool) -> Option<TiledConv> {
+        if !isa.supported()
             || geo.unsupported().is_some()
             || weights.len() != geo.oc * geo.c * geo.kh * geo.kw
             || bias.len() != geo.oc
         {
             return None;
         }
-        let taps = geo.kh * geo.kw;
+        let (taps, l) = (geo.kh * geo.kw, isa.lanes());
         let mut packed = vec![0.0f32; weights.len()];
         for o in 0..geo.oc {
             for i in 0..geo.c {
                 for t in 0..taps {
-                    packed[(((o / 16) * geo.c + i) * taps + t) * 16 + o % 16] = weights[(o * geo.c + i) * taps + t];
+                    packed[(((o / l) * geo.c + i) * taps + t) * l + o % l] = weights[(o * geo.c + i) * taps + t];
                 }
             }
         }
         let packed = Tensor::from_shape(&[packed.len()], &packed).ok()?;
         let bias = Tensor::from_shape(&[bias.len()], bias).ok()?;
-        Some(TiledConv { geo, packed: Arc::new(packed), bias: Arc::new(bias), relu })
+        Some(TiledConv { geo, isa, packed: Arc::new(packed), bias: Arc::new(bias), relu })
     }
 
     /// The shape this op computes.
     pub fn geometry(&self) -> Geometry {
         self.geo
+    }
+
+    /// The instruction set it runs with.
+    pub fn isa(&self) -> Isa {
+        self.isa
     }
 
     /// Computes the convolution of `input` (`[1, c, h, w]`, row-major) into `out` (`[1, oc, ho,
@@ -167,10 +242,10 @@ impl TiledConv {
         let packed = self.packed.try_as_plain_ram().and_then(|t| t.as_slice::<f32>());
         let bias = self.bias.try_as_plain_ram().and_then(|t| t.as_slice::<f32>());
         let (Ok(packed), Ok(bias)) = (packed, bias) else { unreachable!("TiledConv holds f32 tensors") };
-        let job = Job { g, packed, bias, padded, relu: self.relu, out: Out(out.as_mut_ptr()) };
-        // Units of work: (pair of 16-channel blocks, output row). Pairs never overlap, so no two
+        let job = Job { g, isa: self.isa, packed, bias, padded, relu: self.relu, out: Out(out.as_mut_ptr()) };
+        // Units of work: (pair of L-channel blocks, output row). Pairs never overlap, so no two
         // units write the same output element.
-        let units = g.oc.div_ceil(32) * ho;
+        let units = g.oc.div_ceil(2 * self.isa.lanes()) * ho;
         if rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1 {
             use rayon::prelude::*;
             (0..units).into_par_iter().with_min_len(2).for_each(|u| job.unit(u));
@@ -201,17 +276,6 @@ impl TiledConv {
     }
 }
 
-fn host_supported() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
 /// The output pointer, shared by the units of one run.
 #[derive(Clone, Copy)]
 struct Out(*mut f32);
@@ -222,6 +286,7 @@ unsafe impl Sync for Out {}
 
 struct Job<'a> {
     g: Geometry,
+    isa: Isa,
     packed: &'a [f32],
     bias: &'a [f32],
     padded: &'a [f32],
@@ -230,15 +295,15 @@ struct Job<'a> {
 }
 
 impl Job<'_> {
-    /// Output row `u % ho` of the channel pair `u / ho`, in tiles of at most [`MAX_TILE_W`]
-    /// points, of balanced widths.
+    /// Output row `u % ho` of the channel pair `u / ho`, in tiles of at most
+    /// `Isa::max_tile_w` points, of balanced widths.
     fn unit(&self, u: usize) {
         let g = &self.g;
-        let (ho, wo) = (g.ho(), g.wo());
+        let (ho, wo, l) = (g.ho(), g.wo(), self.isa.lanes());
         let (pair, y) = (u / ho, u % ho);
-        let oc0 = pair * 32;
-        let blocks = if g.oc - oc0 >= 32 { 2 } else { 1 };
-        let tiles = wo.div_ceil(MAX_TILE_W);
+        let oc0 = pair * 2 * l;
+        let blocks = if g.oc - oc0 >= 2 * l { 2 } else { 1 };
+        let tiles = wo.div_ceil(self.isa.max_tile_w());
         let (base, extra) = (wo / tiles, wo % tiles);
         let mut x0 = 0;
         for t in 0..tiles {
@@ -254,11 +319,13 @@ impl Job<'_> {
         let (ho, wo) = (g.ho(), g.wo());
         // The tile reads padded rows y·sh .. y·sh + kh and columns x0·sw .. (x0 + nx - 1)·sw + kw
         // of every channel, all inside the padded image since y < ho and x0 + nx ≤ wo; it writes
-        // `blocks` × 16 channels from oc0 × nx points from (y, x0), inside the output.
-        debug_assert!(y < ho && x0 + nx <= wo && oc0 + blocks * 16 <= g.oc && (1..=MAX_TILE_W).contains(&nx));
+        // `blocks` × L channels from oc0 × nx points from (y, x0), inside the output; the weights
+        // of block oc0 / L start at oc0 · c · kh · kw.
+        let l = self.isa.lanes();
+        debug_assert!(y < ho && x0 + nx <= wo && oc0 + blocks * l <= g.oc && (1..=self.isa.max_tile_w()).contains(&nx));
         let src = (y * g.stride_h * wp + x0 * g.stride_w) as isize;
         let dst = (oc0 * ho * wo + y * wo + x0) as isize;
-        let w = (oc0 / 16 * g.c * g.kh * g.kw * 16) as isize;
+        let w = (oc0 * g.c * g.kh * g.kw) as isize;
         let args = TileArgs {
             g: *g,
             w: self.packed.as_ptr().wrapping_offset(w),
@@ -270,11 +337,14 @@ impl Job<'_> {
             plane_out: ho * wo,
             relu: self.relu,
         };
-        // SAFETY: `TiledConv::new` built this op only where AVX-512F is present, and the reads
-        // and writes stay in the bounds argued above.
+        // SAFETY: `TiledConv::with_isa` built this op only where its instruction set is present,
+        // and the reads and writes stay in the bounds argued above.
         #[cfg(target_arch = "x86_64")]
         unsafe {
-            dispatch(&args, blocks, nx)
+            match self.isa {
+                Isa::Avx512 => dispatch_avx512(&args, blocks, nx),
+                Isa::Avx2 => dispatch_avx2(&args, blocks, nx),
+            }
         };
         #[cfg(not(target_arch = "x86_64"))]
         let _ = args;
@@ -283,7 +353,7 @@ impl Job<'_> {
 
 struct TileArgs {
     g: Geometry,
-    /// Packed weights of the tile's first 16-channel block.
+    /// Packed weights of the tile's first channel block.
     w: *const f32,
     bias: *const f32,
     /// Padded input at channel 0, row y·sh, column x0·sw.
@@ -296,102 +366,131 @@ struct TileArgs {
     relu: bool,
 }
 
-/// Picks the tile kernel for a block count, a width and the stride along W.
-///
-/// # Safety
-/// AVX-512F is present and `a` describes reads and writes in bounds (see `Job::tile`).
-#[cfg(target_arch = "x86_64")]
-unsafe fn dispatch(a: &TileArgs, blocks: usize, nx: usize) {
-    macro_rules! by_width {
-        ($ob:literal, $sw:literal, $k3:literal) => {
-            match nx {
-                1 => tile::<$ob, 1, $sw, $k3>(a),
-                2 => tile::<$ob, 2, $sw, $k3>(a),
-                3 => tile::<$ob, 3, $sw, $k3>(a),
-                4 => tile::<$ob, 4, $sw, $k3>(a),
-                5 => tile::<$ob, 5, $sw, $k3>(a),
-                6 => tile::<$ob, 6, $sw, $k3>(a),
-                7 => tile::<$ob, 7, $sw, $k3>(a),
-                8 => tile::<$ob, 8, $sw, $k3>(a),
-                9 => tile::<$ob, 9, $sw, $k3>(a),
-                _ => tile::<$ob, 10, $sw, $k3>(a),
+/// Picks the tile kernel for a block count, a width and the stride along W (`$kernel` with its
+/// widths `1..=$max`).
+macro_rules! dispatcher {
+    ($name:ident, $kernel:ident, [$($nx:literal)+]) => {
+        /// # Safety
+        /// The kernel's instruction set is present and `a` describes reads and writes in bounds
+        /// (see `Job::tile`).
+        #[cfg(target_arch = "x86_64")]
+        unsafe fn $name(a: &TileArgs, blocks: usize, nx: usize) {
+            macro_rules! by_width {
+                ($ob:literal, $sw:literal, $k3:literal) => {
+                    match nx {
+                        $($nx => $kernel::<$ob, $nx, $sw, $k3>(a),)+
+                        _ => unreachable!("tile width {nx}"),
+                    }
+                };
             }
-        };
-    }
-    // SAFETY: forwarded from the caller.
-    unsafe {
-        match (blocks, a.g.stride_w, a.g.kh == 3 && a.g.kw == 3) {
-            (2, 1, true) => by_width!(2, 1, true),
-            (2, _, true) => by_width!(2, 2, true),
-            (_, 1, true) => by_width!(1, 1, true),
-            (_, _, true) => by_width!(1, 2, true),
-            (2, 1, false) => by_width!(2, 1, false),
-            (2, _, false) => by_width!(2, 2, false),
-            (_, 1, false) => by_width!(1, 1, false),
-            (_, _, false) => by_width!(1, 2, false),
+            // SAFETY: forwarded from the caller.
+            unsafe {
+                match (blocks, a.g.stride_w, a.g.kh == 3 && a.g.kw == 3) {
+                    (2, 1, true) => by_width!(2, 1, true),
+                    (2, _, true) => by_width!(2, 2, true),
+                    (_, 1, true) => by_width!(1, 1, true),
+                    (_, _, true) => by_width!(1, 2, true),
+                    (2, 1, false) => by_width!(2, 1, false),
+                    (2, _, false) => by_width!(2, 2, false),
+                    (_, 1, false) => by_width!(1, 1, false),
+                    (_, _, false) => by_width!(1, 2, false),
+                }
+            }
         }
-    }
+    };
 }
 
-/// One tile: `OB` × 16 output channels × `NX` output points of one row, stride `SW` along W;
-/// `K3`: the kernel is 3×3 (its tap loops then unroll, with the weight offsets as immediates).
-///
-/// # Safety
-/// AVX-512F is present and `a` describes reads and writes in bounds (see `Job::tile`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[allow(clippy::needless_range_loop)] // acc[b][j] with constant bounds stays in registers.
-unsafe fn tile<const OB: usize, const NX: usize, const SW: usize, const K3: bool>(a: &TileArgs) {
-    use std::arch::x86_64::*;
-    let g = &a.g;
-    let (kh, kw) = if K3 { (3, 3) } else { (g.kh, g.kw) };
-    let block = g.c * kh * kw * 16;
-    // SAFETY: every pointer below stays inside the buffers `a` was made from (see `Job::tile`).
-    unsafe {
-        let mut acc = [[_mm512_setzero_ps(); NX]; OB];
-        for (b, acc) in acc.iter_mut().enumerate() {
-            let v = _mm512_loadu_ps(a.bias.add(16 * b));
-            acc.fill(v);
-        }
-        let mut w = a.w;
-        for ci in 0..g.c {
-            let plane = a.src.add(ci * a.plane_in);
-            for ky in 0..kh {
-                let row = plane.add(ky * a.row_in);
-                for kx in 0..kw {
-                    let mut wv = [_mm512_setzero_ps(); OB];
-                    for (b, wv) in wv.iter_mut().enumerate() {
-                        *wv = _mm512_loadu_ps(w.add(b * block));
+/// One tile kernel per instruction set, from one body: `OB` blocks of `$lanes` output channels
+/// × `NX` output points of one row, stride `SW` along W; `K3`: the kernel is 3×3 (its tap loops
+/// then unroll, with the weight offsets as immediates).
+macro_rules! tile_kernel {
+    ($name:ident, $feature:literal, $lanes:literal,
+     $zero:ident, $load:ident, $splat:ident, $fma:ident, $max:ident, $store:ident) => {
+        /// # Safety
+        /// The instruction set is present and `a` describes reads and writes in bounds (see
+        /// `Job::tile`).
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $feature)]
+        #[allow(clippy::needless_range_loop)] // acc[b][j] with constant bounds stays in registers.
+        unsafe fn $name<const OB: usize, const NX: usize, const SW: usize, const K3: bool>(a: &TileArgs) {
+            use std::arch::x86_64::*;
+            let g = &a.g;
+            let (kh, kw) = if K3 { (3, 3) } else { (g.kh, g.kw) };
+            let block = g.c * kh * kw * $lanes;
+            // SAFETY: every pointer below stays inside the buffers `a` was made from (see
+            // `Job::tile`).
+            unsafe {
+                let mut acc = [[$zero(); NX]; OB];
+                for (b, acc) in acc.iter_mut().enumerate() {
+                    let v = $load(a.bias.add($lanes * b));
+                    acc.fill(v);
+                }
+                let mut w = a.w;
+                for ci in 0..g.c {
+                    let plane = a.src.add(ci * a.plane_in);
+                    for ky in 0..kh {
+                        let row = plane.add(ky * a.row_in);
+                        for kx in 0..kw {
+                            let mut wv = [$zero(); OB];
+                            for (b, wv) in wv.iter_mut().enumerate() {
+                                *wv = $load(w.add(b * block));
+                            }
+                            w = w.add($lanes);
+                            let px = row.add(kx);
+                            for j in 0..NX {
+                                let x = $splat(*px.add(j * SW));
+                                for b in 0..OB {
+                                    acc[b][j] = $fma(wv[b], x, acc[b][j]);
+                                }
+                            }
+                        }
                     }
-                    w = w.add(16);
-                    let px = row.add(kx);
+                }
+                // Accumulators hold the channels of one point; the output wants each channel's
+                // points side by side: through a small transposing buffer.
+                let mut t = [[0.0f32; $lanes]; NX];
+                for (b, acc) in acc.iter().enumerate() {
                     for j in 0..NX {
-                        let x = _mm512_set1_ps(*px.add(j * SW));
-                        for b in 0..OB {
-                            acc[b][j] = _mm512_fmadd_ps(wv[b], x, acc[b][j]);
+                        // Relu as tract's `max(x, 0)`: vmaxps gives its second operand for a NaN.
+                        let v = if a.relu { $max(acc[j], $zero()) } else { acc[j] };
+                        $store(t[j].as_mut_ptr(), v);
+                    }
+                    for l in 0..$lanes {
+                        let o = a.dst.add(($lanes * b + l) * a.plane_out);
+                        for (j, t) in t.iter().enumerate() {
+                            *o.add(j) = t[l];
                         }
                     }
                 }
             }
         }
-        // Accumulators hold 16 channels of one point; the output wants each channel's points
-        // side by side: through a small transposing buffer.
-        let mut t = [[0.0f32; 16]; NX];
-        for (b, acc) in acc.iter().enumerate() {
-            for j in 0..NX {
-                // Relu as tract's `max(x, 0)`: vmaxps gives its second operand for a NaN, 0 here.
-                let v = if a.relu { _mm512_max_ps(acc[j], _mm512_setzero_ps()) } else { acc[j] };
-                _mm512_storeu_ps(t[j].as_mut_ptr(), v);
-            }
-            for l in 0..16 {
-                let o = a.dst.add((16 * b + l) * a.plane_out);
-                for (j, t) in t.iter().enumerate() {
-                    *o.add(j) = t[l];
-                }
-            }
-        }
-    }
+    };
 }
+
+tile_kernel!(
+    tile_avx512,
+    "avx512f",
+    16,
+    _mm512_setzero_ps,
+    _mm512_loadu_ps,
+    _mm512_set1_ps,
+    _mm512_fmadd_ps,
+    _mm512_max_ps,
+    _mm512_storeu_ps
+);
+tile_kernel!(
+    tile_avx2,
+    "avx2,fma",
+    8,
+    _mm256_setzero_ps,
+    _mm256_loadu_ps,
+    _mm256_set1_ps,
+    _mm256_fmadd_ps,
+    _mm256_max_ps,
+    _mm256_storeu_ps
+);
+dispatcher!(dispatch_avx512, tile_avx512, [1 2 3 4 5 6 7 8 9 10]);
+dispatcher!(dispatch_avx2, tile_avx2, [1 2 3 4 5 6]);
 
 impl Op for TiledConv {
     fn name(&self) -> StaticName {
@@ -532,16 +631,22 @@ mod tests {
         }
     }
 
-    /// Matches the reference over shapes that reach every tile width, one and two channel
-    /// blocks, both strides, uneven padding, non-square kernels, with and without the Relu;
-    /// three times with one scratch buffer (the border must stay zero), serially and split over
-    /// a 3-worker pool.
+    /// With each instruction set the host has: matches the reference over shapes that reach
+    /// every tile width, one and two channel blocks, both strides, uneven padding, non-square
+    /// kernels, with and without the Relu; three times with one scratch buffer (the border must
+    /// stay zero), serially and split over a 3-worker pool.
     #[test]
     fn matches_a_direct_convolution() {
-        if !host_supported() {
-            eprintln!("no AVX-512F on this host: TiledConv is never built here");
-            return;
+        let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.supported()).collect();
+        if isas.is_empty() {
+            eprintln!("neither AVX-512F nor AVX2 + FMA on this host: TiledConv is never built here");
         }
+        for isa in isas {
+            matches_with(isa);
+        }
+    }
+
+    fn matches_with(isa: Isa) {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
         let shapes = [
             geo(32, 60, 80, 64, (3, 3), (2, 2), [1, 1, 1, 1]),
@@ -557,7 +662,7 @@ mod tests {
             let bias = values(g.oc, n + 100);
             let input = values(g.c * g.h * g.w, n + 200);
             let relu = n % 2 == 1;
-            let op = TiledConv::new(*g, &weights, &bias, relu).expect("supported shape");
+            let op = TiledConv::with_isa(isa, *g, &weights, &bias, relu).expect("supported shape");
             let mut expected = reference(g, &weights, &bias, &input);
             if relu {
                 expected.iter_mut().for_each(|v| *v = v.max(0.0));
@@ -572,7 +677,7 @@ mod tests {
                 }
                 let worst = out.iter().zip(&expected).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
                 let scale = expected.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-                assert!(worst <= 1e-5 * scale, "{g:?} (pooled: {pooled}): off by {worst} (largest value {scale})");
+                assert!(worst <= 1e-5 * scale, "{isa:?} {g:?} (pooled: {pooled}): off by {worst} (largest {scale})");
             }
         }
     }
@@ -588,6 +693,9 @@ mod tests {
         let too_big = Geometry { kh: 11, ..ok };
         assert!(TiledConv::new(too_big, &w(&too_big), &[0.0; 32], false).is_none());
         assert!(TiledConv::new(ok, &w(&ok)[1..], &[0.0; 32], false).is_none(), "short weights");
-        assert_eq!(TiledConv::new(ok, &w(&ok), &[0.0; 32], false).is_some(), host_supported());
+        assert_eq!(TiledConv::new(ok, &w(&ok), &[0.0; 32], false).is_some(), Isa::detect().is_some());
+        let on_host = |isa: Isa| TiledConv::with_isa(isa, ok, &w(&ok), &[0.0; 32], false).is_some();
+        assert_eq!(on_host(Isa::Avx512), Isa::Avx512.supported());
+        assert_eq!(on_host(Isa::Avx2), Isa::Avx2.supported());
     }
 }
