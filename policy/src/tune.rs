@@ -280,26 +280,17 @@ mod tests {
         assert_eq!(with_awake_workers(|| 7), 7);
     }
 
-    /// The bundled model's first conv (3 → 32, 3×3, stride 2) is rewired and nothing else; the
-    /// rewritten model computes the same chunk within float rounding.
-    #[test]
-    fn rewires_the_three_channel_stem_only_and_keeps_the_output() {
-        let path = crate::models_dir().join("stageact_tiny.onnx");
-        let load = || -> TractResult<TypedModel> {
-            let mut model = onnx().model_for_path(&path)?;
-            for (ix, shape) in [[1usize, 3, 120, 160].as_slice(), &[1, 29], &[1, 5]].into_iter().enumerate() {
-                model.set_input_fact(ix, f32::fact(shape).into())?;
-            }
-            model.into_typed()?.into_decluttered()
-        };
-        let mut tuned = load().unwrap();
-        if tract_linalg::routines::conv_w4_f32().is_none() {
-            return; // No direct kernel on this host: nothing to rewire, nothing to check.
+    /// The bundled model, concrete inputs, decluttered: what `Policy::load` rewrites.
+    fn bundled_decluttered() -> TypedModel {
+        let mut model = onnx().model_for_path(crate::models_dir().join("stageact_tiny.onnx")).unwrap();
+        for (ix, shape) in [[1usize, 3, 120, 160].as_slice(), &[1, 29], &[1, 5]].into_iter().enumerate() {
+            model.set_input_fact(ix, f32::fact(shape).into()).unwrap();
         }
-        assert_eq!(direct_convs_for_few_inputs(&mut tuned).unwrap(), 1);
-        assert_eq!(tuned.nodes().iter().filter(|n| n.op_is::<DirectSpatialConv>()).count(), 1);
-        assert_eq!(tuned.nodes().iter().filter(|n| n.op_is::<Conv>()).count(), 3, "convs 2-4 keep im2col");
+        model.into_typed().unwrap().into_decluttered().unwrap()
+    }
 
+    /// The largest difference between the chunk of `tuned` and that of the plain plan.
+    fn max_diff_from_plain(tuned: TypedModel) -> f32 {
         let inputs: TVec<TValue> = [vec![1usize, 3, 120, 160], vec![1, 29], vec![1, 5]]
             .iter()
             .map(|shape| {
@@ -312,28 +303,35 @@ mod tests {
             let out = m.into_optimized().unwrap().into_runnable().unwrap().run(inputs.clone()).unwrap();
             out[0].try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec()
         };
-        let (a, b) = (run(load().unwrap()), run(tuned));
-        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        let (a, b) = (run(bundled_decluttered()), run(tuned));
+        a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max)
+    }
+
+    /// The bundled model's first conv (3 → 32, 3×3, stride 2) is rewired and nothing else; the
+    /// rewritten model computes the same chunk within float rounding.
+    #[test]
+    fn rewires_the_three_channel_stem_only_and_keeps_the_output() {
+        if tract_linalg::routines::conv_w4_f32().is_none() {
+            return; // No direct kernel on this host: nothing to rewire, nothing to check.
+        }
+        let mut tuned = bundled_decluttered();
+        assert_eq!(direct_convs_for_few_inputs(&mut tuned).unwrap(), 1);
+        assert_eq!(tuned.nodes().iter().filter(|n| n.op_is::<DirectSpatialConv>()).count(), 1);
+        assert_eq!(tuned.nodes().iter().filter(|n| n.op_is::<Conv>()).count(), 3, "convs 2-4 keep im2col");
+        let worst = max_diff_from_plain(tuned);
         assert!(worst < 1e-4, "rewired model differs by {worst}");
     }
 
-    /// `rewrite` on the bundled model: with AVX-512F all four backbone convs become `TiledConv`
-    /// with their Relus folded in (no `Conv` and no `max` left in the backbone), without it the
-    /// stem becomes the direct conv; either way the chunk matches the plain plan's.
+    /// `rewrite` on the bundled model: where `TiledConv` has an instruction set, all four
+    /// backbone convs become one with their Relus folded in (no `Conv` and no `max` left in the
+    /// backbone); elsewhere the stem becomes the direct conv. Either way the chunk matches the
+    /// plain plan's.
     #[test]
     fn rewrite_tiles_the_backbone_and_keeps_the_output() {
-        let path = crate::models_dir().join("stageact_tiny.onnx");
-        let load = || -> TractResult<TypedModel> {
-            let mut model = onnx().model_for_path(&path)?;
-            for (ix, shape) in [[1usize, 3, 120, 160].as_slice(), &[1, 29], &[1, 5]].into_iter().enumerate() {
-                model.set_input_fact(ix, f32::fact(shape).into())?;
-            }
-            model.into_typed()?.into_decluttered()
-        };
-        let mut tuned = load().unwrap();
+        let mut tuned = bundled_decluttered();
         let rewired = rewrite(&mut tuned).unwrap();
         let count = |pred: &dyn Fn(&TypedNode) -> bool| tuned.nodes().iter().filter(|n| pred(n)).count();
-        if std::arch::is_x86_feature_detected!("avx512f") {
+        if crate::tiled_conv::Isa::detect().is_some() {
             assert_eq!(rewired, 4);
             assert_eq!(count(&|n| n.op_is::<TiledConv>()), 4);
             assert_eq!(count(&|n| n.op_is::<Conv>()), 0);
@@ -343,21 +341,7 @@ mod tests {
         } else if tract_linalg::routines::conv_w4_f32().is_some() {
             assert_eq!(count(&|n| n.op_is::<DirectSpatialConv>()), 1);
         }
-
-        let inputs: TVec<TValue> = [vec![1usize, 3, 120, 160], vec![1, 29], vec![1, 5]]
-            .iter()
-            .map(|shape| {
-                let n: usize = shape.iter().product();
-                let data: Vec<f32> = (0..n).map(|i| ((i * 2_654_435_761) >> 13) as u8 as f32 / 128.0 - 1.0).collect();
-                Tensor::from_shape(shape, &data).unwrap().into_tvalue()
-            })
-            .collect();
-        let run = |m: TypedModel| -> Vec<f32> {
-            let out = m.into_optimized().unwrap().into_runnable().unwrap().run(inputs.clone()).unwrap();
-            out[0].try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec()
-        };
-        let (a, b) = (run(load().unwrap()), run(tuned));
-        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        let worst = max_diff_from_plain(tuned);
         assert!(worst < 1e-4, "rewritten model differs by {worst}");
     }
 }
