@@ -4,9 +4,10 @@
 //! cargo run --release -p stageact-policy --example profile_plan -- policy/models/stageact_tiny.onnx [RUNS] [THREADS]
 //! ```
 //!
-//! Loads the model as `Policy::load` does (concrete input facts, the `tune` rewrites unless
-//! `NO_REWRITES` is set — `NO_TILED` keeps only the stem's direct conv —, `into_optimized`, a THREADS-worker pool each run starts on with the
-//! other workers awake and tune's threading gate; default 1),
+//! Loads the model as `Policy::load` does (concrete input facts, `tune::rewrite` unless
+//! `NO_REWRITES` is set — `NO_TILED` keeps only the stem's direct conv —, `into_optimized`, a
+//! THREADS-worker pool each run starts on with the other workers awake and tune's threading
+//! gate; default 1),
 //! runs it RUNS times (default 200, after 10 warm-ups) with a timing wrapper around every node's
 //! eval, and prints the median whole-run time, the top nodes by summed time, and the time per op
 //! kind.
@@ -37,12 +38,11 @@ fn main() -> TractResult<()> {
         inputs.push(Tensor::zero::<f32>(&shape)?);
     }
     let mut typed = model.into_typed()?.into_decluttered()?;
-    if std::env::var_os("NO_REWRITES").is_none() {
-        if std::env::var_os("NO_TILED").is_none() {
-            stageact_policy::tune::tiled_convs(&mut typed)?;
-        }
-        stageact_policy::tune::direct_convs_for_few_inputs(&mut typed)?;
-    }
+    match (std::env::var_os("NO_REWRITES"), std::env::var_os("NO_TILED")) {
+        (Some(_), _) => 0,
+        (None, Some(_)) => stageact_policy::tune::direct_convs_for_few_inputs(&mut typed)?,
+        (None, None) => stageact_policy::tune::rewrite(&mut typed)?,
+    };
     let typed = typed.into_optimized()?;
     let pool = stageact_policy::tune::kernel_pool(threads)?;
     let executor = pool.clone().map(multithread::Executor::MultiThread);

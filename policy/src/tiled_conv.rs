@@ -51,19 +51,8 @@ impl Isa {
         if cap == "off" {
             return None;
         }
-        if cap == "avx2" {
-            return Isa::Avx2.supported().then_some(Isa::Avx2);
-        }
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Some(Isa::Avx512);
-            }
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                return Some(Isa::Avx2);
-            }
-        }
-        None
+        let widest = if cap == "avx2" { Isa::Avx2 } else { Isa::Avx512 };
+        [Isa::Avx512, Isa::Avx2].into_iter().skip_while(|i| *i != widest).find(|i| i.supported())
     }
 
     fn supported(self) -> bool {

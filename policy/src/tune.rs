@@ -3,9 +3,9 @@
 //!
 //! [`rewrite`] is what `Policy::load` applies (unless [`crate::LoadOptions::rewrites`] is off, so
 //! a user can A/B it with `stageact model bench --no-rewrites`): [`tiled_convs`] runs the image
-//! backbone's convolutions as [`TiledConv`], a direct AVX-512 convolution with the following Relu
-//! folded in, and [`direct_convs_for_few_inputs`] runs what it left with few inputs per output
-//! point (a 3-channel stem on a host without AVX-512) as tract's `DirectSpatialConv`. Both are
+//! backbone's convolutions as [`TiledConv`], a direct AVX-512 (or AVX2) convolution with the
+//! following Relu folded in, and [`direct_convs_for_few_inputs`] runs what it left with few inputs
+//! per output point (a 3-channel stem on a host with neither) as tract's `DirectSpatialConv`. Both are
 //! exact up to float rounding. The pool side: [`kernel_pool`] builds the kernels' pool (and lowers
 //! tract's threading gate for it), [`run_on`] starts a run on it with the other workers awake
 //! ([`with_awake_workers`]).
@@ -54,12 +54,7 @@ pub fn direct_convs_for_few_inputs(model: &mut TypedModel) -> TractResult<usize>
         let Some(x_shape) = x_fact.shape.as_concrete().map(<[usize]>::to_vec) else { continue };
         let spec = &conv.pool_spec;
         let taps: usize = spec.kernel_shape.iter().product();
-        if conv.q_params.is_some()
-            || x_fact.datum_type != f32::datum_type()
-            || spec.data_format != DataFormat::NCHW
-            || conv.group != 1
-            || spec.rank() != 2
-            || taps < 2
+        if !plain_f32_2d(conv, x_fact)
             || conv.input_channels() * taps > MAX_DIRECT_K
             || spec.stride(1) > 2
             || !conv.output_channels().is_multiple_of(4)
@@ -84,9 +79,21 @@ pub fn direct_convs_for_few_inputs(model: &mut TypedModel) -> TractResult<usize>
     Ok(rewired)
 }
 
+/// What both conv rewrites take: an f32, unquantized, one-group 2-D NCHW convolution with at
+/// least two kernel taps.
+fn plain_f32_2d(conv: &Conv, x_fact: &TypedFact) -> bool {
+    let spec = &conv.pool_spec;
+    conv.q_params.is_none()
+        && x_fact.datum_type == f32::datum_type()
+        && spec.data_format == DataFormat::NCHW
+        && conv.group == 1
+        && spec.rank() == 2
+        && spec.kernel_shape.iter().product::<usize>() >= 2
+}
+
 /// The rewrites `Policy::load` applies between declutter and codegen: [`tiled_convs`], then
 /// [`direct_convs_for_few_inputs`] for the convolutions the first left (all of them on a host
-/// without AVX-512F). Returns how many nodes were rewired.
+/// without AVX-512F or AVX2). Returns how many nodes were rewired.
 pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
     Ok(tiled_convs(model)? + direct_convs_for_few_inputs(model)?)
 }
@@ -95,9 +102,9 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
 /// folded in. Returns how many nodes it rewired. Call it on a decluttered model, before
 /// `into_optimized`.
 ///
-/// Eligible: what [`TiledConv::new`] takes (an AVX-512F host, output channels a multiple of 16, a
-/// stride along W of 1 or 2), one group, NCHW, f32, batch 1, concrete input shape, dilation 1, at
-/// least two kernel taps, OIHW weights and a bias that are constants of the graph. The Relu is
+/// Eligible: what [`TiledConv::new`] takes (an AVX-512F or AVX2 host, output channels a multiple
+/// of 16, a stride along W of 1 or 2), one group, NCHW, f32, batch 1, concrete input shape,
+/// dilation 1, at least two kernel taps, OIHW weights and a bias that are constants of the graph. The Relu is
 /// folded when it is the conv's only reader (`max(x, 0)` with a scalar constant 0).
 pub fn tiled_convs(model: &mut TypedModel) -> TractResult<usize> {
     let mut rewired = 0;
@@ -107,14 +114,8 @@ pub fn tiled_convs(model: &mut TypedModel) -> TractResult<usize> {
         let x_fact = model.outlet_fact(node.inputs[0])?;
         let Some(&[1, c, h, w]) = x_fact.shape.as_concrete() else { continue };
         let spec = &conv.pool_spec;
-        let taps: usize = spec.kernel_shape.iter().product();
-        if conv.q_params.is_some()
-            || x_fact.datum_type != f32::datum_type()
-            || spec.data_format != DataFormat::NCHW
+        if !plain_f32_2d(conv, x_fact)
             || conv.kernel_fmt != KernelFormat::OIHW
-            || conv.group != 1
-            || spec.rank() != 2
-            || taps < 2
             || spec.dilations().iter().any(|&d| d != 1)
             || node.inputs.len() != 3
         {
@@ -177,13 +178,10 @@ fn relu_after(model: &TypedModel, id: usize) -> Option<usize> {
         return None;
     }
     let node = model.node(next.node);
-    let max = node.op_as::<TypedBinOp>().filter(|op| op.0.is::<Max>())?;
-    let _ = max;
+    node.op_as::<TypedBinOp>().filter(|op| op.0.is::<Max>() && node.inputs.len() == 2)?;
     let other = node.inputs.iter().find(|o| **o != outlet)?;
-    let zero = model.outlet_fact(*other).ok()?.konst.clone()?;
-    let zero = zero.cast_to::<f32>().ok()?;
-    let values = zero.try_as_plain_ram().ok()?.as_slice::<f32>().ok()?.to_vec();
-    (node.inputs.len() == 2 && values.iter().all(|v| *v == 0.0) && values.len() == 1).then_some(next.node)
+    let zero = model.outlet_fact(*other).ok()?.konst.clone()?.cast_to::<f32>().ok()?.into_owned();
+    (zero.try_as_plain_ram().ok()?.as_slice::<f32>().ok()? == [0.0]).then_some(next.node)
 }
 
 /// The matmul size, in kernel tiles (panels), from which tract splits a matmul over the pool, set

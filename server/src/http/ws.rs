@@ -1,8 +1,9 @@
 //! Two tasks per WebSocket client, one reading and one writing, so that a client whose downlink is
 //! full (the server's sends to it wait) is still heard at once. The writer sends `hello`, then
 //! `status` at 5 Hz, every `tick` and `event`, and camera frames as binary messages (latest wins:
-//! a frame replaced before this client could take it is skipped and counted). The reader takes client messages, refusing malformed, oversized or too frequent ones
-//! with an `error` reply (queued for the writer) while the connection stays up. Abort is never
+//! a frame replaced before this client could take it is skipped and counted). The reader takes
+//! client messages, refusing malformed, oversized or too frequent ones with an `error` reply
+//! (queued for the writer) while the connection stays up. Abort is never
 //! rate-limited and stops the robot from the reader at once.
 
 use std::sync::Arc;
