@@ -8,7 +8,7 @@ use std::hint::black_box;
 use criterion::{Criterion, criterion_group, criterion_main};
 use stageact_policy::{
     ActionScheduler, Frame, ImagePreprocessor, LoadOptions, Mode, Observation, Policy, SchedulerConfig, Sidecar,
-    StageChange, models_dir,
+    StageChange, fixtures_dir,
 };
 
 fn textured(h: usize, w: usize) -> Vec<u8> {
@@ -17,7 +17,7 @@ fn textured(h: usize, w: usize) -> Vec<u8> {
 
 fn bundled(threads: usize) -> Policy {
     Policy::load(
-        &models_dir().join("stageact_tiny.onnx"),
+        &fixtures_dir().join("stageact_tiny.onnx"),
         &LoadOptions { threads, sidecar: Sidecar::Ignore, ..LoadOptions::default() },
     )
     .expect("bundled model loads")

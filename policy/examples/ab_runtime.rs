@@ -3,7 +3,7 @@
 //!
 //! ```sh
 //! cargo run --release -p stageact-policy --example ab_runtime -- MODEL ROUNDS RUNS VARIANT@THREADS ...
-//! # e.g. policy/models/stageact_tiny.onnx 10 25 plain@1 direct@1 tiled@1 plain@2 tiled@2 install@2 awake@2
+//! # e.g. policy/models/fixtures/stageact_tiny.onnx 10 25 plain@1 direct@1 tiled@1 plain@2 tiled@2 install@2 awake@2
 //! ```
 //!
 //! Variants, each adding to the one before:

@@ -1,7 +1,7 @@
 //! Per-node profile of tract's optimised plan for a model: where the inference time goes.
 //!
 //! ```sh
-//! cargo run --release -p stageact-policy --example profile_plan -- policy/models/stageact_tiny.onnx [RUNS] [THREADS]
+//! cargo run --release -p stageact-policy --example profile_plan -- policy/models/fixtures/stageact_tiny.onnx [RUNS] [THREADS]
 //! ```
 //!
 //! Loads the model as `Policy::load` does (concrete input facts, `tune::rewrite` unless
@@ -20,7 +20,7 @@ use tract_onnx::tract_core::plan::eval;
 
 fn main() -> TractResult<()> {
     let args: Vec<String> = std::env::args().collect();
-    let path = args.get(1).map_or("policy/models/stageact_tiny.onnx", String::as_str);
+    let path = args.get(1).map_or("policy/models/fixtures/stageact_tiny.onnx", String::as_str);
     let runs: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(200);
     let threads: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(1);
     let mut model = onnx().model_for_path(path)?;

@@ -20,7 +20,7 @@
 //! ```no_run
 //! use stageact_policy::{Frame, LoadOptions, Observation, Policy};
 //! # fn main() -> Result<(), stageact_policy::PolicyError> {
-//! let mut policy = Policy::load("policy/models/stageact_tiny.onnx".as_ref(), &LoadOptions::default())?;
+//! let mut policy = Policy::load("policy/models/fixtures/stageact_tiny.onnx".as_ref(), &LoadOptions::default())?;
 //! let frame = vec![0u8; 480 * 640 * 3];
 //! let qpos = vec![0.0f32; policy.contract().state_dim];
 //! let mut stage = vec![0.0f32; policy.contract().num_stages];
@@ -49,9 +49,15 @@ pub use runner::{LoadOptions, ModelFile, Observation, Policy, Sidecar};
 pub use scheduler::{ActionScheduler, Inserted, Mode, SchedulerConfig, SchedulerStats, StageChange, Ticket};
 
 /// The bundled default model, relative to the repository root.
-pub const BUNDLED_MODEL: &str = "policy/models/stageact_tiny.onnx";
+pub const BUNDLED_MODEL: &str = "policy/models/stageact_door.onnx";
 
 /// Absolute path of the bundled models directory in this source tree.
 pub fn models_dir() -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models")
+}
+
+/// The runtime's test fixtures: models with random weights (and golden vectors) that exercise the
+/// contract, the runner and the fault paths; they are not policies.
+pub fn fixtures_dir() -> std::path::PathBuf {
+    models_dir().join("fixtures")
 }

@@ -280,7 +280,7 @@ mod tests {
 
     /// The bundled model, concrete inputs, decluttered: what `Policy::load` rewrites.
     fn bundled_decluttered() -> TypedModel {
-        let mut model = onnx().model_for_path(crate::models_dir().join("stageact_tiny.onnx")).unwrap();
+        let mut model = onnx().model_for_path(crate::fixtures_dir().join("stageact_tiny.onnx")).unwrap();
         for (ix, shape) in [[1usize, 3, 120, 160].as_slice(), &[1, 29], &[1, 5]].into_iter().enumerate() {
             model.set_input_fact(ix, f32::fact(shape).into()).unwrap();
         }

@@ -1,17 +1,20 @@
 //! Golden tests: tract raw → raw against the PyTorch pipeline, and the contract's refusals.
 //!
-//! The models and vectors in `policy/models/` come from `policy/train/export_reference.py`.
+//! The fixtures in `policy/models/fixtures/` (random weights) come from
+//! `policy/train/export_reference.py`; the trained models in `policy/models/` and their vectors
+//! (raw frames from the training data) from `python -m stageact.export`.
 
 #![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
 
 use std::path::{Path, PathBuf};
 
 use stageact_policy::{
-    ColorOrder, Frame, ImagePreprocessor, LoadOptions, ModelFile, Observation, Policy, PolicyError, Sidecar, models_dir,
+    ColorOrder, Frame, ImagePreprocessor, LoadOptions, ModelFile, Observation, Policy, PolicyError, Sidecar,
+    fixtures_dir, models_dir,
 };
 
 fn model(name: &str) -> PathBuf {
-    models_dir().join(name)
+    fixtures_dir().join(name)
 }
 
 fn read_png(path: &Path) -> (Vec<u8>, usize, usize) {
@@ -20,8 +23,14 @@ fn read_png(path: &Path) -> (Vec<u8>, usize, usize) {
     (img.into_raw(), w as usize, h as usize)
 }
 
-/// Runs every case of `<stem>.golden.json` through tract and compares the raw chunk.
+/// Runs every case of the fixture `<stem>.golden.json` through tract and compares the raw chunk.
 fn check_golden(stem: &str, threads: usize) {
+    check_golden_in(&fixtures_dir(), stem, threads);
+}
+
+/// The same for a model in `dir`.
+fn check_golden_in(dir: &Path, stem: &str, threads: usize) {
+    let model = |name: &str| dir.join(name);
     let doc: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(model(&format!("{stem}.golden.json"))).unwrap()).unwrap();
     let tol = doc["tolerance_abs"].as_f64().unwrap() as f32;
@@ -257,4 +266,36 @@ fn observations_of_the_wrong_size_are_refused() {
         .run(&Observation { frame: Frame::rgb(&frame, 160, 120), qpos: &q, stage: &[1.0, 0.0, 0.0, 0.0, 0.0] })
         .unwrap_err();
     assert_eq!(err.to_string(), "observation `qpos`: expected finite values, found NaN at index 3 (`left_elbow`)");
+}
+
+/// The trained policies shipped in `policy/models/`: each reproduces its PyTorch pipeline on
+/// real training frames (1 and 2 threads), carries its training provenance, and fits the size
+/// budget (≤ 10 MB).
+#[test]
+fn the_shipped_trained_policies_match_pytorch_and_say_how_they_were_trained() {
+    for (stem, stages, history) in [("stageact_door", 5, 1), ("act_door", 0, 1), ("act_history_door", 0, 5)] {
+        let path = models_dir().join(format!("{stem}.onnx"));
+        if stem != "stageact_door" && !path.exists() {
+            // The default (compiled into the server) is always there; act-history is not trained yet.
+            eprintln!("{stem}: not shipped yet, skipped");
+            continue;
+        }
+        let size = std::fs::metadata(&path).unwrap().len();
+        assert!(size <= 10_000_000, "{stem}: {size} bytes > 10 MB");
+        for threads in [1, 2] {
+            check_golden_in(&models_dir(), stem, threads);
+        }
+        let file = ModelFile::open(&path, &Sidecar::Ignore).unwrap();
+        assert_eq!(file.contract.num_stages, stages, "{stem}");
+        assert_eq!(file.contract.history, history, "{stem}");
+        let training: serde_json::Value = serde_json::from_str(
+            file.props.get("stageact.training").unwrap_or_else(|| panic!("{stem}: no stageact.training")),
+        )
+        .unwrap();
+        for key in ["kind", "steps", "seed", "git_commit", "data"] {
+            assert!(!training[key].is_null(), "{stem}: stageact.training.{key}: {training}");
+        }
+        assert!(training["steps"].as_u64().unwrap() >= 1000, "{stem}: a trained policy, not a smoke test: {training}");
+        assert!(!training["data"]["seeds"].as_array().unwrap().is_empty(), "{stem}: {training}");
+    }
 }

@@ -3,7 +3,7 @@
 Both sides time the network alone (inputs already in model space), batch 1, after 5 warm-up runs,
 with the same thread counts (onnxruntime: intra-op threads = N, inter-op 1, sequential execution).
 
-    python policy/train/bench_onnxruntime.py policy/models/stageact_tiny.onnx --runs 200 --threads 1,2
+    python policy/train/bench_onnxruntime.py policy/models/fixtures/stageact_tiny.onnx --runs 200 --threads 1,2
 
 With `--tract BIN` it measures both engines in alternating rounds, so that the drift of a noisy
 machine hits them alike: each round runs onnxruntime `--runs` times in this process and
@@ -16,7 +16,7 @@ tract / onnxruntime. Short rounds interleave best (the VM drifts within seconds)
 30 Hz control loop leaves the machine between inferences: caches and idle threads go cold, and
 each engine pays for waking its pool.
 
-    python policy/train/bench_onnxruntime.py policy/models/stageact_tiny.onnx \\
+    python policy/train/bench_onnxruntime.py policy/models/fixtures/stageact_tiny.onnx \\
         --tract target/release/stageact --rounds 40 --runs 50 --threads 1,2 [--gap-ms 30]
 
 Prints JSON: {"model", "onnxruntime": version, "runs", "results": [{"threads", "median_ms",

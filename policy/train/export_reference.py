@@ -1,6 +1,6 @@
 """Export the reference StageACT models and their golden vectors (a developer step; CI does not run it).
 
-Writes into ``policy/models/``:
+Writes into ``policy/models/fixtures/`` (the runtime's test fixtures):
 
 * ``stageact_tiny.onnx``       the bundled default: stage input, 120x160 image, chunk 100 x 32
 * ``act_tiny.onnx``            the plain ACT baseline shape (no ``stage`` input, num_stages 0)
@@ -162,7 +162,7 @@ def resize_golden(out_dir: Path, rng: np.random.Generator) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "models")
+    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "models" / "fixtures")
     parser.add_argument("--seed", type=int, default=20261213)
     args = parser.parse_args()
     out: Path = args.out

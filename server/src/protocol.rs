@@ -112,6 +112,9 @@ pub enum StageSourceKind {
     Constant,
     /// Random stages with random dwell times (ablation).
     Random,
+    /// A demonstrator's own stage labels: the simulator's scripted expert drives the robot and
+    /// labels its stages (`stageact demos`; lockstep only).
+    Expert,
 }
 
 /// What advances a sequence.

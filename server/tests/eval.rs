@@ -1,5 +1,6 @@
 //! `stageact eval`: seeded lockstep episodes through the console's control loop, the JSON shape
-//! scripts read (DESIGN §10), determinism, and stage sources.
+//! scripts read (DESIGN §10), the paper's counts against the episodes they count, determinism
+//! across jobs and shards, and stage sources.
 
 #![allow(clippy::unwrap_used)]
 
@@ -22,43 +23,134 @@ fn replayable(v: &Value) -> Vec<Value> {
         .map(|r| {
             let mut r = r.clone();
             let o = r.as_object_mut().unwrap();
-            o.remove("inference_ms");
             o.remove("realtime_factor");
+            let m = o.get_mut("metrics").unwrap().as_object_mut().unwrap();
+            m.remove("inference_ms");
+            m.remove("lateness_ms");
             r
+        })
+        .collect()
+}
+
+/// Table II and `per_stage` recomputed from the episodes: entered / succeeded per stage.
+fn counts_from_results(v: &Value) -> Vec<(u64, u64)> {
+    (0..5)
+        .map(|i| {
+            let rs = v["results"].as_array().unwrap();
+            let entered = rs.iter().filter(|r| r["metrics"]["stages"][i]["entered"] == true).count() as u64;
+            let ok = rs
+                .iter()
+                .filter(|r| {
+                    r["metrics"]["stages"][i]["entered"] == true && r["metrics"]["stages"][i]["succeeded"] == true
+                })
+                .count() as u64;
+            (ok, entered)
         })
         .collect()
 }
 
 #[test]
 fn seeded_episodes_replay_identically_and_report_the_paper_s_counts() {
-    let a = eval(&["--n", "2", "--seed", "7", "--timeout", "1.5"]);
+    let a = eval(&["--n", "2", "--seed", "7", "--timeout", "1.5", "--jobs", "1"]);
     assert_eq!(a["episodes"], 2);
-    assert!(a["success_rate"].is_number());
     let results = a["results"].as_array().unwrap();
     assert_eq!(results.len(), 2);
     assert_eq!(results[0]["seed"], 7);
     assert_eq!(results[1]["seed"], 8);
     for r in results {
         // 1.5 s at 30 Hz, less the arming ticks.
-        let ticks = r["ticks"].as_u64().unwrap();
+        let ticks = r["metrics"]["ticks"].as_u64().unwrap();
         assert!((38..=46).contains(&ticks), "{ticks} running ticks in a 1.5 s episode: {r}");
         assert!(r["truth"].is_object(), "{r}");
-        assert_eq!(r["stages"][0]["entered"], true, "{r}");
-        assert!(r["inference_ms"]["p50"].as_f64().unwrap() > 0.0, "the model ran: {r}");
+        assert_eq!(r["metrics"]["stages"][0]["entered"], true, "{r}");
+        assert!(r["metrics"]["inference_ms"]["p50"].as_f64().unwrap() > 0.0, "the model ran: {r}");
+        assert_eq!(r["door"], "latched");
     }
-    // Table II's S1 counts every episode; the per-stage map says the same.
-    assert_eq!(a["per_stage"]["S1"]["attempts"], 2);
-    assert_eq!(a["table_two"]["rows"][0]["stages"][0]["attempts"], 2);
-    let b = eval(&["--n", "2", "--seed", "7", "--timeout", "1.5"]);
-    assert_eq!(replayable(&a), replayable(&b), "the same seeds replay identically");
+    // The success rate and every Table II cell are the episodes' own counts.
+    let successes = results.iter().filter(|r| r["success"] == true).count();
+    assert_eq!(a["success_rate"].as_f64().unwrap(), successes as f64 / 2.0);
+    assert_eq!(a["table_one"]["rows"][0]["successes"].as_u64().unwrap(), successes as u64);
+    assert_eq!(a["table_one"]["rows"][0]["runs"], 2);
+    for (i, (ok, entered)) in counts_from_results(&a).into_iter().enumerate() {
+        let cell = &a["table_two"]["rows"][0]["stages"][i];
+        assert_eq!(
+            (cell["succeeded"].as_u64().unwrap(), cell["attempts"].as_u64().unwrap()),
+            (ok, entered),
+            "S{}",
+            i + 1
+        );
+        let name = format!("S{}", i + 1);
+        assert_eq!(a["per_stage"][&name]["attempts"].as_u64().unwrap(), entered, "{name}");
+        assert_eq!(a["per_stage"][&name]["succeeded"].as_u64().unwrap(), ok, "{name}");
+    }
+    let b = eval(&["--n", "2", "--seed", "7", "--timeout", "1.5", "--jobs", "2"]);
+    assert_eq!(replayable(&a), replayable(&b), "the same seeds replay identically, in one job or two");
 }
 
 #[test]
-fn a_constant_stage_stays_put_and_bad_input_is_named() {
+fn shards_merge_into_the_unsharded_result() {
+    let dir = std::env::temp_dir().join(format!("stageact-eval-shards-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let all = eval(&["--n", "3", "--seed", "20", "--timeout", "1", "--variant", "mixed", "--jobs", "1"]);
+    let mut files = Vec::new();
+    for k in 0..2 {
+        let f = dir.join(format!("shard-{k}.json"));
+        let shard = format!("{k}/2");
+        let f_str = f.to_str().unwrap();
+        let v = eval(&[
+            "--n",
+            "3",
+            "--seed",
+            "20",
+            "--timeout",
+            "1",
+            "--variant",
+            "mixed",
+            "--shard",
+            &shard,
+            "--out",
+            f_str,
+        ]);
+        assert_eq!(v["shard"], shard);
+        files.push(f);
+    }
+    let mut args = vec!["eval".to_owned(), "merge".to_owned()];
+    args.extend(files.iter().map(|f| f.display().to_string()));
+    args.push("--json".into());
+    let out = Command::new(env!("CARGO_BIN_EXE_stageact")).args(&args).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let merged: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(merged["episodes"], 3);
+    assert_eq!(replayable(&merged), replayable(&all), "two shards merged are the unsharded run");
+    assert_eq!(merged["table_two"], all["table_two"]);
+    // A mixed set has both doors, decided by the seed.
+    let doors: Vec<&str> = all["results"].as_array().unwrap().iter().map(|r| r["door"].as_str().unwrap()).collect();
+    assert_eq!(doors.len(), 3);
+    // The same shard twice is refused: an episode counted twice would skew the tables.
+    let out = Command::new(env!("CARGO_BIN_EXE_stageact"))
+        .args(["eval", "merge"])
+        .arg(&files[0])
+        .arg(&files[0])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("each episode must come from one shard"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_constant_stage_stays_put_the_ablation_is_three_rows_and_bad_input_is_named() {
     let c = eval(&["--n", "1", "--stage-source", "constant", "--stage", "S3", "--timeout", "1.5"]);
-    let stages = &c["results"][0]["stages"];
+    let stages = &c["results"][0]["metrics"]["stages"];
     let entered: Vec<bool> = (0..5).map(|i| stages[i]["entered"].as_bool().unwrap()).collect();
     assert_eq!(entered, [false, false, true, false, false], "{stages}");
+    let ab = eval(&["--n", "1", "--stage-source", "ablation", "--timeout", "1"]);
+    let labels: Vec<&str> =
+        ab["table_one"]["rows"].as_array().unwrap().iter().map(|r| r["label"].as_str().unwrap()).collect();
+    assert_eq!(labels.len(), 3, "{labels:?}");
+    for (l, s) in labels.iter().zip(["oracle", "constant", "random"]) {
+        assert!(l.ends_with(s), "{l} is the {s} row");
+    }
     let out = Command::new(env!("CARGO_BIN_EXE_stageact"))
         .args(["eval", "--sequence", "S1 S9", "--stage-source", "sequence"])
         .output()
@@ -69,4 +161,7 @@ fn a_constant_stage_stays_put_and_bad_input_is_named() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    let out = Command::new(env!("CARGO_BIN_EXE_stageact")).args(["eval", "--shard", "2/2"]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("0 ≤ K < N"), "{}", String::from_utf8_lossy(&out.stderr));
 }

@@ -10,7 +10,7 @@ fn stageact(args: &[&str]) -> Output {
 }
 
 fn models() -> PathBuf {
-    stageact_policy::models_dir()
+    stageact_policy::fixtures_dir()
 }
 
 fn model(name: &str) -> String {

@@ -14,6 +14,14 @@ use stageact_server::record::read;
 
 const TOKEN: &str = "crash-test-token-0123456789";
 
+/// The tests of this file run one at a time: each serves a console with a simulator that renders
+/// its camera, and two of them at once on two cores starve the camera past its watchdog.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 /// A `stageact serve` child process, killed when dropped.
 struct Server {
     child: Child,
@@ -82,17 +90,9 @@ fn request(addr: SocketAddr, method: &str, path: &str, body: &str) -> (u16, Valu
     (code, serde_json::from_str(body).unwrap_or(Value::Null))
 }
 
-fn scratch() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("stageact-crash-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-#[test]
-fn a_run_cut_off_by_sigkill_is_listed_as_interrupted_and_readable_after_restart() {
-    let data = scratch();
-    let server = serve(&data);
+/// Takes control, starts an oracle run (retrying while the simulator's streams arrive), keeps it
+/// running with heartbeats for `d`, checks it still runs and returns its id.
+fn run_for(server: &Server, d: Duration) -> u64 {
     let (code, _) = request(server.addr, "POST", "/api/commands", r#"{"type": "acquire_control"}"#);
     assert_eq!(code, 200);
     // The simulator's streams take a moment to arrive; start refuses until they have.
@@ -105,15 +105,30 @@ fn a_run_cut_off_by_sigkill_is_listed_as_interrupted_and_readable_after_restart(
         assert!(Instant::now() < end, "start refused for 30 s: {v}");
         std::thread::sleep(Duration::from_millis(200));
     }
-    // Three and a half seconds of run (heartbeats keep it running), so three flushes have happened.
     let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_millis(3500) {
+    while t0.elapsed() < d {
         request(server.addr, "POST", "/api/commands", r#"{"type": "heartbeat"}"#);
         std::thread::sleep(Duration::from_millis(250));
     }
     let (_, status) = request(server.addr, "GET", "/api/status", "");
     assert_eq!(status["run"]["state"], "running", "{status}");
-    let id = status["run"]["id"].as_u64().unwrap();
+    status["run"]["id"].as_u64().unwrap()
+}
+
+fn scratch() -> PathBuf {
+    let d = std::env::temp_dir().join(format!("stageact-crash-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn a_run_cut_off_by_sigkill_is_listed_as_interrupted_and_readable_after_restart() {
+    let _serial = one_at_a_time();
+    let data = scratch();
+    let server = serve(&data);
+    // Three and a half seconds of run, so three flushes have happened.
+    let id = run_for(&server, Duration::from_millis(3500));
     drop(server); // SIGKILL: no shutdown code runs.
 
     let run = data.join("runs").join(id.to_string());
@@ -180,4 +195,44 @@ fn a_run_cut_off_by_sigkill_is_listed_as_interrupted_and_readable_after_restart(
     assert_eq!(r["state_names"].as_array().unwrap().len(), 29);
     let (ok, _, err) = runs(&["show", "../1"]);
     assert!(!ok && err.contains("run id \"../1\""), "{err}");
+}
+
+/// SIGTERM (what `systemctl stop`, `docker stop` and Kubernetes send) mid-run takes the same path
+/// as Ctrl-C: the process exits 0 within a few seconds, and the run is closed — its MCAP finished
+/// and indexed, not left for crash recovery.
+#[test]
+fn a_run_stopped_by_sigterm_is_closed_cleanly_not_interrupted() {
+    let _serial = one_at_a_time();
+    let data = scratch().join("sigterm");
+    std::fs::create_dir_all(&data).unwrap();
+    let mut server = serve(&data);
+    let id = run_for(&server, Duration::from_millis(1500));
+
+    let pid = server.child.id().to_string();
+    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    let t_signal = Instant::now();
+    let exit = loop {
+        if let Some(exit) = server.child.try_wait().unwrap() {
+            break exit;
+        }
+        assert!(t_signal.elapsed() < Duration::from_secs(10), "still running 10 s after SIGTERM");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let took = t_signal.elapsed();
+    assert!(exit.success(), "exit status after SIGTERM: {exit}");
+    assert!(took < Duration::from_secs(6), "shutdown took {took:?}");
+
+    let run = data.join("runs").join(id.to_string());
+    let summary: Value = serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["status"], "complete", "the run was closed: {summary}");
+    assert_eq!(summary["end"]["result"], "aborted", "{summary}");
+    assert!(summary["end"]["reason"].as_str().unwrap().contains("shutting down"), "{summary}");
+    let d = read::run_data(&run.join("run.mcap")).unwrap();
+    assert!(!d.recovery_mode, "a finished, indexed MCAP: {summary}");
+    assert!(d.ticks.len() >= 30, "{} ticks", d.ticks.len());
+    drop(server);
+    // Restarting finds nothing to recover.
+    let server = serve(&data);
+    let banner = server.lines.join("");
+    assert!(!banner.contains("recovered run"), "{banner}");
 }

@@ -32,7 +32,7 @@ fn the_bridge_drives_the_simulated_robot() {
         &sim_session,
         &keys,
         Sim::new(EpisodeParams::from_seed(1, DoorVariant::Latched)),
-        PeerOptions { camera: true },
+        PeerOptions { camera: true, ..PeerOptions::default() },
     )
     .unwrap();
     let camera =

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use stageact_server::bridge::rpc::parse_set_velocity;
 use stageact_server::bridge::{
-    ArmConfig, ArmPhase, BridgeConfig, Command, Keys, Observation, Robot, SessionOptions, ZenohRobot,
+    ArmConfig, ArmPhase, BridgeConfig, Command, Keys, Observation, Robot, SessionOptions, ZenohRobot, remote_stop_chord,
 };
 use stageact_server::robot::{
     HandCmd, HandState, LowCmd, LowState, Message, MotorState, Request, Response, ResponseHeader, ResponseStatus,
@@ -46,6 +46,15 @@ fn lowstate(tick: u32) -> Vec<u8> {
     }
     s.motor_state[18].q = 0.5; // left elbow
     s.wireless_remote[2] = 0x20;
+    let mut out = Vec::new();
+    s.encode_with_crc(&mut out);
+    out
+}
+
+/// [`lowstate`] with B held too: L2+B, the remote's stop chord.
+fn lowstate_with_stop_chord(tick: u32) -> Vec<u8> {
+    let mut s = LowState::decode(&lowstate(tick)).unwrap();
+    s.wireless_remote[3] = 0x02; // B (bit 9); L2 (bit 5) is already held
     let mut out = Vec::new();
     s.encode_with_crc(&mut out);
     out
@@ -236,6 +245,16 @@ fn state_in_commands_out_over_two_zenoh_sessions() {
     // Bad samples: truncated, wrong CRC, wrong header, random bytes → counted, state unchanged.
     publishing.store(false, Ordering::Relaxed);
     state_pub.join().unwrap();
+    // Samples already on the wire still arrive (a loaded machine delivers them late): wait until
+    // the count has settled for 200 ms.
+    let mut settled = (bridge.stats().lowstate.received, Instant::now());
+    wait_for("the state stream to settle", Duration::from_secs(10), || {
+        let n = bridge.stats().lowstate.received;
+        if n != settled.0 {
+            settled = (n, Instant::now());
+        }
+        settled.1.elapsed() > Duration::from_millis(200)
+    });
     let before = bridge.stats();
     let good = lowstate(99);
     let mut bad_crc = good.clone();
@@ -286,6 +305,8 @@ fn state_in_commands_out_over_two_zenoh_sessions() {
     std::thread::sleep(Duration::from_millis(100));
     let arm = received(&inbox, &keys.arm_sdk);
     assert_eq!(LowCmd::decode(arm.last().unwrap()).unwrap().motor_cmd[29].q, 0.0, "last sample: weight 0");
+    let zeros = arm.iter().rev().take_while(|b| LowCmd::decode(b).unwrap().motor_cmd[29].q == 0.0).count();
+    assert!(zeros >= 2, "weight 0 is repeated at the end (one may be dropped on the way): {zeros}");
     let n_arm = arm.len();
     let n_hand = received(&inbox, &keys.hand_cmd[1]).len();
     std::thread::sleep(Duration::from_millis(100));
@@ -305,7 +326,55 @@ fn state_in_commands_out_over_two_zenoh_sessions() {
     // few samples on loopback); the bridge counts what it sent.
     let sent = s.arm_sdk_sent as usize;
     assert!(sent >= n_arm && n_arm * 100 >= sent * 95, "sent {sent}, received {n_arm}");
+
+    // Dropping an engaged bridge — the console's exit on every path: Ctrl-C, SIGTERM, an error —
+    // stops walking and ramps the weight to 0 before the stream ends, never cuts it at 1.
+    // (The robot publishes its state again: engaging needs a fresh one.)
+    let low = robot.declare_publisher(keys.lowstate.clone()).wait().unwrap();
+    wait_for("a fresh rt/lowstate", Duration::from_secs(5), || {
+        low.put(lowstate(10_000)).wait().unwrap();
+        std::thread::sleep(Duration::from_millis(5));
+        bridge.engage().is_ok()
+    });
+    wait_for("engaged again", Duration::from_secs(5), || {
+        low.put(lowstate(10_001)).wait().unwrap();
+        bridge.observe(&mut obs);
+        obs.arm_phase == ArmPhase::Engaged
+    });
+
+    // The remote's stop chord (L2+B) stops the robot from the state callback: a zero SetVelocity
+    // goes out at once and the policy's commands are ignored until the next engage.
+    let ignored = bridge.stats().commands_ignored;
+    let t_chord = Instant::now();
+    low.put(lowstate_with_stop_chord(10_002)).wait().unwrap();
+    wait_for("the remote stop", Duration::from_secs(5), || bridge.stats().remote_stops == 1);
+    wait_for("a zero SetVelocity after the chord", Duration::from_secs(5), || {
+        inbox.lock().unwrap().iter().any(|(k, b, t)| {
+            k == &keys.sport_request
+                && *t >= t_chord
+                && parse_set_velocity(&Request::decode(b).unwrap().parameter).unwrap().0 == [0.0; 3]
+        })
+    });
+    bridge.observe(&mut obs);
+    assert!(remote_stop_chord(&obs.wireless_remote), "the observation says the chord is held");
+    bridge.command(&cmd);
+    assert_eq!(bridge.stats().commands_ignored, ignored + 1, "stopped: the policy's command is ignored");
+    low.put(lowstate_with_stop_chord(10_003)).wait().unwrap();
+    std::thread::sleep(Duration::from_millis(50));
+    assert_eq!(bridge.stats().remote_stops, 1, "held, not pressed again: one stop");
+
+    let before = received(&inbox, &keys.arm_sdk).len();
     drop(bridge);
+    std::thread::sleep(Duration::from_millis(100));
+    let arm = received(&inbox, &keys.arm_sdk);
+    let ramp: Vec<f32> = arm[before..].iter().map(|b| LowCmd::decode(b).unwrap().motor_cmd[29].q).collect();
+    assert!(ramp.len() >= 25, "a 200 ms ramp at 250 Hz, not a cut: {} samples", ramp.len());
+    assert!(ramp.windows(2).all(|w| w[1] <= w[0]), "ramps down monotonically");
+    assert_eq!(*ramp.last().unwrap(), 0.0, "the last arm_sdk sample says weight 0");
+    let requests = received(&inbox, &keys.sport_request);
+    let last = Request::decode(requests.last().unwrap()).unwrap();
+    assert_eq!(last.header.identity.api_id, 7105, "walking stopped: {last:?}");
+    assert_eq!(parse_set_velocity(&last.parameter).unwrap().0, [0.0; 3], "the last SetVelocity is zero");
     console.close().wait().unwrap();
     robot.close().wait().unwrap();
 }

@@ -5,7 +5,7 @@
 use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
-use stageact_tests::console::{self, http, ws};
+use stageact_tests::console::{self, api, http, ws};
 
 fn is(v: &Value, ty: &str) -> bool {
     v["type"] == ty
@@ -261,7 +261,7 @@ fn losing_the_heartbeat_pauses_and_stale_state_faults() {
 
 #[test]
 fn a_model_that_emits_nan_aborts_the_run() {
-    let model = stageact_policy::models_dir().join("stageact_nan.onnx");
+    let model = stageact_policy::fixtures_dir().join("stageact_nan.onnx");
     let c = console::start(&["--model", model.to_str().unwrap()]);
     let mut op = ws(&c, "erin");
     op.send(&json!({"type": "acquire_control"}));
@@ -339,4 +339,165 @@ fn every_route_but_healthz_needs_the_token_and_websockets_check_the_origin() {
     let mut evil = upgrade.to_vec();
     evil.push(("Origin", "http://evil.example"));
     assert_eq!(http(&c, "GET", &path, &evil, "").0, 403);
+}
+
+/// The attack of issue 22, as an HTML form on another local page sends it: the browser's cookie,
+/// `text/plain`, a foreign `Origin` — refused at each step, nothing starts; the console's own page
+/// (the cookie with its own Origin, JSON) and scripts (Authorization, no Origin) still work.
+#[test]
+fn a_cross_site_form_cannot_take_control_or_start_the_robot() {
+    let c = console::start(&[]);
+    let cookie = format!("stageact_token={}", c.token());
+    let own = format!("http://{}", c.addr());
+    let attacks: [&[(&str, &str)]; 4] = [
+        &[("Cookie", &cookie), ("Content-Type", "text/plain"), ("Origin", "http://127.0.0.1:3000")],
+        &[("Cookie", &cookie), ("Content-Type", "application/json"), ("Origin", "http://127.0.0.1:3000")],
+        &[("Cookie", &cookie), ("Content-Type", "text/plain"), ("Origin", &own)],
+        &[("Cookie", &cookie), ("Content-Type", "application/json"), ("Sec-Fetch-Site", "same-site")],
+    ];
+    for headers in attacks {
+        for body in [r#"{"type":"acquire_control"}"#, r#"{"type":"start","stage_source":"oracle","a":"="}"#] {
+            let (code, reply) = http(&c, "POST", "/api/commands", headers, body);
+            assert_eq!(code, 403, "{headers:?} {body}: {reply}");
+            assert!(reply.starts_with("403: "), "the reason is given: {reply}");
+        }
+    }
+    let (_, status) = api(&c, "GET", "/api/status", "");
+    assert!(status["run"].is_null(), "nothing started: {status}");
+    // The page's own request and a script's are served.
+    let page = [("Cookie", cookie.as_str()), ("Origin", own.as_str()), ("Sec-Fetch-Site", "same-origin")];
+    let (code, reply) = http(&c, "POST", "/api/commands", &page, r#"{"type":"acquire_control"}"#);
+    assert_eq!(code, 200, "{reply}");
+    let bearer = format!("Bearer {}", c.token());
+    let (code, reply) = http(&c, "POST", "/api/commands", &[("Authorization", &bearer)], r#"{"type":"heartbeat"}"#);
+    assert_eq!(code, 200, "{reply}");
+}
+
+/// The Unitree remote's stop chord (L2+B) in a `rt/lowstate` aborts a running run at once, with
+/// no browser involved: the bridge stops the robot from its state callback and the loop ends the
+/// run as aborted by the remote. (The chord comes from a Zenoh session on the simulator's endpoint,
+/// publishing a state sample as the robot would.)
+#[test]
+fn the_remote_stop_chord_aborts_the_run_without_the_browser() {
+    use stageact_server::robot::{LowState, Message as _};
+    use zenoh::Wait as _;
+    let c = console::start(&[]);
+    let watch = console::watch_velocity(&c);
+    let mut op = ws(&c, "dave");
+    op.send(&json!({"type": "acquire_control"}));
+    op.send(&json!({"type": "start", "stage_source": "constant", "stage": "S4"}));
+    op.until("running", Duration::from_secs(10), running);
+    wait_until_moving(&watch.rx, "before the chord");
+    let session = stageact_server::bridge::SessionOptions::connect_to(c.sim_endpoint().unwrap()).open().unwrap();
+    let mut s = LowState { mode_machine: 5, ..LowState::default() };
+    s.wireless_remote[2] = 0x20; // L2
+    s.wireless_remote[3] = 0x02; // B
+    let mut chord = Vec::new();
+    s.encode_with_crc(&mut chord);
+    // Held as a real remote's chord is: in every state sample for a while (a fresh session's
+    // first samples may go out before its routes exist).
+    let publisher = session.declare_publisher("rt/lowstate").wait().unwrap();
+    let holding = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let hold = std::sync::Arc::clone(&holding);
+    let presser = std::thread::Builder::new()
+        .name("remote-chord".into())
+        .spawn(move || {
+            while hold.load(std::sync::atomic::Ordering::Relaxed) {
+                publisher.put(chord.clone()).wait().unwrap();
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        })
+        .unwrap();
+    let sent = Instant::now();
+    let e = op.until("the abort", Duration::from_secs(5), |v| event(v, "abort"));
+    holding.store(false, std::sync::atomic::Ordering::Relaxed);
+    presser.join().unwrap();
+    assert!(e["detail"].as_str().unwrap().contains("L2+B"), "{e}");
+    assert_eq!(e["source"], "remote", "{e}");
+    let (at, _) = std::iter::from_fn(|| watch.rx.recv_timeout(Duration::from_millis(500)).ok())
+        .find(|(_, v)| v.iter().all(|x| *x == 0.0))
+        .expect("a zero SetVelocity after the chord");
+    let after = at.saturating_duration_since(sent);
+    assert!(after < Duration::from_secs(2), "stopped {after:?} after the chord");
+}
+
+/// A client at the documented limit — a heartbeat for nearly every message it receives, 45
+/// messages/s, inside the 50/s allowed — prompting a stage once a second: every prompt takes
+/// effect within a few ticks, however long the chatter goes on. (When the reader waited for the
+/// loop's answer to each message, one connection was served about 30 messages/s: the backlog grew
+/// by 15 a second and the eighth prompt landed seconds late.)
+#[test]
+fn prompts_from_a_client_at_the_rate_limit_never_queue_behind_its_heartbeats() {
+    let c = console::start(&[]);
+    let mut op = ws(&c, "erin");
+    op.send(&json!({"type": "acquire_control"}));
+    op.send(&json!({"type": "start", "stage_source": "oracle"}));
+    op.until("running", Duration::from_secs(10), running);
+    let mut last_tick = 0u64;
+    let mut lags = Vec::new();
+    let mut waiting: Option<(u64, &str, Instant)> = None;
+    let mut current = String::new();
+    let start = Instant::now();
+    let mut next_beat = start;
+    let mut next_prompt = start + Duration::from_millis(500);
+    let mut n = 0;
+    while start.elapsed() < Duration::from_secs(9) {
+        let now = Instant::now();
+        if now >= next_beat {
+            op.send(&json!({"type": "heartbeat"}));
+            next_beat += Duration::from_micros(1_000_000 / 45);
+        }
+        if now >= next_prompt && waiting.is_none() && !current.is_empty() {
+            // Always a stage other than the current one, so that every prompt is a change.
+            let stage = if current == "S2" { "S3" } else { "S2" };
+            op.send(&json!({"type": "prompt_stage", "stage": stage}));
+            waiting = Some((last_tick, stage, now));
+            next_prompt += Duration::from_secs(1);
+            n += 1;
+        }
+        if let Some((_, stage, at)) = waiting {
+            assert!(at.elapsed() < Duration::from_secs(3), "prompt {n} ({stage}) not in effect after 3 s: {lags:?}");
+        }
+        let Some(v) = op.next(Duration::from_millis(2)) else { continue };
+        if is(&v, "tick") {
+            last_tick = last_tick.max(v["tick"].as_u64().unwrap_or(0));
+            if let Some(st) = v["stage"].as_str() {
+                current = st.to_owned();
+            }
+        }
+        if let Some((sent_at, stage, _)) = waiting
+            && event(&v, "stage_change")
+            && v["stage"] == stage
+            && v["source"] == "operator:erin"
+        {
+            lags.push(v["tick"].as_u64().unwrap().saturating_sub(sent_at));
+            waiting = None;
+        }
+        if is(&v, "error") {
+            panic!("a message at the allowed rate was refused: {v}");
+        }
+    }
+    assert!(lags.len() >= 7, "prompts that took effect: {lags:?}");
+    // Ticks between the last tick this client had seen when it prompted and the tick of the
+    // stage change: 1–2 on an idle machine; the bound leaves room for a loaded CI runner.
+    let worst = *lags.iter().max().unwrap();
+    eprintln!("prompt → stage change, ticks, over {} prompts at 45 messages/s: {lags:?}", lags.len());
+    assert!(worst <= 6, "a prompt waited {worst} ticks behind heartbeats: {lags:?}");
+}
+
+/// A robot whose locomotion controller is not walking (here FSM 1, damping) is not driven: `start`
+/// is refused naming the FSM; the same console with the walking FSM (500, the default) starts.
+#[test]
+fn start_is_refused_unless_the_locomotion_fsm_walks() {
+    let c = console::start(&["--sim-fsm", "1"]);
+    let mut op = ws(&c, "frank");
+    op.send(&json!({"type": "acquire_control"}));
+    op.until("the lease", Duration::from_secs(5), |v| event(v, "control"));
+    // Wait for the simulator's first rt/sportmodestate (10 Hz), then ask.
+    std::thread::sleep(Duration::from_millis(500));
+    op.send(&json!({"type": "start", "stage_source": "oracle"}));
+    let e = op.until("the refusal", Duration::from_secs(5), |v| is(v, "error"));
+    assert!(e["message"].as_str().unwrap().contains("locomotion FSM is 1"), "{e}");
+    let (_, status) = api(&c, "GET", "/api/status", "");
+    assert!(status["run"].is_null(), "{status}");
 }

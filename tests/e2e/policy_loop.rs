@@ -5,7 +5,7 @@ use std::collections::VecDeque;
 
 use stageact_policy::{
     ActionScheduler, Frame, Inserted, LoadOptions, Mode, Observation, Policy, SchedulerConfig, StageChange, Ticket,
-    models_dir,
+    fixtures_dir,
 };
 use stageact_tests::textured_frame;
 
@@ -21,7 +21,7 @@ struct Run {
 
 impl Run {
     fn new(mode: Mode, latency: u64) -> Run {
-        let policy = Policy::load(&models_dir().join("stageact_tiny.onnx"), &LoadOptions::default()).unwrap();
+        let policy = Policy::load(&fixtures_dir().join("stageact_tiny.onnx"), &LoadOptions::default()).unwrap();
         let c = policy.contract();
         let sched = ActionScheduler::new(
             SchedulerConfig { mode, on_stage_change: StageChange::Flush },

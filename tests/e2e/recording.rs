@@ -70,6 +70,11 @@ fn a_simulator_run_is_recorded_to_mcap_and_reads_back_in_rust_python_and_the_rev
         "the run ended early: {st}\n{}",
         api(&c, "GET", &format!("/api/runs/{id}"), "").1["events"]
     );
+    // The trained default can be in S4 by now; the prompt to S4 must be a change.
+    if st["run"]["stage"] == "S4" {
+        op.send(&json!({"type": "prompt_stage", "stage": "S3"}));
+        op.until("the prompt to S3", Duration::from_secs(2), |v| event(v, "stage_change") && v["stage"] == "S3");
+    }
     op.send(&json!({"type": "prompt_stage", "stage": "S4"}));
     op.until("the prompt", Duration::from_secs(2), |v| event(v, "stage_change") && v["stage"] == "S4");
     let t1 = Instant::now();
@@ -90,8 +95,12 @@ fn a_simulator_run_is_recorded_to_mcap_and_reads_back_in_rust_python_and_the_rev
     for k in ["run_started", "stage_change", "outcome", "run_finished"] {
         assert!(kinds.contains(&k), "{k} missing from {kinds:?}");
     }
-    let prompt = s["events"].as_array().unwrap().iter().find(|e| e["kind"] == "stage_change" && e["stage"] == "S4");
-    assert_eq!(prompt.unwrap()["source"], "operator:alice");
+    let prompt = s["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["kind"] == "stage_change" && e["stage"] == "S4" && e["source"] == "operator:alice");
+    assert!(prompt.is_some(), "the operator's prompt to S4 is an event: {kinds:?}");
     let m = &s["metrics"];
     assert_eq!(m["success"], false);
     assert_eq!(m["stages"][0]["entered"], true, "{m}");
@@ -178,7 +187,7 @@ fn a_simulator_run_is_recorded_to_mcap_and_reads_back_in_rust_python_and_the_rev
     let (code, t) = api(&c, "GET", &format!("/api/tables?runs={id}"), "");
     assert_eq!(code, 200, "{t}");
     assert_eq!(t["table_two"]["rows"][0]["stages"][0], json!({"succeeded": 1, "attempts": 1}), "{t}");
-    assert!(t["markdown"].as_str().unwrap().contains("| stageact_tiny |"), "{t}");
+    assert!(t["markdown"].as_str().unwrap().contains("| stageact_door |"), "{t}");
     assert_eq!(api(&c, "GET", "/api/runs/..%2F..%2Fetc", "").0, 400);
     assert_eq!(api(&c, "GET", "/api/runs/999", "").0, 404);
     assert_eq!(api(&c, "PATCH", &format!("/api/runs/{id}"), r#"{"outcome": "yes"}"#).0, 400);

@@ -11,6 +11,10 @@ milliseconds on two CPU cores:
 * one decoder layer (ACT's original code computes seven but uses only the first) runs learned
   queries, one per action of the chunk, over the encoder memory; a linear head gives the chunk.
 
+Training adds ACT's CVAE encoder (``CVAEEncoder``, not exported): it reads the qpos and the
+action chunk and gives the latent's posterior; the decoder then gets a sample of it instead of the
+zero latent, and the loss is L1 on the chunk plus beta times the KL divergence to N(0, I).
+
 Everything the network sees and emits is in *model space*: the runtime (Rust, or ``Pipeline``
 below for the golden vectors) normalises raw inputs and de-normalises the chunk with the stats
 stored in the ONNX metadata.
@@ -39,7 +43,13 @@ class Config:
     dim_feedforward: int = 256
     backbone_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 128])
     latent_dim: int = 32
+    n_cvae_layers: int = 2  # the training-only CVAE encoder (ACT uses 4 at d_model 512)
     history: int = 1  # k > 1: image [1, k, 3, H, W] and qpos [1, k, state_dim], oldest first
+    # An extra image token of spatial-softmax keypoints (each backbone channel's expected x, y):
+    # where things are in the image as explicit numbers. Without it, a backbone trained from
+    # scratch (no pretrained weights here) on a few hundred demonstrations left the policy blind to
+    # which side the handle is on (BENCHMARKS.md). False keeps the fixtures' graph as it was.
+    keypoint_token: bool = False
     dropout: float = 0.1
 
 
@@ -82,7 +92,7 @@ class Attention(nn.Module):
         self.heads, self.d_head = heads, d // heads
         self.q, self.k, self.v, self.out = (nn.Linear(d, d) for _ in range(4))
 
-    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, memory: torch.Tensor, key_bias: torch.Tensor | None = None) -> torch.Tensor:
         # Python ints: the shapes are static, and the exported Pad/Slice must be constants.
         b, t, d = (int(n) for n in x.shape)
         s = int(memory.shape[1])
@@ -90,6 +100,8 @@ class Attention(nn.Module):
         k = self.k(memory).reshape(b, s, self.heads, self.d_head).permute(0, 2, 3, 1)
         v = self.v(memory).reshape(b, s, self.heads, self.d_head).transpose(1, 2)
         scores = (q @ k) * (1.0 / math.sqrt(self.d_head))
+        if key_bias is not None:  # [B, S]: -inf for keys to ignore (training only: padded actions)
+            scores = scores + key_bias[:, None, None, :]
         pad = -s % self.KEY_MULTIPLE
         if pad:
             fill = torch.full((b, self.heads, t, pad), float("-inf"), dtype=scores.dtype)
@@ -109,8 +121,8 @@ class EncoderLayer(nn.Module):
         self.ff1, self.ff2 = nn.Linear(d, ff), nn.Linear(ff, d)
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.norm1(x + self.drop(self.attn(x, x)))
+    def forward(self, x: torch.Tensor, key_bias: torch.Tensor | None = None) -> torch.Tensor:
+        x = self.norm1(x + self.drop(self.attn(x, x, key_bias)))
         return self.norm2(x + self.drop(self.ff2(torch.relu(self.ff1(x)))))
 
 
@@ -147,6 +159,60 @@ class Backbone(nn.Module):
         return self.body(x)
 
 
+def sine_position_1d(n: int, d_model: int) -> torch.Tensor:
+    """The transformer's 1-D sine table, [n, d_model]."""
+    pos = torch.arange(n, dtype=torch.float32)[:, None]
+    div = torch.exp(torch.arange(0, d_model, 2, dtype=torch.float32) * (-math.log(10000.0) / d_model))
+    table = torch.zeros(n, d_model)
+    table[:, 0::2] = torch.sin(pos * div)
+    table[:, 1::2] = torch.cos(pos * div)
+    return table
+
+
+class CVAEEncoder(nn.Module):
+    """ACT's training-time encoder q(z | qpos, actions): ``[CLS, qpos, a_1 … a_chunk]`` through a
+    transformer encoder; the CLS output gives the latent's mean and log-variance. Padded actions
+    (past the episode's end) are masked out of the attention."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        d = cfg.d_model
+        self.cls = nn.Parameter(torch.zeros(1, 1, d))
+        self.qpos_proj = nn.Linear(cfg.state_dim, d)
+        self.action_proj = nn.Linear(cfg.action_dim, d)
+        self.register_buffer("pos", sine_position_1d(cfg.chunk_size + 2, d), persistent=False)
+        self.layers = nn.ModuleList(
+            EncoderLayer(d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout) for _ in range(cfg.n_cvae_layers)
+        )
+        self.out = nn.Linear(d, 2 * cfg.latent_dim)
+        self.latent_dim = cfg.latent_dim
+
+    def forward(self, qpos: torch.Tensor, actions: torch.Tensor, is_pad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        b = qpos.shape[0]
+        x = torch.cat([self.cls.expand(b, -1, -1), self.qpos_proj(qpos)[:, None], self.action_proj(actions)], dim=1)
+        x = x + self.pos[None]
+        bias = torch.zeros(b, x.shape[1], dtype=x.dtype, device=x.device)
+        bias[:, 2:] = bias[:, 2:].masked_fill(is_pad, float("-inf"))
+        for layer in self.layers:
+            x = layer(x, bias)
+        stats = self.out(x[:, 0])
+        return stats[:, : self.latent_dim], stats[:, self.latent_dim :]
+
+
+class SpatialSoftmax(nn.Module):
+    """[B, C, h, w] -> [B, 2C]: per channel, the softmax over positions' expected x and y in [-1, 1]."""
+
+    def __init__(self, h: int, w: int):
+        super().__init__()
+        ys, xs = torch.meshgrid(torch.linspace(-1.0, 1.0, h), torch.linspace(-1.0, 1.0, w), indexing="ij")
+        self.register_buffer("grid", torch.stack([xs.reshape(-1), ys.reshape(-1)], 1), persistent=False)  # [hw, 2]
+
+    def forward(self, f: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = (int(n) for n in f.shape)
+        attn = torch.softmax(f.reshape(b, c, h * w), dim=-1)
+        return (attn @ self.grid).reshape(b, 2 * c)
+
+
 class StageACT(nn.Module):
     """Inference-time StageACT: ``forward(image, qpos[, stage]) -> actions`` in model space."""
 
@@ -161,6 +227,10 @@ class StageACT(nn.Module):
             fh, fw = (fh + 1) // 2, (fw + 1) // 2
         self.feature_hw = (fh, fw)
         self.register_buffer("image_pos", sine_position_2d(d, fh, fw), persistent=False)
+        if cfg.keypoint_token:
+            self.keypoints = SpatialSoftmax(fh, fw)
+            self.keypoint_proj = nn.Linear(2 * self.backbone.out_channels, d)
+            self.keypoint_pos = nn.Parameter(torch.zeros(1, 1, d))
         k = cfg.history
         self.qpos_proj = nn.Linear(cfg.state_dim * k, d)
         self.latent_proj = nn.Linear(cfg.latent_dim, d)
@@ -178,23 +248,47 @@ class StageACT(nn.Module):
         self.action_head = nn.Linear(d, cfg.action_dim)
 
     def image_tokens(self, image: torch.Tensor) -> torch.Tensor:
-        """[B, 3, H, W] -> [B, h*w, d] with the sine positional embedding added."""
-        f = self.input_proj(self.backbone(image))
-        tokens = f.flatten(2).transpose(1, 2)
-        return tokens + self.image_pos
+        """[B, 3, H, W] -> [B, h*w (+1), d] with the sine positional embedding added (and the
+        keypoint token first, when the config has it)."""
+        features = self.backbone(image)
+        f = self.input_proj(features)
+        tokens = f.flatten(2).transpose(1, 2) + self.image_pos
+        if self.cfg.keypoint_token:
+            kp = self.keypoint_proj(self.keypoints(features)).unsqueeze(1) + self.keypoint_pos
+            tokens = torch.cat([kp, tokens], dim=1)
+        return tokens
 
     def forward(self, image: torch.Tensor, qpos: torch.Tensor, stage: torch.Tensor | None = None) -> torch.Tensor:
+        """Inference (and the exported graph): the zero latent."""
         cfg = self.cfg
-        b = qpos.shape[0]
         if cfg.history > 1:
             # image [B, k, 3, H, W]: per-frame tokens, mixed across time into one set of tokens.
             frames = [self.image_tokens(image[:, i]) for i in range(cfg.history)]
+        else:
+            frames = [self.image_tokens(image)]
+        return self.decode(frames, qpos, stage, None)
+
+    def decode(
+        self,
+        frames: list[torch.Tensor],
+        qpos: torch.Tensor,
+        stage: torch.Tensor | None,
+        z: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """From each observation's image tokens (``image_tokens``, oldest first), the qpos
+        ([B, S] or [B, k, S]), the stage and a latent sample (``None``: zero) to the chunk. Training
+        calls it with tokens computed once per distinct frame of a batch."""
+        cfg = self.cfg
+        b = qpos.shape[0]
+        if cfg.history > 1:
             img = self.history_mix(torch.cat(frames, dim=2))
             qpos_flat = qpos.reshape(b, cfg.history * cfg.state_dim)
         else:
-            img = self.image_tokens(image)
+            img = frames[0]
             qpos_flat = qpos
-        latent = self.latent_proj(torch.zeros(b, cfg.latent_dim, dtype=qpos.dtype))
+        if z is None:
+            z = torch.zeros(b, cfg.latent_dim, dtype=qpos.dtype, device=qpos.device)
+        latent = self.latent_proj(z)
         tokens_1d = [latent, self.qpos_proj(qpos_flat)]
         if cfg.num_stages > 0:
             assert stage is not None, "a stage model needs the stage input"

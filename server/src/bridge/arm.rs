@@ -12,19 +12,28 @@ use std::time::Duration;
 
 use serde::Serialize;
 
-use crate::robot::joints::{ARM_SDK_JOINTS, BODY, BODY_JOINTS, HAND_JOINTS, WAIST_YAW};
+use crate::robot::joints::{ARM_SDK_HELD, ARM_SDK_JOINTS, BODY, BODY_JOINTS, HAND_JOINTS};
 use crate::robot::{ARM_SDK_WEIGHT_SLOT, HandCmd, LOW_CMD_SIZE, LowCmd, Message, MotorCmd};
 
 /// Weights this close to 0 or 1 are sent as exactly 0 or 1.
 const WEIGHT_SNAP: f32 = 1e-4;
+
+/// Samples of weight 0 sent at the end of a release (the first included) before the stream
+/// stops: the publishers drop rather than queue under congestion, and the robot must not be left
+/// at the weight of the last sample that got through.
+pub const RELEASE_TAIL: u32 = 5;
 
 /// Settings of the `rt/arm_sdk` stream.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ArmConfig {
     /// Publish rate, Hz (Unitree's teleop: 250).
     pub rate_hz: f64,
-    /// Body slots commanded (default waist yaw + both arms, [`ARM_SDK_JOINTS`]).
+    /// Body slots commanded (default the waist and both arms, [`ARM_SDK_JOINTS`]); every one is
+    /// sent with its stiffness, never with zero gains.
     pub joints: Vec<usize>,
+    /// Slots of `joints` held at the pose measured on engage, whatever the target says (default
+    /// waist roll and pitch, [`ARM_SDK_HELD`]).
+    pub held: Vec<usize>,
     /// Per-joint velocity limit of the commanded position, rad/s. Targets further away are
     /// approached at this speed, so a jump in the target never reaches the motors as a jump.
     pub max_velocity: f32,
@@ -40,12 +49,12 @@ pub struct ArmConfig {
 
 impl Default for ArmConfig {
     /// Gains from Unitree's xr_teleoperate G1_29 arm controller (kp 80 / kd 3, wrists 40 / 1.5)
-    /// and, for the waist, the SDK's arm_sdk example (60 / 1.5).
+    /// and, for the three waist joints, the SDK's arm_sdk example (60 / 1.5).
     fn default() -> Self {
         let mut kp = [0.0; BODY_JOINTS];
         let mut kd = [0.0; BODY_JOINTS];
         for (i, info) in BODY.iter().enumerate() {
-            let (p, d) = if i == WAIST_YAW {
+            let (p, d) = if info.name.starts_with("waist") {
                 (60.0, 1.5)
             } else if info.name.contains("wrist") {
                 (40.0, 1.5)
@@ -58,6 +67,7 @@ impl Default for ArmConfig {
         ArmConfig {
             rate_hz: 250.0,
             joints: ARM_SDK_JOINTS.to_vec(),
+            held: ARM_SDK_HELD.to_vec(),
             max_velocity: 4.0,
             ramp_up: Duration::from_millis(1000),
             ramp_down: Duration::from_millis(2000),
@@ -84,6 +94,16 @@ impl ArmConfig {
         check_stream("arm", self.rate_hz, self.max_velocity)?;
         if let Some(&bad) = self.joints.iter().find(|&&j| j >= BODY_JOINTS) {
             return Err(format!("arm joints: slot {bad} is not a body joint (expected 0–28)"));
+        }
+        if let Some(&bad) = self.held.iter().find(|j| !self.joints.contains(j)) {
+            return Err(format!("arm held: slot {bad} is not among the commanded joints {:?}", self.joints));
+        }
+        // A slot in an arm_sdk command at weight > 0 with zero gains goes limp on the robot.
+        if let Some(&bad) = self.joints.iter().find(|&&j| !(self.kp[j] > 0.0 && self.kd[j] > 0.0)) {
+            return Err(format!(
+                "arm gains of slot {bad} (`{}`): expected kp > 0 and kd > 0, found kp {} kd {}",
+                BODY[bad].name, self.kp[bad], self.kd[bad]
+            ));
         }
         if self.ramp_up.is_zero() || self.ramp_down.is_zero() {
             return Err("arm ramp_up / ramp_down: the weight must ramp, expected a duration > 0".into());
@@ -122,6 +142,8 @@ pub struct ArmStreamer {
     target: [f32; BODY_JOINTS],
     cmd: LowCmd,
     buf: Vec<u8>,
+    /// Weight-0 samples sent in this release so far.
+    zeros_sent: u32,
 }
 
 impl ArmStreamer {
@@ -139,6 +161,7 @@ impl ArmStreamer {
             target: [0.0; BODY_JOINTS],
             cmd,
             buf: Vec::with_capacity(LOW_CMD_SIZE),
+            zeros_sent: 0,
         }
     }
 
@@ -178,14 +201,18 @@ impl ArmStreamer {
     pub fn release(&mut self) {
         if self.phase != ArmPhase::Released {
             self.phase = ArmPhase::Releasing;
+            self.zeros_sent = 0;
         }
     }
 
-    /// New targets for the commanded slots (non-finite values keep the previous target; returns
-    /// how many were refused).
+    /// New targets for the commanded slots but the held ones (non-finite values keep the previous
+    /// target; returns how many were refused).
     pub fn set_target(&mut self, q: &[f32; BODY_JOINTS]) -> usize {
         let mut refused = 0;
         for &j in &self.cfg.joints {
+            if self.cfg.held.contains(&j) {
+                continue;
+            }
             if q[j].is_finite() {
                 self.target[j] = q[j].clamp(BODY[j].lower, BODY[j].upper);
             } else {
@@ -227,9 +254,13 @@ impl ArmStreamer {
         self.cmd.motor_cmd[ARM_SDK_WEIGHT_SLOT].q = self.weight;
         self.buf.clear();
         self.cmd.encode_with_crc(&mut self.buf);
-        // The last sample of a release carries weight 0; after it the stream stops.
+        // The last samples of a release carry weight 0 (RELEASE_TAIL of them); then the stream
+        // stops.
         if self.phase == ArmPhase::Releasing && self.weight <= 0.0 {
-            self.phase = ArmPhase::Released;
+            self.zeros_sent += 1;
+            if self.zeros_sent >= RELEASE_TAIL {
+                self.phase = ArmPhase::Released;
+            }
         }
         Some(&self.buf)
     }
@@ -379,7 +410,7 @@ mod tests {
             assert!(n < 1000);
         }
         assert_eq!(last, 0.0, "the last sample says weight 0");
-        assert_eq!(n, 500, "2 s at 250 Hz");
+        assert_eq!(n, 500 + RELEASE_TAIL as usize - 1, "2 s at 250 Hz, then weight 0 repeated");
         assert_eq!(s.phase(), ArmPhase::Released);
     }
 
@@ -428,6 +459,46 @@ mod tests {
         let c = decode(s.step(DT, 5, 0).unwrap());
         assert_eq!(c.motor_cmd[22].q, -0.7);
         assert!(c.motor_cmd[29].q > w);
+    }
+
+    /// Every slot of an arm_sdk command that carries a weight > 0 is either left to Unitree's
+    /// controller (not in the joint set: legs) or commanded with stiffness; none goes out limp.
+    /// Waist roll and pitch are among them, held at the measured pose whatever the target.
+    #[test]
+    fn no_slot_goes_out_at_weight_with_zero_gains_and_the_waist_is_held() {
+        let mut s = ArmStreamer::new(ArmConfig::default());
+        let mut measured = [0.0; BODY_JOINTS];
+        measured[13] = 0.05;
+        measured[14] = -0.08;
+        s.engage(&measured);
+        let mut q = measured;
+        q[13] = 0.5;
+        q[14] = 0.5;
+        q[12] = 0.3;
+        s.set_target(&q);
+        for _ in 0..400 {
+            let c = decode(s.step(DT, 5, 0).unwrap());
+            if c.motor_cmd[29].q > 0.0 {
+                for j in 12..29 {
+                    let m = c.motor_cmd[j];
+                    assert!(m.mode == 1 && m.kp > 0.0 && m.kd > 0.0, "slot {j} at weight {}: {m:?}", c.motor_cmd[29].q);
+                }
+                for j in 0..12 {
+                    assert_eq!((c.motor_cmd[j].mode, c.motor_cmd[j].kp), (0, 0.0), "leg slot {j}");
+                }
+            }
+        }
+        let c = decode(s.step(DT, 5, 0).unwrap());
+        assert_eq!((c.motor_cmd[13].kp, c.motor_cmd[13].kd), (60.0, 1.5), "waist roll: the SDK example's gains");
+        assert_eq!((c.motor_cmd[13].q, c.motor_cmd[14].q), (0.05, -0.08), "roll and pitch held where measured");
+        assert!((c.motor_cmd[12].q - 0.3).abs() < 1e-6, "waist yaw follows its target");
+        // A configuration that would send a commanded slot limp is refused, naming it.
+        let mut cfg = ArmConfig::default();
+        cfg.kp[14] = 0.0;
+        let e = cfg.validate().unwrap_err();
+        assert!(e.contains("slot 14 (`waist_pitch`)"), "{e}");
+        let e = ArmConfig { held: vec![3], ..ArmConfig::default() }.validate().unwrap_err();
+        assert!(e.contains("arm held: slot 3"), "{e}");
     }
 
     #[test]

@@ -59,6 +59,20 @@ pub struct Observation {
     pub tick: u32,
     /// The raw 40 wireless-remote bytes from `LowState_` (L2/R2/A/B bits for remote-based safety).
     pub wireless_remote: [u8; 40],
+    /// How many times the bridge has stopped the robot for the remote's stop chord
+    /// ([`remote_stop_chord`]: L2+B; a count, so that a press shorter than a control tick is not
+    /// missed).
+    pub remote_stops: u64,
+    /// The locomotion FSM from the latest `rt/sportmodestate` (`fsm_id`, `fsm_mode`); `None`
+    /// before the first.
+    pub fsm: Option<(u32, u32)>,
+    /// Time since the last `rt/sportmodestate` (about 10 Hz while locomotion runs; the robot stops
+    /// publishing it when locomotion is released).
+    pub sport_state_age: Option<Duration>,
+    /// SetVelocity requests the robot answered with a non-zero status, so far (a count).
+    pub velocity_refusals: u64,
+    /// The status code of the last refused SetVelocity.
+    pub velocity_refused: Option<i32>,
     /// Time since the last good `rt/lowstate`; `None` if none has arrived.
     pub lowstate_age: Option<Duration>,
     /// Time since the last good `rt/dex3/{left,right}/state`; `None` if none has arrived.
@@ -86,6 +100,59 @@ impl Observation {
     }
 }
 
+/// The locomotion FSM ids in which Unitree accepts arm commands alongside walking: 500 (the
+/// walking controller, "Start"), 501 and 801 — the states sdk2's `g1_arm_action_example.cpp`
+/// checks before arm actions (`shared/reference/g1-interface.md`, LocoClient).
+pub const WALKING_FSM_IDS: [u32; 3] = [500, 501, 801];
+
+/// Why the locomotion state rules out driving the robot (`None`: it is walking with arm control),
+/// with `max_age` the oldest `rt/sportmodestate` still trusted.
+pub fn locomotion_refusal(obs: &Observation, max_age: Duration) -> Option<String> {
+    match (obs.fsm, obs.sport_state_age) {
+        (Some((id, mode)), Some(age)) if age <= max_age => (!WALKING_FSM_IDS.contains(&id)).then(|| {
+            format!(
+                "the robot's locomotion FSM is {id} (mode {mode}), not one that walks with arm control \
+                 ({WALKING_FSM_IDS:?}): stand it up in locomotion mode with the remote first"
+            )
+        }),
+        (Some(_), Some(age)) => Some(format!(
+            "rt/sportmodestate is {:.0} ms old (limit {:.0} ms): locomotion may have been released",
+            age.as_secs_f64() * 1e3,
+            max_age.as_secs_f64() * 1e3
+        )),
+        _ => Some(
+            "no rt/sportmodestate received: the robot's locomotion state is unknown (is locomotion running, and \
+             rt/sportmodestate on zenoh-bridge-dds's allow-list?)"
+                .into(),
+        ),
+    }
+}
+
+/// The button bits of `LowState_.wireless_remote` (bytes 2–3, a little-endian u16; bit order
+/// from sdk2's `gamepad.hpp`: R1, L1, start, select, R2, L2, F1, F2, A, B, X, Y, up, right, down,
+/// left).
+pub mod remote {
+    /// L2.
+    pub const L2: u16 = 1 << 5;
+    /// B.
+    pub const B: u16 = 1 << 9;
+    /// The buttons held in a `wireless_remote` block.
+    pub fn buttons(remote: &[u8; 40]) -> u16 {
+        u16::from_le_bytes([remote[2], remote[3]])
+    }
+}
+
+/// Whether the Unitree remote's stop chord is held: **L2+B**, both together. A deliberate
+/// two-button chord that no part of a door-opening run uses; L2+B is also the chord Unitree's G1
+/// operating guide gives for damping mode (as we read it; not confirmed on hardware), so the
+/// operator's reflex stops the console's run too. The bridge acts on it in its state callback —
+/// stop walking, hold the arms — and the control loop aborts the run on its next tick, without a
+/// browser.
+pub fn remote_stop_chord(remote: &[u8; 40]) -> bool {
+    let b = remote::buttons(remote);
+    b & (remote::L2 | remote::B) == remote::L2 | remote::B
+}
+
 impl Default for Observation {
     fn default() -> Self {
         Observation {
@@ -100,6 +167,11 @@ impl Default for Observation {
             mode_pr: 0,
             tick: 0,
             wireless_remote: [0; 40],
+            remote_stops: 0,
+            fsm: None,
+            sport_state_age: None,
+            velocity_refusals: 0,
+            velocity_refused: None,
             lowstate_age: None,
             hand_age: [None; 2],
             arm_phase: ArmPhase::Released,
@@ -185,6 +257,8 @@ pub struct BridgeStats {
     pub velocity_sent: u64,
     /// `StopMove` requests published.
     pub stop_sent: u64,
+    /// Times the remote's stop chord (L2+B) was pressed and the bridge stopped the robot.
+    pub remote_stops: u64,
     /// Responses with status code 0 for a request we sent.
     pub responses_ok: u64,
     /// Responses with a non-zero status code for a request we sent.
@@ -227,4 +301,36 @@ pub trait Robot: Send + Sync {
 
     /// The counters.
     fn stats(&self) -> BridgeStats;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_a_fresh_walking_fsm_lets_a_run_start() {
+        let fresh = Duration::from_millis(100);
+        let limit = Duration::from_secs(1);
+        let obs = |fsm, age| Observation { fsm, sport_state_age: age, ..Observation::default() };
+        for id in WALKING_FSM_IDS {
+            assert_eq!(locomotion_refusal(&obs(Some((id, 0)), Some(fresh)), limit), None, "fsm {id}");
+        }
+        let damp = locomotion_refusal(&obs(Some((1, 0)), Some(fresh)), limit).unwrap();
+        assert!(damp.contains("FSM is 1"), "{damp}");
+        let old = locomotion_refusal(&obs(Some((500, 0)), Some(Duration::from_secs(3))), limit).unwrap();
+        assert!(old.contains("3000 ms old"), "{old}");
+        let none = locomotion_refusal(&obs(None, None), limit).unwrap();
+        assert!(none.contains("no rt/sportmodestate"), "{none}");
+    }
+
+    #[test]
+    fn the_stop_chord_is_l2_and_b_together() {
+        let mut r = [0u8; 40];
+        r[2] = 0x20; // L2
+        assert!(!remote_stop_chord(&r), "L2 alone");
+        r[3] = 0x02; // B
+        assert!(remote_stop_chord(&r));
+        r[2] = 0x00;
+        assert!(!remote_stop_chord(&r), "B alone");
+    }
 }

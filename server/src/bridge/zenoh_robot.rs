@@ -21,9 +21,9 @@ use zenoh::{Session, Wait};
 use super::arm::{ArmConfig, ArmPhase, ArmStreamer, HandConfig, HandStreamer};
 use super::rpc::{ResponseMatch, SportClient, SportConfig};
 use super::session::Keys;
-use super::{BridgeError, BridgeStats, Command, Observation, Robot, StreamStats};
+use super::{BridgeError, BridgeStats, Command, Observation, Robot, StreamStats, remote_stop_chord};
 use crate::robot::joints::{BODY_JOINTS, HAND_JOINTS, Side, hand_limits};
-use crate::robot::{DecodeError, HandState, LowState, Message, Response};
+use crate::robot::{DecodeError, HandState, LowState, Message, Response, SportModeState};
 use crate::sync::lock;
 
 /// Everything the bridge can be told.
@@ -66,6 +66,7 @@ struct StateSlot {
     obs: Observation,
     lowstate_at: Option<Instant>,
     hand_at: [Option<Instant>; 2],
+    sport_state_at: Option<Instant>,
 }
 
 /// Console → bridge thread.
@@ -115,10 +116,12 @@ struct Counters {
     lowstate: StreamCounters,
     hand_state: [StreamCounters; 2],
     sport_response: StreamCounters,
+    sport_state: StreamCounters,
     arm_sdk_sent: AtomicU64,
     hand_cmd_sent: AtomicU64,
     velocity_sent: AtomicU64,
     stop_sent: AtomicU64,
+    remote_stops: AtomicU64,
     responses_ok: AtomicU64,
     responses_failed: AtomicU64,
     responses_unmatched: AtomicU64,
@@ -160,10 +163,45 @@ impl Shared {
         };
         let now = Instant::now();
         let mut slot = lock(&self.state);
+        let was_held = remote_stop_chord(&slot.obs.wireless_remote);
         slot.obs.set_lowstate(&s);
         slot.lowstate_at = Some(now);
+        let pressed = remote_stop_chord(&s.wireless_remote) && !was_held;
         drop(slot);
         bump(&self.counters.lowstate.received);
+        if pressed {
+            // The remote's stop chord: stop walking and hold the arms here, at once, from the state
+            // callback (the control loop aborts the run on its next tick).
+            self.stop_holding_measured();
+            bump(&self.counters.remote_stops);
+        }
+    }
+
+    /// [`Robot::stop`]: hold where the robot is now, even if the state is old (holding an old
+    /// measured pose is still better than holding a target the policy produced), zero velocity,
+    /// and ignore commands until the next engage.
+    fn stop_holding_measured(&self) {
+        let pose = {
+            let slot = lock(&self.state);
+            Pose { body: slot.obs.body_q, hands: [0, 1].map(|h| slot.hand_at[h].map(|_| slot.obs.hand_q[h])) }
+        };
+        let mut c = lock(&self.control);
+        c.stop = Some(pose);
+        c.stopped = true;
+        drop(c);
+        self.wake();
+    }
+
+    fn on_sport_state(&self, payload: &[u8]) {
+        let s = match SportModeState::decode(payload) {
+            Ok(s) => s,
+            Err(e) => return self.counters.sport_state.count_error(&e),
+        };
+        let mut slot = lock(&self.state);
+        slot.obs.fsm = Some((s.fsm_id, s.fsm_mode));
+        slot.sport_state_at = Some(Instant::now());
+        drop(slot);
+        bump(&self.counters.sport_state.received);
     }
 
     fn on_hand_state(&self, side: Side, payload: &[u8]) {
@@ -195,7 +233,10 @@ impl Shared {
         let c = &self.counters;
         match lock(&self.sport).on_response(&r, Instant::now()) {
             ResponseMatch::Ours { code: 0, .. } => bump(&c.responses_ok),
-            ResponseMatch::Ours { .. } => bump(&c.responses_failed),
+            ResponseMatch::Ours { code, .. } => {
+                lock(&self.state).obs.velocity_refused = Some(code);
+                bump(&c.responses_failed);
+            }
             ResponseMatch::Unmatched => bump(&c.responses_unmatched),
         }
     }
@@ -230,6 +271,7 @@ impl Shared {
             hand_cmd_sent: l(&c.hand_cmd_sent),
             velocity_sent: l(&c.velocity_sent),
             stop_sent: l(&c.stop_sent),
+            remote_stops: l(&c.remote_stops),
             responses_ok: l(&c.responses_ok),
             responses_failed: l(&c.responses_failed),
             responses_unmatched: l(&c.responses_unmatched),
@@ -316,6 +358,7 @@ impl ZenohRobot {
         subscribe(&keys.hand_state[0], Box::new(|s, p| s.on_hand_state(Side::Left, p)))?;
         subscribe(&keys.hand_state[1], Box::new(|s, p| s.on_hand_state(Side::Right, p)))?;
         subscribe(&keys.sport_response, Box::new(Shared::on_sport_response))?;
+        subscribe(&keys.sport_state, Box::new(Shared::on_sport_state))?;
 
         let sh = Arc::clone(&shared);
         let thread = std::thread::Builder::new()
@@ -333,7 +376,19 @@ impl ZenohRobot {
 }
 
 impl Drop for ZenohRobot {
+    /// Never leaves `rt/arm_sdk` at a weight above 0: while the arms are engaged, stops (walking
+    /// 0, pose held) and ramps the weight to 0 before the stream ends — bounded by the ramp time
+    /// plus 0.5 s. (Without this, a dropped console would leave Unitree's controller blending in
+    /// the last arm_sdk command at weight 1 until its own timeout.)
     fn drop(&mut self) {
+        if lock(&self.shared.state).obs.arm_phase != ArmPhase::Released {
+            self.stop();
+            self.release();
+            let deadline = Instant::now() + self.shared.cfg.arm.ramp_down + Duration::from_millis(500);
+            while Instant::now() < deadline && lock(&self.shared.state).obs.arm_phase != ArmPhase::Released {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        }
         self.shared.shutdown.store(true, Ordering::Release);
         self.shared.wake();
         if let Some(t) = self.thread.take() {
@@ -348,6 +403,9 @@ impl Robot for ZenohRobot {
         let now = Instant::now();
         out.clone_from(&slot.obs);
         out.lowstate_age = slot.lowstate_at.map(|at| now.saturating_duration_since(at));
+        out.remote_stops = self.shared.counters.remote_stops.load(Ordering::Relaxed);
+        out.sport_state_age = slot.sport_state_at.map(|at| now.saturating_duration_since(at));
+        out.velocity_refusals = self.shared.counters.responses_failed.load(Ordering::Relaxed);
         out.hand_age = slot.hand_at.map(|at| at.map(|at| now.saturating_duration_since(at)));
     }
 
@@ -383,17 +441,7 @@ impl Robot for ZenohRobot {
     }
 
     fn stop(&self) {
-        // Hold where the robot is now, even if the state is old: holding an old measured pose is
-        // still better than holding a target the policy produced.
-        let pose = {
-            let slot = lock(&self.shared.state);
-            Pose { body: slot.obs.body_q, hands: [0, 1].map(|h| slot.hand_at[h].map(|_| slot.obs.hand_q[h])) }
-        };
-        let mut c = lock(&self.shared.control);
-        c.stop = Some(pose);
-        c.stopped = true;
-        drop(c);
-        self.shared.wake();
+        self.shared.stop_holding_measured();
     }
 
     fn stats(&self) -> BridgeStats {

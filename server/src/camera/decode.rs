@@ -101,6 +101,16 @@ impl FrameDecoder {
         dec.decode_into(&mut self.full).map_err(|e| format!("camera frame {w}x{h}: corrupt JPEG data: {e}"))?;
 
         let head_w = match self.layout.head_columns {
+            // Wider than a binocular head (2 × 4:3 = 2.67:1): wrist cameras are appended, and
+            // guessing which columns are the head would feed the policy the wrong image.
+            None if w > 3 * h => {
+                return Err(format!(
+                    "camera frame is {w}x{h}, wider than a binocular head: the image server appends wrist cameras; \
+                     say which columns are the head with --head-columns (Unitree's image server with a binocular \
+                     head and two wrist cameras: --head-columns {})",
+                    h * 8 / 3
+                ));
+            }
             None => w,
             Some(c) if c > 0 && c <= w => c,
             Some(c) => {
@@ -188,6 +198,30 @@ mod tests {
         let r = FrameDecoder::new(layout).decode(&j, &mut out).unwrap();
         assert_eq!((r.width, r.source_size), (64, (128, 48)));
         assert!(near(px(&out, 64, 63, 0), [255, 0, 0]));
+    }
+
+    /// Unitree's shipped image-server configuration: a binocular head (480×1280) with two wrist
+    /// cameras beside it, 2560 px wide. Without being told where the head ends the frame is
+    /// refused (it used to keep columns 0–1279, both eyes); with `--head-columns 1280` the left
+    /// eye is columns 0–639.
+    #[test]
+    fn a_head_and_wrist_composite_needs_the_head_width_and_then_keeps_the_left_eye() {
+        // 2560x480 scaled by 1/10: left eye red (0–63), right eye blue (64–127), wrists red.
+        let img = image::RgbImage::from_fn(256, 48, |x, _| {
+            if (64..128).contains(&x) { image::Rgb([0, 0, 255]) } else { image::Rgb([255, 0, 0]) }
+        });
+        let mut j = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut j, 95).encode_image(&img).unwrap();
+        let mut out = vec![];
+        let e = FrameDecoder::new(CameraLayout::default()).decode(&j, &mut out).unwrap_err();
+        assert!(e.contains("256x48") && e.contains("--head-columns 128"), "{e}");
+        let layout = CameraLayout { head_columns: Some(128), ..CameraLayout::default() };
+        let r = FrameDecoder::new(layout).decode(&j, &mut out).unwrap();
+        assert_eq!((r.width, r.height, r.source_size), (64, 48, (256, 48)), "the left eye only");
+        assert!(near(px(&out, 64, 56, 20), [255, 0, 0]), "left eye, not the right");
+        let layout = CameraLayout { head_columns: Some(128), eye: Eye::Right };
+        FrameDecoder::new(layout).decode(&j, &mut out).unwrap();
+        assert!(near(px(&out, 64, 8, 20), [0, 0, 255]), "right eye");
     }
 
     #[test]

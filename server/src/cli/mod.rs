@@ -5,8 +5,12 @@
 
 pub mod bridge;
 #[cfg(feature = "sim")]
+pub mod demos;
+#[cfg(feature = "sim")]
 pub mod eval;
 pub mod model;
+#[cfg(feature = "sim")]
+pub mod progress;
 pub mod runs;
 pub mod serve;
 #[cfg(feature = "sim")]
@@ -47,6 +51,11 @@ pub enum Command {
     /// paper's tables.
     #[cfg(feature = "sim")]
     Eval(Box<eval::EvalArgs>),
+    /// Record demonstrations: the scripted expert in seeded simulator episodes through the
+    /// console's lockstep control loop, each episode a recorded run with the expert's stage
+    /// labels (the training data of `policy/train`).
+    #[cfg(feature = "sim")]
+    Demos(Box<demos::DemosArgs>),
 }
 
 /// Runs the parsed command line.
@@ -60,5 +69,7 @@ pub fn run(cli: &Cli) -> anyhow::Result<()> {
         Command::Sim(args) => sim::run(args),
         #[cfg(feature = "sim")]
         Command::Eval(args) => eval::run(args),
+        #[cfg(feature = "sim")]
+        Command::Demos(args) => demos::run(args),
     }
 }

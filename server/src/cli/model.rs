@@ -1,6 +1,6 @@
 //! `stageact model …`: inspect, run and benchmark a StageACT ONNX model.
 //!
-//! Run with `cargo run -- model inspect policy/models/stageact_tiny.onnx`.
+//! Run with `cargo run -- model inspect policy/models/fixtures/stageact_tiny.onnx`.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};

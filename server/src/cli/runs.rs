@@ -295,6 +295,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
             q: [0.1; BODY_JOINTS],
             action: [0.2; MAX_ACTION],
             action_len: 32,
+            frame: None,
             velocity: [0.1, 0.0, 0.05],
             inference_ms: 9.0,
             lateness_ms: 0.2,

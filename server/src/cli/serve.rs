@@ -18,18 +18,20 @@ use super::bridge::ZenohArgs;
 use crate::bridge::SessionOptions;
 use crate::bridge::{BridgeConfig, Keys, Robot, ZenohRobot};
 use crate::camera::{Camera, CameraLayout, CameraSpec};
-use crate::control::safety::SafetyConfig;
+use crate::control::safety::{Profile, SafetyConfig};
 use crate::control::{self, BoxedSimHooks, LoopConfig};
 use crate::http::{self, AppState, ServerStats, auth};
 use crate::record::metrics::Reference;
 use crate::record::recorder::{Recorder, RecorderConfig};
 use crate::record::store::{ModelInfo, RunStore};
 
-/// The bundled model, compiled into the binary so `stageact serve` works from anywhere (the
-/// simulator's default; a real robot gets its `--model`, though this one loads there too).
-pub const BUNDLED_MODEL: &[u8] = include_bytes!("../../../policy/models/stageact_tiny.onnx");
+/// The bundled model, compiled into the binary so `stageact serve` works from anywhere: the
+/// StageACT trained on the simulator's expert (`policy/models/stageact_door.onnx`). The
+/// simulator's default; a real robot gets its own `--model` (this one has only seen the
+/// simulator's door).
+pub const BUNDLED_MODEL: &[u8] = include_bytes!("../../../policy/models/stageact_door.onnx");
 /// The name it goes by.
-pub const BUNDLED_MODEL_NAME: &str = "bundled:stageact_tiny.onnx";
+pub const BUNDLED_MODEL_NAME: &str = "bundled:stageact_door.onnx";
 
 /// Which robot.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -60,6 +62,9 @@ pub struct SimServeArgs {
     /// Simulator door variant.
     #[arg(long, value_enum, default_value_t = crate::sim::DoorVariant::Latched)]
     pub variant: crate::sim::DoorVariant,
+    /// Tests only: the locomotion FSM id the simulator reports (default 500, walking).
+    #[arg(long, default_value_t = 500, hide = true)]
+    pub sim_fsm: u32,
 }
 
 /// `stageact serve`.
@@ -78,6 +83,11 @@ pub struct ServeArgs {
     /// Which eye to keep from a binocular head camera.
     #[arg(long, value_enum, default_value_t = crate::camera::Eye::Left)]
     pub eye: crate::camera::Eye,
+    /// Columns of the camera frame, from the left, that are the head camera — when the image
+    /// server appends wrist cameras (Unitree's binocular head + two wrists: 1280 of 2560). Without
+    /// it, a frame wider than a binocular head is refused.
+    #[arg(long, value_name = "N")]
+    pub head_columns: Option<usize>,
     /// The StageACT ONNX model (default: the bundled reference model).
     #[arg(long, value_name = "FILE")]
     pub model: Option<PathBuf>,
@@ -87,6 +97,10 @@ pub struct ServeArgs {
     /// Access token (default: $STAGEACT_TOKEN, else generated and printed).
     #[arg(long)]
     pub token: Option<String>,
+    /// Safety limits: `first-run` for the first sessions on a robot (0.3 m/s, 0.3 rad/s, joint
+    /// targets at most 0.02 rad per tick); with a `[safety]` table, the lower of each motion limit.
+    #[arg(long, value_enum, default_value_t = Profile::Standard)]
+    pub profile: Profile,
     /// A TOML file with a `[safety]` table (max_step, max_linear, max_yaw_rate, state_timeout,
     /// camera_timeout, heartbeat_timeout, arming_timeout in ms).
     #[arg(long, value_name = "FILE")]
@@ -203,6 +217,7 @@ impl Console {
         };
         let safety = file.safety.unwrap_or_default();
         safety.validate().map_err(|e| anyhow::anyhow!("--config: {e}"))?;
+        let safety = safety.with_profile(args.profile);
         let given = args.token.clone().or_else(|| std::env::var("STAGEACT_TOKEN").ok().filter(|t| !t.is_empty()));
         if !args.bind.ip().is_loopback() && given.is_none() {
             anyhow::bail!("--bind {}: a non-loopback address needs --token (or STAGEACT_TOKEN)", args.bind);
@@ -269,7 +284,7 @@ impl Console {
                     &session,
                     &keys,
                     crate::sim::Sim::new(params),
-                    crate::sim::PeerOptions { camera: args.camera.is_none() },
+                    crate::sim::PeerOptions { camera: args.camera.is_none(), fsm_id: args.sim.sim_fsm },
                 )
                 .context("starting the built-in simulator")?;
                 sessions.push(session);
@@ -293,8 +308,11 @@ impl Console {
         };
         let session = opts.open()?;
         let robot: Arc<dyn Robot> = Arc::new(ZenohRobot::start(&session, &keys, BridgeConfig::default())?);
-        let camera =
-            Camera::start(&camera_spec, CameraLayout { eye: args.eye, ..CameraLayout::default() }, Some(&session))?;
+        let camera = Camera::start(
+            &camera_spec,
+            CameraLayout { eye: args.eye, head_columns: args.head_columns },
+            Some(&session),
+        )?;
         sessions.push(session);
         #[cfg(feature = "sim")]
         let hooks: Option<BoxedSimHooks> =
@@ -427,22 +445,60 @@ impl Console {
         self.sim_endpoint.as_deref()
     }
 
-    /// Blocks until Ctrl-C or `duration` has passed.
+    /// Blocks until SIGINT (Ctrl-C), SIGTERM or SIGHUP arrives or `duration` has passed. After a
+    /// signal, a second one during the shutdown that follows (dropping the console) exits at once.
     pub fn wait(&self, duration: Option<Duration>) {
         let Some(rt) = &self.runtime else { return };
-        rt.block_on(async move {
+        let signal = rt.block_on(async move {
             match duration {
-                Some(d) => {
-                    tokio::select! {
-                        _ = tokio::time::sleep(d) => {}
-                        _ = tokio::signal::ctrl_c() => {}
-                    }
-                }
-                None => {
-                    let _ = tokio::signal::ctrl_c().await;
-                }
+                Some(d) => tokio::select! {
+                    _ = tokio::time::sleep(d) => None,
+                    s = shutdown_signal() => Some(s),
+                },
+                None => Some(shutdown_signal().await),
             }
         });
+        if let Some(name) = signal {
+            eprintln!(
+                "{name}: shutting down (the run ends, the robot stops, the arms ramp to weight 0, the recording is finished)"
+            );
+            let second = std::thread::Builder::new().name("second-signal".into()).spawn(|| {
+                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build();
+                if let Ok(rt) = rt {
+                    let again = rt.block_on(shutdown_signal());
+                    eprintln!("{again} during shutdown: exiting at once");
+                    std::process::exit(130);
+                }
+            });
+            if let Err(e) = second {
+                eprintln!("a second signal will not cut the shutdown short: {e}");
+            }
+        }
+    }
+}
+
+/// The first of SIGINT, SIGTERM and SIGHUP (Ctrl-C only where there are no Unix signals): what
+/// `systemctl stop`, `docker stop`, Kubernetes and a closed terminal send. Returns its name.
+pub async fn shutdown_signal() -> &'static str {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        match (signal(SignalKind::terminate()), signal(SignalKind::hangup())) {
+            (Ok(mut term), Ok(mut hup)) => tokio::select! {
+                _ = tokio::signal::ctrl_c() => "SIGINT",
+                _ = term.recv() => "SIGTERM",
+                _ = hup.recv() => "SIGHUP",
+            },
+            _ => {
+                let _ = tokio::signal::ctrl_c().await;
+                "SIGINT"
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+        "Ctrl-C"
     }
 }
 
@@ -454,9 +510,10 @@ impl Drop for Console {
         if let (Some(rt), Some(server)) = (&self.runtime, self.server.take()) {
             let _ = rt.block_on(async { tokio::time::timeout(Duration::from_secs(2), server).await });
         }
-        // The runtime's tasks hold the state; dropping it drops the control handle, which stops
-        // the loop and holds the robot.
         drop(self.runtime.take());
+        // The loop ends a run in progress (aborted, reason shutdown) and hands its end to the
+        // recorder, which must still be there to write it.
+        self.state.control.shutdown();
         // After the loop (its sender) is gone: the recorder finishes an open run and exits.
         drop(self.recorder.take());
         drop(self.camera.take());

@@ -109,8 +109,13 @@ fn peer(args: &SimArgs) -> anyhow::Result<()> {
     let keys = Keys::new(args.zenoh.scope.as_deref())?;
     let session = opts.open()?;
     let params = EpisodeParams::from_seed(args.seed, args.variant);
-    let peer = SimPeer::start(&session, &keys, Sim::new(params), PeerOptions { camera: !args.no_camera })
-        .context("starting the simulator (--no-camera runs it without the head camera)")?;
+    let peer = SimPeer::start(
+        &session,
+        &keys,
+        Sim::new(params),
+        PeerOptions { camera: !args.no_camera, ..PeerOptions::default() },
+    )
+    .context("starting the simulator (--no-camera runs it without the head camera)")?;
     eprintln!(
         "stageact sim: seed {} ({:?}), zenoh {}, keys {}…, camera {}; Ctrl-C to stop",
         args.seed,

@@ -73,6 +73,20 @@ impl ActionMap {
     }
 }
 
+impl ActionMap {
+    /// The inverse of [`apply`](Self::apply): the model's action vector for a command (what a
+    /// demonstrator's command is recorded as).
+    pub fn fill_action(&self, cmd: &Command, action: &mut [f32]) {
+        for (dst, slot) in action.iter_mut().zip(&self.action) {
+            *dst = match *slot {
+                Slot::Joint(JointRef::Body(i)) => cmd.body_q[i],
+                Slot::Joint(JointRef::Hand(side, s)) => cmd.hand_q[side.index()][s],
+                Slot::Velocity(k) => cmd.velocity[k],
+            };
+        }
+    }
+}
+
 /// The command that holds what the robot measures now, velocity 0.
 pub fn hold_measured(obs: &Observation) -> Command {
     Command { body_q: obs.body_q, hand_q: obs.hand_q, velocity: [0.0; 3] }

@@ -59,12 +59,34 @@ pub trait SimHooks: Send {
     fn truth(&self) -> Option<serde_json::Value>;
     /// Starts a new episode with `seed` (applied by the simulator at its next step).
     fn reset(&self, seed: u64);
-    /// The seed of the first episode; run n gets seed + n − 1.
+    /// The seed of the loop's first episode; its k-th run gets seed + k − 1.
     fn base_seed(&self) -> u64;
 }
 
 /// Boxed [`SimHooks`].
 pub type BoxedSimHooks = Box<dyn SimHooks>;
+
+/// Actions from a demonstrator instead of the policy: the simulator's scripted expert, which
+/// drives runs whose stage source is `expert` (`stageact demos`). Its commands go through the
+/// same safety filter and robot interface as the policy's, and each tick records its label.
+pub trait Demonstrator: Send {
+    /// A new episode with `seed` starts (the simulator was just reset).
+    fn reset(&mut self, seed: u64);
+    /// This tick's demonstration, `dt` seconds after the last.
+    fn act(&mut self, dt: f32) -> Demonstration;
+}
+
+/// One tick of a demonstration.
+#[derive(Debug, Clone, Copy)]
+pub struct Demonstration {
+    /// The demonstrator's own stage label.
+    pub stage: Stage,
+    /// What the demonstrator wants: the action recorded for training.
+    pub label: Command,
+    /// What is sent to the robot: the label, plus any perturbation the demonstrator injects to
+    /// make its data cover recovery (DART-style), before the safety filter.
+    pub applied: Command,
+}
 
 /// How long after asking the simulator for a new episode the loop engages (the state stream is
 /// 200 Hz, so the measured pose is the new episode's by then).
@@ -88,12 +110,17 @@ pub struct LoopConfig {
 }
 
 impl LoopConfig {
-    /// Defaults for a model's contract.
+    /// Defaults for a model's contract: its rate, and the scheduler it suggests
+    /// (`stageact.scheduler`) if it suggests one that parses, else ACT's temporal ensembling.
     pub fn for_contract(c: &Contract) -> LoopConfig {
         LoopConfig {
             hz: c.control_hz,
             safety: SafetyConfig::default(),
-            scheduler: SchedulerConfig::default(),
+            scheduler: c
+                .scheduler
+                .as_ref()
+                .and_then(|v| serde_json::from_value::<SchedulerConfig>(v.clone()).ok())
+                .unwrap_or_default(),
             queue: 256,
             recorder: None,
             first_run_id: 1,
@@ -138,6 +165,8 @@ pub struct Tick {
     pub action: [f32; MAX_ACTION],
     /// How many of `action` are used (0: no action this tick).
     pub action_len: usize,
+    /// The camera frame (its id) the loop had at this tick: what a policy saw.
+    pub frame: Option<u64>,
     /// Velocity sent after the safety filter.
     pub velocity: [f32; 3],
     /// The last inference's duration, ms.
@@ -301,7 +330,7 @@ pub struct ControlHandle {
     robot: Arc<dyn Robot>,
     outputs: Arc<Outputs>,
     stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<()>>,
+    thread: Mutex<Option<JoinHandle<()>>>,
 }
 
 impl std::fmt::Debug for ControlHandle {
@@ -336,13 +365,21 @@ impl ControlHandle {
     }
 }
 
-impl Drop for ControlHandle {
-    fn drop(&mut self) {
+impl ControlHandle {
+    /// Stops the loop and waits for it: a run in progress ends as aborted by `shutdown`, its end
+    /// handed to the recorder; the robot is stopped. Idempotent; dropping the handle does it too.
+    pub fn shutdown(&self) {
         self.stop.store(true, Ordering::Release);
-        if let Some(t) = self.thread.take() {
+        if let Some(t) = lock(&self.thread).take() {
             let _ = t.join();
         }
         self.robot.stop();
+    }
+}
+
+impl Drop for ControlHandle {
+    fn drop(&mut self) {
+        self.shutdown();
     }
 }
 
@@ -363,8 +400,14 @@ struct ActiveRun {
 }
 
 struct Loop {
-    /// Driven by [`Lockstep`]: wait for a requested chunk instead of acting without it.
+    /// Driven by [`Lockstep`]: wait for a requested chunk instead of acting without it, and hand
+    /// every record to the recorder (waiting for room, never dropping: nothing is late on a virtual
+    /// clock), camera frames included.
     lockstep: bool,
+    /// Drives `expert` runs instead of the policy (lockstep only).
+    demonstrator: Option<Box<dyn Demonstrator>>,
+    /// The last camera frame handed to the recorder (lockstep).
+    recorded_frame: Option<u64>,
     cfg: LoopConfig,
     robot: Arc<dyn Robot>,
     camera: Option<Arc<CameraFeed>>,
@@ -383,6 +426,10 @@ struct Loop {
     next_run_id: u64,
     holder: Option<(ClientId, String)>,
     heartbeat: Instant,
+    /// The bridge's remote-stop count last seen ([`Observation::remote_stops`]).
+    remote_stops_seen: u64,
+    /// The bridge's count of refused SetVelocity requests last seen.
+    velocity_refusals_seen: u64,
     tick: u64,
     health: LoopHealth,
     last_velocity: [f32; 3],
@@ -395,6 +442,9 @@ struct Loop {
     /// (empty, and never allocating, unless the queue was full).
     pending: std::collections::VecDeque<Record>,
 }
+
+/// The oldest `rt/sportmodestate` (published at about 10 Hz) a run starts or goes on with.
+const LOCOMOTION_STATE_TIMEOUT: Duration = Duration::from_secs(1);
 
 /// Ticks the work percentiles cover.
 const WORK_WINDOW: usize = 1024;
@@ -416,7 +466,7 @@ pub fn start(
             .spawn(move || l.run_realtime(&stop))
             .map_err(|e| format!("starting the control thread: {e}"))?
     };
-    Ok(ControlHandle { tx, robot, outputs, stop, thread: Some(thread) })
+    Ok(ControlHandle { tx, robot, outputs, stop, thread: Mutex::new(Some(thread)) })
 }
 
 /// The control loop driven tick by tick on the caller's thread, on a virtual clock: each
@@ -454,6 +504,20 @@ pub fn lockstep(
     Ok(Lockstep { l, now: outputs.epoch, period })
 }
 
+/// [`lockstep`] with a demonstrator for runs whose stage source is `expert`.
+pub fn lockstep_with_demonstrator(
+    cfg: LoopConfig,
+    policy: Policy,
+    robot: Arc<dyn Robot>,
+    camera: Option<Arc<CameraFeed>>,
+    sim: Option<BoxedSimHooks>,
+    demonstrator: Box<dyn Demonstrator>,
+) -> Result<Lockstep, String> {
+    let mut l = lockstep(cfg, policy, robot, camera, sim)?;
+    l.l.demonstrator = Some(demonstrator);
+    Ok(l)
+}
+
 impl Lockstep {
     /// One control tick, one period after the last.
     pub fn step(&mut self) {
@@ -470,7 +534,7 @@ impl Lockstep {
 
     /// The status now.
     pub fn status(&mut self) -> Status {
-        let camera_age = self.l.camera.as_ref().and_then(|c| c.age());
+        let camera_age = self.l.camera_age(self.now);
         self.l.publish_status(self.now, camera_age);
         status(&self.l.outputs)
     }
@@ -483,6 +547,12 @@ impl Lockstep {
     /// Virtual seconds since the loop's epoch.
     pub fn time(&self) -> f64 {
         self.l.t(self.now)
+    }
+
+    /// The virtual clock's present, as the instant the loop stamps this tick with (a frame
+    /// published for the next tick is received at this time).
+    pub fn now(&self) -> Instant {
+        self.now
     }
 }
 
@@ -527,6 +597,8 @@ fn build(
     let first_run_id = cfg.first_run_id.max(1);
     let l = Loop {
         lockstep,
+        demonstrator: None,
+        recorded_frame: None,
         safety: SafetyFilter::new(cfg.safety, Command::default()),
         health: LoopHealth { hz: cfg.hz, ..LoopHealth::default() },
         cfg,
@@ -546,6 +618,8 @@ fn build(
         next_run_id: first_run_id,
         holder: None,
         heartbeat: Instant::now(),
+        remote_stops_seen: 0,
+        velocity_refusals_seen: 0,
         tick: 0,
         last_velocity: [0.0; 3],
         work: Box::new([0.0; WORK_WINDOW]),
@@ -598,9 +672,25 @@ impl Loop {
             self.work[(self.tick as usize) % WORK_WINDOW] = ms(work);
             next += period;
         }
+        // The console is shutting down (a signal, or the handle dropped): a run in progress ends
+        // as aborted by `shutdown` — the robot stopped, its end recorded — so that its recording
+        // is finished as complete rather than left for crash recovery.
         if self.run.as_ref().is_some_and(|r| r.state.in_progress()) {
-            self.robot.stop();
+            self.abort(Instant::now(), "shutdown", "the console is shutting down".into());
+            let until = Instant::now() + Duration::from_millis(500);
+            while !self.pending.is_empty() && Instant::now() < until {
+                self.retry_control();
+                std::thread::sleep(Duration::from_millis(5));
+            }
         }
+    }
+
+    /// The camera frame's age at `now`: on the wall clock in real time; in lockstep on the
+    /// virtual clock, against which lockstep frames are stamped (the wall clock says nothing there:
+    /// a slow machine would fault every episode).
+    fn camera_age(&self, now: Instant) -> Option<Duration> {
+        let camera = self.camera.as_ref()?;
+        if self.lockstep { camera.latest().map(|f| now.saturating_duration_since(f.received)) } else { camera.age() }
     }
 
     /// The last inference's duration in ticks (at least 1): how far ahead to ask for a chunk.
@@ -623,12 +713,18 @@ impl Loop {
             source: source.to_owned(),
             detail,
         };
-        if let Some(rec) = &self.cfg.recorder
-            && e.run.is_some()
-        {
-            rec.send(Record::Event(e.clone()));
+        if e.run.is_some() {
+            self.record(Record::Event(e.clone()));
         }
         let _ = self.outputs.events.send(e);
+    }
+
+    /// Hands a record to the recorder: without waiting in real time (a full queue drops it,
+    /// counted), waiting for room in lockstep.
+    fn record(&self, r: Record) {
+        if let Some(rec) = &self.cfg.recorder {
+            if self.lockstep { rec.send_wait(r) } else { rec.send(r) }
+        }
     }
 
     /// One control tick at `now`.
@@ -643,13 +739,44 @@ impl Loop {
         }
         self.robot.observe(&mut self.obs);
         let frame = self.camera.as_ref().and_then(|c| c.latest());
-        let camera_age = self.camera.as_ref().and_then(|c| c.age());
+        let camera_age = self.camera_age(now);
         self.watchdogs(now, camera_age);
         self.advance_state(now);
 
+        // In lockstep the recorder has no camera of its own: every new frame goes through its
+        // queue, so a run's recording holds each frame a tick saw.
+        if self.lockstep
+            && let Some(f) = &frame
+            && self.run.as_ref().is_some_and(|r| r.state.in_progress())
+            && self.recorded_frame != Some(f.frame_id)
+        {
+            self.recorded_frame = Some(f.frame_id);
+            self.record(Record::Frame(Arc::clone(f)));
+        }
+
         let mut action_len = 0;
         let mut action = [0.0f32; MAX_ACTION];
-        if let Some(run) = &self.run
+        let demonstrating = self.demonstrator.is_some()
+            && self
+                .run
+                .as_ref()
+                .is_some_and(|r| r.state == RunState::Running && r.source.kind() == StageSourceKind::Expert);
+        if demonstrating && let Some(d) = self.demonstrator.as_mut() {
+            let demo = d.act((1.0 / self.cfg.hz) as f32);
+            if self.run.as_ref().is_some_and(|r| r.stage != demo.stage) {
+                self.change_stage(now, demo.stage, "expert");
+            }
+            action_len = self.contract.action_dim;
+            self.map.fill_action(&demo.label, &mut action[..action_len]);
+            let mut cmd = demo.applied;
+            match self.safety.apply(&mut cmd) {
+                Ok(_) => {
+                    self.robot.command(&cmd);
+                    self.last_velocity = cmd.velocity;
+                }
+                Err(e) => self.abort(now, "safety", format!("the demonstrator's action: {e}")),
+            }
+        } else if let Some(run) = &self.run
             && run.state == RunState::Running
         {
             self.take_inference(now);
@@ -710,17 +837,18 @@ impl Loop {
             q: self.obs.body_q,
             action,
             action_len,
+            frame: frame.as_ref().map(|f| f.frame_id),
             velocity: self.last_velocity,
             inference_ms: self.health.inference_ms,
             lateness_ms,
         };
-        if let Some(rec) = &self.cfg.recorder {
+        if self.cfg.recorder.is_some() {
             if active.is_some_and(|r| r.state.in_progress()) {
                 self.map.fill_state(&self.obs, &mut self.qpos);
                 let mut state = [0.0f32; MAX_ACTION];
                 let n = self.qpos.len().min(MAX_ACTION);
                 state[..n].copy_from_slice(&self.qpos[..n]);
-                rec.send(Record::Tick(TickRecord {
+                self.record(Record::Tick(TickRecord {
                     tick,
                     state,
                     state_len: n,
@@ -729,7 +857,7 @@ impl Loop {
                     hand_q: self.obs.hand_q,
                 }));
             }
-            if let Some(fault) = rec.take_fault() {
+            if let Some(fault) = self.cfg.recorder.as_ref().and_then(RecorderTx::take_fault) {
                 self.event(now, EventKind::RecordingFault, None, "recorder", fault);
             }
         }
@@ -799,10 +927,16 @@ impl Loop {
                         stageact_policy::Inserted::Stale => "stale",
                         stageact_policy::Inserted::OtherStage => "other_stage",
                     };
-                    if let Some(rec) = &self.cfg.recorder {
+                    if self.cfg.recorder.is_some() {
                         let inference_ms = ms(o.elapsed);
                         let t = self.t(now);
-                        rec.send(Record::Chunk { tick: self.tick, t, obs_tick: ticket.obs_tick, inference_ms, result });
+                        self.record(Record::Chunk {
+                            tick: self.tick,
+                            t,
+                            obs_tick: ticket.obs_tick,
+                            inference_ms,
+                            result,
+                        });
                     }
                 }
             }
@@ -820,6 +954,9 @@ impl Loop {
             }
             _ => {}
         }
+        if let Some(why) = crate::bridge::locomotion_refusal(&self.obs, LOCOMOTION_STATE_TIMEOUT) {
+            return Some(why);
+        }
         let camera = self.camera.as_ref()?;
         match camera_age {
             None => Some(format!("no camera frame ({})", camera.name())),
@@ -834,9 +971,24 @@ impl Loop {
     }
 
     fn watchdogs(&mut self, now: Instant, camera_age: Option<Duration>) {
+        let remote_stop = self.obs.remote_stops != self.remote_stops_seen;
+        self.remote_stops_seen = self.obs.remote_stops;
+        let velocity_refused = self.obs.velocity_refusals != self.velocity_refusals_seen;
+        self.velocity_refusals_seen = self.obs.velocity_refusals;
         let Some(state) = self.run.as_ref().map(|r| r.state) else { return };
         if !state.in_progress() {
             return;
+        }
+        if remote_stop {
+            // The bridge has already stopped the robot from its state callback.
+            return self.abort(now, "remote", "L2+B pressed on the Unitree remote".into());
+        }
+        if velocity_refused {
+            let code = self.obs.velocity_refused.map_or("?".to_owned(), |c| c.to_string());
+            return self.fault(
+                now,
+                format!("the robot refused a SetVelocity (status {code}): the locomotion controller is not following"),
+            );
         }
         if let Some(reason) = self.stale_stream(camera_age) {
             return self.fault(now, reason);
@@ -896,6 +1048,9 @@ impl Loop {
     /// Hands a run start, end or mark to the recorder; kept and retried if its queue is full.
     fn send_control(&mut self, r: Record) {
         let Some(rec) = &self.cfg.recorder else { return };
+        if self.lockstep {
+            return rec.send_wait(r);
+        }
         if !self.pending.is_empty() {
             self.pending.push_back(r);
         } else if let Some(r) = rec.try_send(r) {
@@ -1046,15 +1201,24 @@ impl Loop {
                 }
                 let source = StageSource::new(stage_source, sequence, stage, advance, seed, self.sim.is_some())
                     .map_err(|e| format!("start: {e}"))?;
+                if stage_source == StageSourceKind::Expert && self.demonstrator.is_none() {
+                    return Err(
+                        "start: stage_source expert: this console has no demonstrator (stageact demos has)".into()
+                    );
+                }
                 // Refuse rather than start and fault at once.
-                if let Some(reason) = self.stale_stream(self.camera.as_ref().and_then(|c| c.age())) {
+                if let Some(reason) = self.stale_stream(self.camera_age(now)) {
                     return Err(format!("start: {reason}; is the robot connected?"));
                 }
                 let id = self.next_run_id;
-                // In the simulator every run is a fresh episode; it engages once the new state is in.
-                let episode_seed = self.sim.as_ref().map(|o| o.base_seed() + id - 1);
+                // In the simulator every run is a fresh episode (the k-th run of this loop gets seed
+                // base + k − 1); it engages once the new state is in.
+                let episode_seed = self.sim.as_ref().map(|o| o.base_seed() + (id - self.cfg.first_run_id.max(1)));
                 if let (Some(sim), Some(seed)) = (&self.sim, episode_seed) {
                     sim.reset(seed);
+                    if let Some(d) = self.demonstrator.as_mut() {
+                        d.reset(seed);
+                    }
                 }
                 // The new episode's oracle is not known yet: an oracle run starts in `stage` (S1).
                 let first = source.initial(stage, None);

@@ -48,6 +48,9 @@ impl StageSource {
         if needs_oracle && !oracle_available {
             return Err("stage_source oracle: expected the simulator (a real robot has no oracle)".into());
         }
+        if kind == StageSourceKind::Expert && !oracle_available {
+            return Err("stage_source expert: expected the simulator (the scripted expert drives it)".into());
+        }
         let sequence = match (kind, sequence) {
             (StageSourceKind::Sequence, Some(s)) if s.is_empty() => {
                 return Err("sequence: expected at least one stage, found an empty list".into());

@@ -65,7 +65,34 @@ impl Default for SafetyConfig {
     }
 }
 
+/// A named set of limits for `serve --profile`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Profile {
+    /// The defaults: the policy's own bounds (|v| ≤ 1 m/s, |yaw rate| ≤ 1 rad/s, 0.05 rad per tick).
+    #[default]
+    Standard,
+    /// The first sessions on a robot: walking at most 0.3 m/s and 0.3 rad/s (the cap of Unitree's
+    /// xr_teleoperate joystick mapping) and joint targets stepping at most 0.02 rad per tick
+    /// (0.6 rad/s at 30 Hz).
+    FirstRun,
+}
+
 impl SafetyConfig {
+    /// This configuration under `profile`: `Standard` leaves it as it is; `FirstRun` lowers the
+    /// motion limits (joint step, walking and turning speed) to the first-run values where they
+    /// are higher, and never raises any. Timeouts are the table's own either way.
+    pub fn with_profile(&self, profile: Profile) -> SafetyConfig {
+        match profile {
+            Profile::Standard => *self,
+            Profile::FirstRun => SafetyConfig {
+                max_step: self.max_step.min(0.02),
+                max_linear: self.max_linear.min(0.3),
+                max_yaw_rate: self.max_yaw_rate.min(0.3),
+                ..*self
+            },
+        }
+    }
+
     /// Checks the values: velocity bounds may only be lowered, steps and timeouts must be positive.
     pub fn validate(&self) -> Result<(), String> {
         let bad = |field: &str, expected: &str, found: String| {
@@ -195,6 +222,31 @@ impl SafetyFilter {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_first_run_profile_only_tightens() {
+        let first = SafetyConfig::default().with_profile(Profile::FirstRun);
+        assert!(first.validate().is_ok());
+        assert_eq!((first.max_linear, first.max_yaw_rate, first.max_step), (0.3, 0.3, 0.02));
+        // A table looser than the profile is tightened to it; a stricter value and the table's
+        // timeouts (a test's generous camera timeout, say) are kept.
+        let table = SafetyConfig {
+            max_linear: 0.8,
+            max_yaw_rate: 0.1,
+            camera_timeout: Duration::from_millis(1500),
+            ..SafetyConfig::default()
+        };
+        let both = table.with_profile(Profile::FirstRun);
+        assert_eq!((both.max_linear, both.max_yaw_rate, both.max_step), (0.3, 0.1, 0.02));
+        assert_eq!(both.camera_timeout, Duration::from_millis(1500));
+        assert_eq!(table.with_profile(Profile::Standard), table, "the standard profile changes nothing");
+        // Through the filter: a policy asking 1 m/s and 1 rad/s walks at 0.3.
+        let hold = Command::default();
+        let mut f = SafetyFilter::new(first, hold);
+        let mut cmd = Command { velocity: [1.0, -1.0, 1.0], ..Command::default() };
+        f.apply(&mut cmd).unwrap();
+        assert_eq!(cmd.velocity, [0.3, -0.3, 0.3]);
+    }
 
     fn zero() -> Command {
         Command::default()

@@ -4,12 +4,20 @@
 //! browser opens the page and the WebSocket), or the `stageact_token` cookie, which a request
 //! authenticated by the query parameter gets set (HttpOnly, SameSite=Strict) so the page's later
 //! requests carry it. Comparison is constant-time.
+//!
+//! Cross-site requests are refused before the token is even looked at ([`cross_site`]): a request
+//! that changes state (anything but GET, HEAD and OPTIONS) must not come from another origin (its
+//! `Origin` and `Sec-Fetch-Site`, where sent), must carry its body as `application/json` (what an
+//! HTML form cannot send without a CORS preflight), and may rely on the cookie only when the
+//! browser says it comes from this server's own page; scripts without an `Origin` send the token
+//! in `Authorization`. Other ports of the same host are other origins (a form on a notebook or a
+//! dev server on the lab PC must not start the robot), so `SameSite` alone would not do.
 
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
 use axum::extract::{Request, State};
-use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::http::{HeaderMap, HeaderValue, Method, StatusCode, header};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 
@@ -46,13 +54,57 @@ fn cookie_token(headers: &HeaderMap) -> Option<&str> {
         .find_map(|c| c.trim().strip_prefix(COOKIE).and_then(|r| r.strip_prefix('=')))
 }
 
-/// Middleware: 401 without a valid token.
+/// Why a state-changing request is refused as cross-site (`None`: it may go on to the token
+/// check). `by_cookie_only`: the cookie is the only credential it carries.
+pub fn cross_site(method: &Method, headers: &HeaderMap, by_cookie_only: bool) -> Option<String> {
+    if matches!(*method, Method::GET | Method::HEAD | Method::OPTIONS) {
+        return None;
+    }
+    let same_origin = match headers.get(header::ORIGIN) {
+        Some(_) => match origin_allowed(headers) {
+            Ok(()) => true,
+            Err(e) => return Some(e.replace("cross-site WebSocket refused", "cross-site request refused")),
+        },
+        None => false,
+    };
+    if let Some(site) = headers.get("sec-fetch-site").and_then(|v| v.to_str().ok())
+        && !matches!(site, "same-origin" | "none")
+    {
+        return Some(format!("Sec-Fetch-Site {site:?}: a request from another site is refused"));
+    }
+    let content_type = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok());
+    let empty = content_type.is_none()
+        && headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).is_none_or(|n| n.trim() == "0");
+    let json = content_type
+        .is_some_and(|t| t.split(';').next().is_some_and(|m| m.trim().eq_ignore_ascii_case("application/json")));
+    if !json && !empty {
+        return Some(format!(
+            "Content-Type {:?}: a request that changes state must send its body as application/json",
+            content_type.unwrap_or("(none)")
+        ));
+    }
+    if by_cookie_only && !same_origin {
+        return Some(
+            "the cookie alone authorises only this console's own page (Origin must be this server); scripts send \
+             Authorization: Bearer …"
+                .into(),
+        );
+    }
+    None
+}
+
+/// Middleware: 403 for a cross-site request that would change state ([`cross_site`]), 401
+/// without a valid token.
 pub async fn require_token(State(state): State<Arc<AppState>>, request: Request, next: Next) -> Response {
     let expected = state.token.as_bytes();
     let from_query = query_token(request.uri().query()).is_some_and(|t| constant_time_eq(t.as_bytes(), expected));
-    let ok = from_query
-        || header_token(request.headers()).is_some_and(|t| constant_time_eq(t.as_bytes(), expected))
-        || cookie_token(request.headers()).is_some_and(|t| constant_time_eq(t.as_bytes(), expected));
+    let from_header = header_token(request.headers()).is_some_and(|t| constant_time_eq(t.as_bytes(), expected));
+    let from_cookie = cookie_token(request.headers()).is_some_and(|t| constant_time_eq(t.as_bytes(), expected));
+    if let Some(why) = cross_site(request.method(), request.headers(), from_cookie && !from_header && !from_query) {
+        state.stats.unauthorized.fetch_add(1, Ordering::Relaxed);
+        return (StatusCode::FORBIDDEN, format!("403: {why}\n")).into_response();
+    }
+    let ok = from_query || from_header || from_cookie;
     if !ok {
         state.stats.unauthorized.fetch_add(1, Ordering::Relaxed);
         return (
@@ -105,6 +157,42 @@ mod tests {
         let t = generate_token().unwrap();
         assert_eq!(t.len(), 32);
         assert_ne!(t, generate_token().unwrap());
+    }
+
+    /// What an HTML form on another local page submits (text/plain, the cookie, a foreign Origin),
+    /// and its variants, are refused; the console's own page and scripts are not.
+    #[test]
+    fn cross_site_requests_that_change_state_are_refused() {
+        let post = Method::POST;
+        let own = |extra: &[(&'static str, &'static str)]| {
+            let mut h = HeaderMap::new();
+            h.insert(header::HOST, HeaderValue::from_static("127.0.0.1:18081"));
+            for (k, v) in extra {
+                h.insert(*k, HeaderValue::from_static(v));
+            }
+            h
+        };
+        let form = own(&[("origin", "http://127.0.0.1:3000"), ("content-type", "text/plain")]);
+        assert!(cross_site(&post, &form, true).unwrap().contains("http://127.0.0.1:3000"));
+        let foreign_json = own(&[("origin", "http://127.0.0.1:3000"), ("content-type", "application/json")]);
+        assert!(cross_site(&post, &foreign_json, false).is_some(), "a foreign Origin even with the token");
+        let same_text = own(&[("origin", "http://127.0.0.1:18081"), ("content-type", "text/plain;charset=UTF-8")]);
+        assert!(cross_site(&post, &same_text, true).unwrap().contains("application/json"));
+        let site = own(&[("sec-fetch-site", "same-site"), ("content-type", "application/json")]);
+        assert!(cross_site(&post, &site, false).unwrap().contains("same-site"));
+        let cookie_no_origin = own(&[("content-type", "application/json")]);
+        assert!(cross_site(&post, &cookie_no_origin, true).unwrap().contains("cookie alone"));
+        // Allowed: the page's own fetch, a script with the token in Authorization, reads.
+        let page = own(&[
+            ("origin", "http://127.0.0.1:18081"),
+            ("sec-fetch-site", "same-origin"),
+            ("content-type", "application/json"),
+        ]);
+        assert_eq!(cross_site(&post, &page, true), None);
+        assert_eq!(cross_site(&Method::PATCH, &page, true), None);
+        assert_eq!(cross_site(&post, &cookie_no_origin, false), None, "curl with Authorization");
+        assert_eq!(cross_site(&Method::GET, &form, true), None, "reads change nothing");
+        assert!(cross_site(&Method::DELETE, &form, true).is_some());
     }
 
     #[test]

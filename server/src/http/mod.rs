@@ -199,8 +199,22 @@ pub async fn submit(state: &AppState, client: u64, name: &str, msg: ClientMessag
     if msg == ClientMessage::Abort {
         return state.control.abort(client, name);
     }
+    answer(enqueue(state, client, name, msg)?).await
+}
+
+/// The control loop's answer to a message, once it has one.
+pub type Answer = oneshot::Receiver<Result<(), String>>;
+
+/// Hands `msg` to the control loop without waiting for its answer (an error only when the loop's
+/// queue is full or the loop has stopped): what a reader that must keep reading uses.
+pub fn enqueue(state: &AppState, client: u64, name: &str, msg: ClientMessage) -> Result<Answer, String> {
     let (tx, rx) = oneshot::channel();
     state.control.send(Input::Message { client, name: name.to_owned(), msg, reply: Some(tx) })?;
+    Ok(rx)
+}
+
+/// Waits (1 s at most) for the answer of an [`enqueue`]d message.
+pub async fn answer(rx: Answer) -> Result<(), String> {
     match tokio::time::timeout(Duration::from_secs(1), rx).await {
         Ok(Ok(r)) => r,
         Ok(Err(_)) => Err("the control loop stopped".into()),
@@ -341,6 +355,7 @@ async fn metrics(State(state): State<Arc<AppState>>) -> Response {
     metric("bridge_arm_sdk_sent_total", "counter", "rt/arm_sdk samples published.", b.arm_sdk_sent as f64);
     metric("bridge_velocity_sent_total", "counter", "SetVelocity requests published.", b.velocity_sent as f64);
     metric("bridge_stop_sent_total", "counter", "StopMove requests published.", b.stop_sent as f64);
+    metric("bridge_remote_stops_total", "counter", "Stops by the remote's L2+B chord.", b.remote_stops as f64);
     metric(
         "bridge_lowstate_crc_errors_total",
         "counter",

@@ -4,7 +4,10 @@
 //! a frame replaced before this client could take it is skipped and counted). The reader takes
 //! client messages, refusing malformed, oversized or too frequent ones with an `error` reply
 //! (queued for the writer) while the connection stays up. Abort is never
-//! rate-limited and stops the robot from the reader at once.
+//! rate-limited and stops the robot from the reader at once. The reader never waits for the
+//! control loop: it hands each message over and goes on reading, and a third task waits for the
+//! loop's answers in order and queues the refusals for the writer — so a client at its full rate
+//! (50 messages/s, heartbeats included) never builds a backlog in front of its next prompt.
 
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -19,7 +22,7 @@ use serde_json::json;
 use tokio::sync::broadcast::error::RecvError;
 
 use super::auth::origin_allowed;
-use super::{AppState, status_json, submit};
+use super::{Answer, AppState, answer, enqueue, status_json};
 use crate::control::{Input, status};
 use crate::protocol::ClientMessage;
 use crate::stage::Stage;
@@ -71,11 +74,14 @@ async fn client(socket: WebSocket, state: Arc<AppState>, id: u64, name: String) 
     // downlink, or a writer draining a backlog, never keeps the next client message (an abort
     // above all) from being read.
     let mut writer = tokio::spawn(write_messages(tx, Arc::clone(&state), id, name.clone(), reply_rx));
+    let (pending, pending_rx) = tokio::sync::mpsc::channel(PENDING);
+    let answers = tokio::spawn(forward_answers(pending_rx, Arc::clone(&state), replies));
     tokio::select! {
-        () = read_messages(rx, &state, id, &name, replies) => {}
+        () = read_messages(rx, &state, id, &name, pending) => {}
         _ = &mut writer => {}
     }
     writer.abort();
+    answers.abort();
     let _ = state.control.send(Input::Disconnected(id));
     state.stats.clients.fetch_sub(1, Ordering::Relaxed);
 }
@@ -84,43 +90,82 @@ async fn client(socket: WebSocket, state: Arc<AppState>, id: u64, name: String) 
 /// dropped and counted as lagged.
 const REPLY_QUEUE: usize = 16;
 
+/// Messages handed to the loop whose answers are awaited (the reader's side of the answer
+/// forwarder); at 50 messages/s and one tick per answer, a handful are ever in flight.
+const PENDING: usize = 256;
+
+/// What the reader passes on, in the order of the client's messages.
+enum Pending {
+    /// Refused by the reader itself (malformed, rate-limited, the loop's queue full).
+    Refused(String),
+    /// Handed to the loop; its answer is awaited.
+    Sent(Answer),
+}
+
+/// Waits for the loop's answers in message order and queues each refusal as an `error` reply.
+async fn forward_answers(
+    mut pending: tokio::sync::mpsc::Receiver<Pending>,
+    state: Arc<AppState>,
+    replies: tokio::sync::mpsc::Sender<Message>,
+) {
+    while let Some(p) = pending.recv().await {
+        let refused = match p {
+            Pending::Refused(message) => Some(message),
+            Pending::Sent(rx) => answer(rx).await.err(),
+        };
+        if let Some(message) = refused {
+            state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
+            if replies.try_send(text(&json!({"type": "error", "message": message}))).is_err() {
+                state.stats.lagged_messages.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+}
+
 /// Reads the client's messages until it closes: an abort stops the robot at once, other messages
-/// are rate-limited and submitted, refusals go to the writer as `error` replies.
+/// are rate-limited and handed to the loop without waiting; refusals and answers go to the
+/// answer forwarder in order.
 async fn read_messages(
     mut rx: futures_util::stream::SplitStream<WebSocket>,
     state: &AppState,
     id: u64,
     name: &str,
-    replies: tokio::sync::mpsc::Sender<Message>,
+    pending: tokio::sync::mpsc::Sender<Pending>,
 ) {
     let mut bucket = BURST;
     let mut refilled = Instant::now();
     while let Some(Ok(msg)) = rx.next().await {
-        let reply = match msg {
+        let next = match msg {
             Message::Text(body) => match serde_json::from_str::<ClientMessage>(body.as_str()) {
-                Ok(ClientMessage::Abort) => state.control.abort(id, name).err(),
+                Ok(ClientMessage::Abort) => state.control.abort(id, name).err().map(Pending::Refused),
                 Ok(m) => {
                     let now = Instant::now();
                     bucket = (bucket + now.duration_since(refilled).as_secs_f64() * RATE).min(BURST);
                     refilled = now;
                     if bucket < 1.0 {
-                        Some(format!("{}: rate limited ({RATE:.0} messages/s); dropped", m.kind()))
+                        Some(Pending::Refused(format!("{}: rate limited ({RATE:.0} messages/s); dropped", m.kind())))
                     } else {
                         bucket -= 1.0;
-                        submit(state, id, name, m).await.err()
+                        Some(match enqueue(state, id, name, m) {
+                            Ok(rx) => Pending::Sent(rx),
+                            Err(e) => Pending::Refused(e),
+                        })
                     }
                 }
-                Err(e) => Some(format!("expected a client message like {{\"type\": \"heartbeat\"}}: {e}")),
+                Err(e) => {
+                    Some(Pending::Refused(format!("expected a client message like {{\"type\": \"heartbeat\"}}: {e}")))
+                }
             },
             Message::Close(_) => return,
-            Message::Binary(_) => Some("binary messages are not accepted; send JSON text".to_owned()),
+            Message::Binary(_) => Some(Pending::Refused("binary messages are not accepted; send JSON text".to_owned())),
             _ => None,
         };
-        if let Some(message) = reply {
-            state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
-            if replies.try_send(text(&json!({"type": "error", "message": message}))).is_err() {
-                state.stats.lagged_messages.fetch_add(1, Ordering::Relaxed);
-            }
+        // The forwarder keeps up with the loop (one answer per message, within a tick); if it
+        // ever fell 256 behind, the reply is dropped and counted rather than the reader waiting.
+        if let Some(p) = next
+            && pending.try_send(p).is_err()
+        {
+            state.stats.lagged_messages.fetch_add(1, Ordering::Relaxed);
         }
     }
 }

@@ -35,6 +35,8 @@ pub struct TickRow {
     pub model_state: Vec<f32>,
     /// The action.
     pub action: Vec<f32>,
+    /// The camera frame the loop had at this tick (its id; the camera channel's sequence).
+    pub frame_id: Option<u64>,
     /// Velocity as sent.
     pub velocity: [f32; 3],
     /// Inference latency, ms.
@@ -124,6 +126,8 @@ struct Joints {
 #[derive(Deserialize)]
 struct Action {
     stage: Option<Stage>,
+    #[serde(default)]
+    frame_id: Option<u64>,
     state_names: Vec<String>,
     state: Vec<f32>,
     action_names: Vec<String>,
@@ -280,6 +284,7 @@ pub fn run_data(path: &Path) -> Result<RunData, String> {
                 row.stage = a.stage.or(row.stage);
                 row.model_state = a.state;
                 row.action = a.action;
+                row.frame_id = a.frame_id;
             }
             topic::VELOCITY => {
                 let v: Velocity = serde_json::from_slice(data).map_err(bad)?;

@@ -128,6 +128,9 @@ pub enum Record {
     },
     /// An event.
     Event(Event),
+    /// A camera frame, handed over by a lockstep loop (a real-time recorder polls its camera
+    /// itself).
+    Frame(Arc<crate::camera::CameraFrame>),
     /// The run ended: close the recording.
     Finish {
         /// How.
@@ -189,6 +192,12 @@ impl RecorderTx {
         if self.try_send(r).is_some() {
             self.shared.dropped.fetch_add(1, Ordering::Relaxed);
         }
+    }
+
+    /// Hands a record over, waiting for room in the queue: for a loop on a virtual clock
+    /// (lockstep), which must lose nothing and has no deadline.
+    pub fn send_wait(&self, r: Record) {
+        let _ = self.tx.send(r);
     }
 
     /// Hands a record over without waiting; gives it back when the queue is full (the loop keeps
@@ -524,6 +533,8 @@ struct ActionMsg<'a> {
     timestamp: Stamp,
     tick: u64,
     stage: Option<Stage>,
+    /// The camera frame the loop had at this tick (its id: the camera channel's sequence).
+    frame_id: Option<u64>,
     state_names: &'a [String],
     state: &'a [f32],
     action_names: &'a [String],
@@ -597,6 +608,7 @@ impl Worker {
                 }
             }
             Record::Event(e) => self.event(e),
+            Record::Frame(f) => self.frame(&f),
             Record::Finish { end, outcome, truth } => self.close(Some(end), outcome, truth, None),
             Record::Outcome { id, outcome, truth } => {
                 if self.last != Some(id) {
@@ -742,6 +754,7 @@ impl Worker {
                 timestamp: stamp(ns),
                 tick: t.tick,
                 stage: t.stage,
+                frame_id: t.frame,
                 state_names: &self.cfg.model.state_names,
                 state: &r.state[..r.state_len.min(MAX_ACTION)],
                 action_names: &self.cfg.model.action_names,
@@ -816,11 +829,16 @@ impl Worker {
     }
 
     fn poll_camera(&mut self) {
-        let (Some(open), Some(cam)) = (self.open.as_mut(), self.camera.as_ref()) else { return };
+        let Some(f) = self.camera.as_ref().and_then(|c| c.latest()) else { return };
+        self.frame(&f);
+    }
+
+    /// Records a frame unless it is the last one recorded.
+    fn frame(&mut self, f: &crate::camera::CameraFrame) {
+        let Some(open) = self.open.as_mut() else { return };
         if open.writer.is_none() {
             return;
         }
-        let Some(f) = cam.latest() else { return };
         if open.last_frame == Some(f.frame_id) {
             return;
         }

@@ -211,8 +211,8 @@ pub fn json_schema(topic: &str) -> serde_json::Value {
         ),
         topic::ACTION => (
             "stageact.PolicyAction",
-            json!({"timestamp": time, "tick": num, "stage": stage, "state_names": strs, "state": nums,
-                   "action_names": strs, "action": nums}),
+            json!({"timestamp": time, "tick": num, "stage": stage, "frame_id": {"type": ["integer", "null"]},
+                   "state_names": strs, "state": nums, "action_names": strs, "action": nums}),
         ),
         topic::CHUNK => (
             "stageact.Chunk",

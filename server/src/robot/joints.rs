@@ -67,11 +67,22 @@ pub const BODY: [JointInfo; BODY_JOINTS] = [
 
 /// Slot index of the waist yaw joint (the policy's single waist DoF).
 pub const WAIST_YAW: usize = 12;
+/// Slot index of the waist roll joint.
+pub const WAIST_ROLL: usize = 13;
+/// Slot index of the waist pitch joint.
+pub const WAIST_PITCH: usize = 14;
 
-/// The body slots the console commands through `rt/arm_sdk` by default: waist yaw and both 7-DoF
-/// arms (15–28). The official 7-DoF arm_sdk example also sets waist roll/pitch; on waist-locked
-/// units those are invalid, so they are left out.
-pub const ARM_SDK_JOINTS: [usize; 15] = [12, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28];
+/// The body slots the console commands through `rt/arm_sdk`: the whole waist (12–14) and both
+/// 7-DoF arms (15–28), as Unitree's arm_sdk examples (`g1_arm7_sdk_dds_example`, the Python arm7
+/// example) and xr_teleoperate do. A slot left out of an arm_sdk command at weight 1 is sent with
+/// kp = kd = 0: on a 29-DoF unit with an unlocked waist the torso would lose roll/pitch stiffness
+/// while balancing. On waist-locked units the extra slots are harmless (the joints do not move).
+pub const ARM_SDK_JOINTS: [usize; 17] = [12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28];
+
+/// The slots of [`ARM_SDK_JOINTS`] held stiff at the pose measured on engage whatever the policy
+/// asks: waist roll and pitch (the policy's single waist DoF is yaw; Unitree's examples hold
+/// these two at their measured or zero pose).
+pub const ARM_SDK_HELD: [usize; 2] = [WAIST_ROLL, WAIST_PITCH];
 
 /// Which hand.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -211,8 +222,10 @@ mod tests {
 
     #[test]
     fn arm_sdk_joints_are_waist_and_arms() {
-        assert!(ARM_SDK_JOINTS.iter().all(|&i| i == WAIST_YAW || (15..29).contains(&i)));
-        assert_eq!(BODY[ARM_SDK_JOINTS[1]].name, "left_shoulder_pitch");
-        assert_eq!(BODY[ARM_SDK_JOINTS[14]].name, "right_wrist_yaw");
+        assert_eq!(ARM_SDK_JOINTS.to_vec(), (WAIST_YAW..29).collect::<Vec<_>>());
+        assert_eq!(BODY[WAIST_ROLL].name, "waist_roll");
+        assert_eq!(BODY[WAIST_PITCH].name, "waist_pitch");
+        assert_eq!(BODY[ARM_SDK_JOINTS[3]].name, "left_shoulder_pitch");
+        assert_eq!(BODY[ARM_SDK_JOINTS[16]].name, "right_wrist_yaw");
     }
 }

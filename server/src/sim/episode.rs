@@ -23,6 +23,48 @@ pub enum DoorVariant {
     NoLatch,
 }
 
+/// Which doors a set of episodes opens: one variant, or a seeded mix.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DoorMix {
+    /// Every episode has this door.
+    Only(DoorVariant),
+    /// Each seed's door is latch-free with this probability, decided by the seed alone
+    /// ([`DoorMix::variant`]), so a seed is the same episode in every model's evaluation and the
+    /// demonstrations. The doors look the same either way: the seed's appearance does not depend
+    /// on the variant.
+    Mixed {
+        /// Probability of a latch-free door, 0–1.
+        latch_free: f64,
+    },
+}
+
+impl DoorMix {
+    /// The door of episode `seed`.
+    pub fn variant(self, seed: u64) -> DoorVariant {
+        match self {
+            DoorMix::Only(v) => v,
+            DoorMix::Mixed { latch_free } => {
+                // splitmix64 of the seed (a different stream from the episode's xoshiro draws).
+                let mut z = seed.wrapping_add(0x9E37_79B9_7F4A_7C15) ^ 0xD00D_D00D_D00D_D00D;
+                z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+                z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+                z ^= z >> 31;
+                let u = (z >> 11) as f64 / (1u64 << 53) as f64;
+                if u < latch_free { DoorVariant::NoLatch } else { DoorVariant::Latched }
+            }
+        }
+    }
+
+    /// In words: `latched`, `no-latch`, or `mixed (50% latch-free)`.
+    pub fn describe(self) -> String {
+        match self {
+            DoorMix::Only(DoorVariant::Latched) => "latched".into(),
+            DoorMix::Only(DoorVariant::NoLatch) => "no-latch".into(),
+            DoorMix::Mixed { latch_free } => format!("mixed ({:.0}% latch-free)", latch_free * 100.0),
+        }
+    }
+}
+
 /// An RGB colour, components 0–1.
 pub type Rgb = [f32; 3];
 
@@ -100,6 +142,8 @@ pub const THROUGH_X: f32 = 0.45;
 /// Per-episode ground truth, kept up to date as the episode runs.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct GroundTruth {
+    /// The episode's door.
+    pub variant: DoorVariant,
     /// Door open past [`OPEN_ANGLE`] and the robot through the door plane.
     pub success: bool,
     /// When success was reached, s.
@@ -119,6 +163,7 @@ pub struct GroundTruth {
 impl Default for GroundTruth {
     fn default() -> Self {
         GroundTruth {
+            variant: DoorVariant::Latched,
             success: false,
             success_time: None,
             failed_stage: None,
@@ -143,5 +188,19 @@ mod tests {
         assert!(yaws.iter().any(|y| y.abs() > 0.7), "some starts have the handle out of view");
         assert!(yaws.iter().any(|y| y.abs() < 0.2));
         assert!(!EpisodeParams::from_seed(1, DoorVariant::NoLatch).latch_enabled);
+    }
+
+    #[test]
+    fn a_mix_is_decided_by_the_seed_and_close_to_its_share() {
+        let mix = DoorMix::Mixed { latch_free: 0.5 };
+        let free = (0..1000).filter(|&s| mix.variant(s) == DoorVariant::NoLatch).count();
+        assert!((450..=550).contains(&free), "{free} of 1000 latch-free");
+        assert!((0..50).all(|s| mix.variant(s) == mix.variant(s)));
+        assert!((0..100).all(|s| DoorMix::Mixed { latch_free: 0.0 }.variant(s) == DoorVariant::Latched));
+        assert!((0..100).all(|s| DoorMix::Mixed { latch_free: 1.0 }.variant(s) == DoorVariant::NoLatch));
+        // The two doors of a seed look the same.
+        let (a, b) =
+            (EpisodeParams::from_seed(9, DoorVariant::Latched), EpisodeParams::from_seed(9, DoorVariant::NoLatch));
+        assert_eq!((a.colors, a.light, a.start), (b.colors, b.light, b.start));
     }
 }

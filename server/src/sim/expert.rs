@@ -1,6 +1,14 @@
 //! Privileged helpers: the stage oracle (what a human supervisor would prompt, from the true
 //! state) and the scripted expert that performs S1→S5 with privileged state and labels its own
 //! stages — the demonstrations the policy trains on.
+//!
+//! The oracle and the expert share the stage boundaries ([`handle_centred`], [`ready_to_press`],
+//! [`S5_X`]): the oracle prompts a stage when the task is where the expert's demonstrations
+//! begin that stage (with some slack, since a policy only approximates the expert), so a policy
+//! trained on the expert's labels is prompted on the same boundaries it was trained on. A
+//! boundary the oracle put elsewhere would deadlock a faithful policy — e.g. "press" only once
+//! the fist touches the handle, which a policy imitating the expert's approach (the fist stops
+//! above the lever) never does.
 
 use rapier3d::glamx::Vec3;
 
@@ -12,6 +20,51 @@ use crate::stage::Stage;
 
 /// Half the camera's horizontal field of view used for "the handle is in view", rad.
 pub const VIEW_HALF_FOV: f32 = 0.55;
+
+/// S1 ends (the handle found) once its azimuth is within this of the view's centre: the expert's
+/// boundary, rad.
+pub const CENTRED_AZ: f32 = 0.2;
+/// The oracle's slack on [`CENTRED_AZ`].
+pub const ORACLE_CENTRED_AZ: f32 = 0.25;
+/// S4 ends (through the door: stop and lower the arms) once the base is this far past the wall
+/// plane, m.
+pub const S5_X: f32 = 0.5;
+
+/// Where the base stands to press the handle with the left fist: the shoulder above-behind the
+/// lever tip (world, on the floor).
+pub fn stand_point(p: &Privileged) -> Vec3 {
+    Vec3::new(p.handle_tip.x - 0.34, p.handle_tip.y - 0.17, 0.0)
+}
+
+/// Where the left fist waits before pressing: just above the lever tip (world).
+pub fn press_above(p: &Privileged) -> Vec3 {
+    p.handle_tip + Vec3::new(-0.02, 0.0, 0.07)
+}
+
+/// Whether the handle is within `max_az` of the camera's centre (S1's end).
+pub fn handle_centred(p: &Privileged, max_az: f32) -> bool {
+    let (az, el, d) = kinematics::view_angles(&p.base, &p.q, p.handle_tip);
+    az.abs() < max_az && el.abs() < 0.4 && d < 4.0
+}
+
+/// Whether the robot is ready to press (S2's end): standing at [`stand_point`] facing the door,
+/// the physical left fist at [`press_above`] (above the lever, not caught under it), each within
+/// `slack` times the expert's own tolerance (1: the expert's; the oracle allows 2.5).
+pub fn ready_to_press(p: &Privileged, slack: f32) -> bool {
+    let to_stand = p.base.inverse_transform(stand_point(p)).truncate().length();
+    let fist = p.fists[Side::Left.index()];
+    to_stand < 0.04 * slack && (fist - press_above(p)).length() < 0.03 * slack && wrap(p.base.yaw).abs() < 0.05 * slack
+}
+
+/// On a latched door the expert holds the handle down (pushing with that fist) until the door is
+/// open this far, rad: well out of the frame.
+pub const HELD_OPEN: f32 = 0.15;
+
+/// After letting go, the expert takes the handle again if the door swings back below this, rad.
+pub const REGRAB_BELOW: f32 = 0.10;
+
+/// The oracle's slack on the expert's S2 → S3 tolerances.
+pub const ORACLE_PRESS_SLACK: f32 = 2.5;
 
 /// What the helpers can see: the true state.
 #[derive(Debug, Clone, Copy)]
@@ -30,6 +83,9 @@ pub struct Privileged {
     pub door_normal: Vec3,
     /// Whether the latch exists in this episode.
     pub latch_enabled: bool,
+    /// Where the physical fists are (force-limited bodies that lag, or are blocked short of, where
+    /// the joints put them), left then right (world).
+    pub fists: [Vec3; 2],
 }
 
 impl Privileged {
@@ -45,32 +101,32 @@ impl Privileged {
     }
 }
 
-/// The stage a human would give now, with hysteresis through `previous`.
+/// The stage a human would give now, with hysteresis through `previous`: the expert's stage
+/// boundaries on the true state, with slack (module docs). Falls back when a stage failed: a press
+/// whose fist slipped off the lever (latch still shut) goes back to S2, and so does a push against
+/// a door that is (again) latched.
 pub fn oracle(p: &Privileged, previous: Stage) -> Stage {
-    if p.base.x > 0.25 {
+    if p.base.x > S5_X {
         return Stage::S5;
     }
-    let open = p.door.door_angle > 0.08 || !p.door.latched || !p.latch_enabled;
-    if open && (previous >= Stage::S3 || !p.latch_enabled) {
+    let released = p.door.door_angle > 0.08 || !p.door.latched || !p.latch_enabled;
+    if released && (previous >= Stage::S3 || !p.latch_enabled) {
         // Out of sequence on a latch-free door: search, then push.
-        if !p.latch_enabled && previous == Stage::S1 && !p.handle_in_view() && p.door.door_angle < 0.08 {
+        if !p.latch_enabled
+            && previous == Stage::S1
+            && !handle_centred(p, ORACLE_CENTRED_AZ)
+            && p.door.door_angle < 0.08
+        {
             return Stage::S1;
         }
         return Stage::S4;
     }
-    if previous == Stage::S3 && p.fist_to_handle() < 0.12 {
-        return Stage::S3;
+    match previous {
+        Stage::S1 if !handle_centred(p, ORACLE_CENTRED_AZ) => Stage::S1,
+        Stage::S3 if p.fist_to_handle() < 0.12 => Stage::S3,
+        Stage::S1 | Stage::S2 if ready_to_press(p, ORACLE_PRESS_SLACK) => Stage::S3,
+        _ => Stage::S2,
     }
-    if !p.handle_in_view() && previous <= Stage::S1 {
-        return Stage::S1;
-    }
-    if p.fist_to_handle() < 0.05 {
-        return Stage::S3;
-    }
-    if previous == Stage::S1 && !p.handle_in_view() {
-        return Stage::S1;
-    }
-    Stage::S2
 }
 
 /// The scripted expert.
@@ -82,11 +138,27 @@ pub struct Expert {
     skip_press: bool,
     /// S4: the right fist has reached the pre-push point in front of the door.
     push_ready: bool,
+    /// S4 on a latched door: the handle has been let go (the door was open past [`HELD_OPEN`]);
+    /// it is not taken again as the door swings.
+    let_go: bool,
+    /// The last IK solution per arm (left, right), if that arm reached last tick.
+    last_reach: [Option<[f32; BODY_JOINTS]>; 2],
+    /// This tick's solutions (next tick's `last_reach`; an arm not reached drops its own).
+    this_reach: [Option<[f32; BODY_JOINTS]>; 2],
 }
 
 impl Default for Expert {
     fn default() -> Self {
-        Expert { stage: Stage::S1, press_depth: 0.0, settle: 0.0, skip_press: false, push_ready: false }
+        Expert {
+            stage: Stage::S1,
+            press_depth: 0.0,
+            settle: 0.0,
+            skip_press: false,
+            push_ready: false,
+            let_go: false,
+            last_reach: [None, None],
+            this_reach: [None, None],
+        }
     }
 }
 
@@ -105,6 +177,26 @@ impl Expert {
         Expert { skip_press: true, ..Expert::default() }
     }
 
+    /// The IK for one arm, solved from the default pose and from last tick's solution; the latter
+    /// wins unless it is stuck (over 1 cm worse), so the commanded arm moves continuously with its
+    /// target. Solving from the default pose alone jumps between far-apart solutions for nearby
+    /// targets (limit to limit), which no policy can learn and no arm should follow; tracking
+    /// alone drifts into joint-limit corners it cannot leave.
+    fn reach(&mut self, base: &BasePose, q: &mut [f32; BODY_JOINTS], side: Side, target: Vec3, iters: usize) {
+        let b = kinematics::arm_base(side);
+        let mut fresh = *q;
+        let miss_fresh = kinematics::reach(base, &mut fresh, side, target, iters);
+        let best = match self.last_reach[side.index()] {
+            Some(mut tracked) => {
+                let miss_tracked = kinematics::reach(base, &mut tracked, side, target, iters);
+                if miss_tracked <= miss_fresh + 0.01 { tracked } else { fresh }
+            }
+            None => fresh,
+        };
+        q[b..b + 7].copy_from_slice(&best[b..b + 7]);
+        self.this_reach[side.index()] = Some(best);
+    }
+
     /// The stage the expert is in (its own label).
     pub fn stage(&self) -> Stage {
         self.stage
@@ -117,33 +209,52 @@ impl Expert {
 
     /// The next command, `dt` after the previous one.
     pub fn act(&mut self, p: &Privileged, dt: f32) -> Command {
+        self.last_reach = std::mem::take(&mut self.this_reach);
+        self.act_now(p, dt)
+    }
+
+    fn act_now(&mut self, p: &Privileged, dt: f32) -> Command {
         let mut q = kinematics::default_pose();
         q[12] = 0.0;
         let mut v = [0.0f32; 3];
         let base = p.base;
-        // Where to stand to press the handle with the left fist: shoulder above-behind the tip.
-        let stand = Vec3::new(p.handle_tip.x - 0.34, p.handle_tip.y - 0.17, 0.0);
-        let to_stand = base.inverse_transform(stand);
+        let to_stand = base.inverse_transform(stand_point(p));
         let face_door = clamp(-1.5 * wrap(base.yaw), 0.6);
         match self.stage {
             Stage::S1 => {
                 let (az, _, _) = kinematics::view_angles(&base, &p.q, p.handle_tip);
                 v[2] = clamp(2.0 * az, 0.6);
-                if az.abs() < 0.2 {
+                if handle_centred(p, CENTRED_AZ) {
                     self.stage = if p.latch_enabled { Stage::S2 } else { Stage::S4 };
                 }
             }
             Stage::S2 => {
                 v = [clamp(1.2 * to_stand.x, 0.35), clamp(1.2 * to_stand.y, 0.3), face_door];
-                let above = p.handle_tip + Vec3::new(-0.02, 0.0, 0.07);
-                // (The press-skipping expert keeps its left arm down: lowering it from above the
-                // lever later would sweep the lever down and press it after all.)
-                if to_stand.truncate().length() < 0.4 && !self.skip_press {
-                    kinematics::reach(&base, &mut q, Side::Left, above, 40);
+                let d = to_stand.truncate().length();
+                // The fist comes down onto the lever from above and behind as the base closes in
+                // (15 cm back and up from 0.3 m out, none at the stand): rising to it from below,
+                // as the rate-limited arm would while the base approaches, catches the fist under
+                // the lever. (The press-skipping expert keeps its left arm down: lowering it from
+                // above the lever later would sweep the lever down and press it after all.)
+                if d < 0.7 && !self.skip_press {
+                    let back = 0.5 * d.min(0.3);
+                    let above = press_above(p) + Vec3::new(-back, 0.0, back);
+                    self.reach(&base, &mut q, Side::Left, above, 40);
+                    // Wait for the arm: no closer than 0.35 m while the fist is below the lever.
+                    let fist = p.fists[Side::Left.index()];
+                    if d < 0.35 && fist.z < p.handle_tip.z + 0.04 {
+                        v[0] = v[0].min(0.0);
+                    }
                 }
-                let fist = kinematics::arm_pose(&base, &q, Side::Left).fist;
-                let arm_ready = self.skip_press || (fist - above).length() < 0.03;
-                if to_stand.truncate().length() < 0.04 && arm_ready && wrap(base.yaw).abs() < 0.05 {
+                // Ready once the measured fist is there, not the commanded one: through the
+                // console's safety filter (joint steps rate-limited) the arm lags its target, and
+                // pressing from where it lags brings the fist under the lever instead of onto it.
+                let ready = if self.skip_press {
+                    to_stand.truncate().length() < 0.04 && wrap(base.yaw).abs() < 0.05
+                } else {
+                    ready_to_press(p, 1.0)
+                };
+                if ready {
                     self.stage = if self.skip_press { Stage::S4 } else { Stage::S3 };
                     self.press_depth = 0.07;
                 }
@@ -152,7 +263,7 @@ impl Expert {
                 v = [clamp(1.2 * to_stand.x, 0.1), clamp(1.2 * to_stand.y, 0.1), face_door];
                 self.press_depth = (self.press_depth - 0.08 * dt).max(-0.06);
                 let target = p.handle_tip + Vec3::new(-0.02, 0.0, self.press_depth.max(-0.06));
-                kinematics::reach(&base, &mut q, Side::Left, target, 40);
+                self.reach(&base, &mut q, Side::Left, target, 40);
                 if !p.door.latched && p.door.handle_angle > 0.0 {
                     self.stage = Stage::S4;
                     self.settle = 0.0;
@@ -160,21 +271,35 @@ impl Expert {
             }
             Stage::S4 => {
                 self.settle += dt;
-                // Keep the handle down until the door has left the frame.
-                if p.latch_enabled && !self.skip_press && p.door.door_angle < 0.15 {
-                    let target = p.handle_tip + Vec3::new(-0.02, 0.0, -0.06);
-                    kinematics::reach(&base, &mut q, Side::Left, target, 40);
+                // A latched door: keep the handle down and push the door out of the frame with the
+                // same fist, standing where it pressed (the right arm cannot reach the door from
+                // there, and stepping sideways would pull the fist off the lever). Then let go,
+                // and push on with the right arm while walking through.
+                // Let go once the door is well open; take the handle again only if the door swings
+                // nearly shut before the robot is in the doorway (a band, so the label does not
+                // flip between holding and pushing as the door sways).
+                if p.door.door_angle >= HELD_OPEN {
+                    self.let_go = true;
+                } else if p.door.door_angle < REGRAB_BELOW && base.x < -0.2 {
+                    self.let_go = false;
+                }
+                let holding = p.latch_enabled && !self.skip_press && !self.let_go;
+                if holding {
+                    let target = p.handle_tip + Vec3::new(-0.02, 0.0, -0.06) - p.door_normal * 0.10;
+                    self.reach(&base, &mut q, Side::Left, target, 40);
+                    v = [0.04, 0.0, face_door];
+                    return Command { body_q: q, hand_q: [[0.0; 7]; 2], velocity: v };
                 }
                 // Bring the right fist up in front of the door first, then push: rising straight to
                 // the push point would catch the lever from below.
                 let pre_push = p.push_point + p.door_normal * 0.12;
                 let push = if self.push_ready { p.push_point + p.door_normal * -0.06 } else { pre_push };
-                kinematics::reach(&base, &mut q, Side::Right, push, 40);
+                self.reach(&base, &mut q, Side::Right, push, 40);
                 let fist = kinematics::arm_pose(&base, &p.q, Side::Right).fist;
                 self.push_ready |= (fist - pre_push).length() < 0.04;
                 let walk = if p.door.door_angle > 0.12 { 0.3 } else { 0.05 };
                 v = [walk, clamp(-base.y, 0.3), face_door];
-                if base.x > 0.5 {
+                if base.x > S5_X {
                     self.stage = Stage::S5;
                     self.settle = 0.0;
                 }

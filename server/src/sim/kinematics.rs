@@ -130,6 +130,13 @@ pub fn view_angles(base: &BasePose, q: &[f32; BODY_JOINTS], p: Vec3) -> (f32, f3
 /// Jacobian, results clamped to the joint limits. Returns the remaining distance.
 pub fn reach(base: &BasePose, q: &mut [f32; BODY_JOINTS], side: Side, target: Vec3, iters: usize) -> f32 {
     let b = arm_base(side);
+    // An out-of-reach target is pulled in to the reachable ball around the shoulder: chasing it
+    // as it is drives the solution from joint limit to joint limit as the target moves a little,
+    // where the arm should stretch towards it steadily.
+    let shoulder = arm_pose(base, q, side).shoulder;
+    let reach_max = 0.95 * (UPPER_ARM + FOREARM + HAND);
+    let to = target - shoulder;
+    let target = if to.length() > reach_max { shoulder + to * (reach_max / to.length()) } else { target };
     let eps = 1e-3;
     let lambda = 0.05f32;
     for _ in 0..iters {

@@ -11,7 +11,7 @@ use crate::bridge::{ArmPhase, BridgeError, BridgeStats, Command, Observation, Ro
 use crate::control::SimHooks;
 use crate::robot::joints::{BODY_JOINTS, HAND_JOINTS, Side};
 use crate::robot::{HandCmd, LowState, MotorCmd};
-use crate::sim::{DoorVariant, EpisodeParams, Sim};
+use crate::sim::{DoorMix, EpisodeParams, Sim};
 use crate::stage::Stage;
 use crate::sync::lock;
 
@@ -98,6 +98,9 @@ impl Robot for LockstepRobot {
         // In lockstep the state is always this tick's.
         out.lowstate_age = Some(Duration::ZERO);
         out.hand_age = [Some(Duration::ZERO); 2];
+        // The simulated robot is always in its walking controller.
+        out.fsm = Some((500, 0));
+        out.sport_state_age = Some(Duration::ZERO);
         let arms = lock(&self.arms);
         out.arm_phase = arms.phase;
         out.arm_weight = if matches!(arms.phase, ArmPhase::Engaged) { 1.0 } else { 0.0 };
@@ -163,14 +166,15 @@ impl Robot for LockstepRobot {
 #[derive(Debug)]
 pub struct LockstepHooks {
     sim: Arc<Mutex<Sim>>,
-    variant: DoorVariant,
+    doors: DoorMix,
     base_seed: u64,
 }
 
 impl LockstepHooks {
-    /// Hooks over `sim`; run n gets episode seed `base_seed + n − 1` with `variant`.
-    pub fn new(sim: Arc<Mutex<Sim>>, variant: DoorVariant, base_seed: u64) -> LockstepHooks {
-        LockstepHooks { sim, variant, base_seed }
+    /// Hooks over `sim`; the loop's k-th run gets episode seed `base_seed + k − 1`, with the door
+    /// `doors` gives that seed.
+    pub fn new(sim: Arc<Mutex<Sim>>, doors: DoorMix, base_seed: u64) -> LockstepHooks {
+        LockstepHooks { sim, doors, base_seed }
     }
 }
 
@@ -184,7 +188,7 @@ impl SimHooks for LockstepHooks {
     }
 
     fn reset(&self, seed: u64) {
-        *lock(&self.sim) = Sim::new(EpisodeParams::from_seed(seed, self.variant));
+        *lock(&self.sim) = Sim::new(EpisodeParams::from_seed(seed, self.doors.variant(seed)));
     }
 
     fn base_seed(&self) -> u64 {

@@ -19,6 +19,7 @@
 //! states between steps, in lockstep (tests, evaluation) or in real time behind Zenoh.
 
 pub mod camera;
+pub mod driver;
 pub mod episode;
 pub mod expert;
 pub mod kinematics;
@@ -32,7 +33,7 @@ pub mod world;
 use rapier3d::glamx::{Quat, Vec3};
 
 pub use camera::HeadCamera;
-pub use episode::{DoorVariant, EpisodeParams, GroundTruth};
+pub use episode::{DoorMix, DoorVariant, EpisodeParams, GroundTruth};
 pub use expert::{Expert, Privileged, oracle};
 pub use peer::{PeerOptions, SimPeer};
 pub use robot::SimRobot;
@@ -64,7 +65,8 @@ impl Sim {
         let robot = SimRobot::new(params.start);
         let mut world = World::new(&params, PHYSICS_DT);
         world.set_robot(&robot.base, &robot.arm_poses());
-        let mut sim = Sim { params, world, robot, truth: GroundTruth::default(), oracle_stage: Stage::S1 };
+        let truth = GroundTruth { variant: params.variant, ..GroundTruth::default() };
+        let mut sim = Sim { params, world, robot, truth, oracle_stage: Stage::S1 };
         sim.truth.stage_entered[0] = Some(0.0);
         sim
     }
@@ -121,6 +123,7 @@ impl Sim {
             push_point: self.world.door_point(0.6, 1.05),
             door_normal: normal,
             latch_enabled: self.params.latch_enabled,
+            fists: self.world.fist_positions(),
         }
     }
 
@@ -132,6 +135,12 @@ impl Sim {
     /// An `rt/dex3/*/cmd` sample.
     pub fn apply_hand_cmd(&mut self, side: Side, cmd: &HandCmd) {
         self.robot.apply_hand_cmd(side, cmd);
+    }
+
+    /// Shoves the robot's base (see [`SimRobot::shove`]).
+    pub fn shove(&mut self, v: [f32; 2], duration: f32) {
+        let now = self.world.time();
+        self.robot.shove(v, duration, now);
     }
 
     /// A `SetVelocity` request.
@@ -233,10 +242,18 @@ pub fn run_observed<E>(
     let mut sim = Sim::new(params);
     let dt = 1.0 / control_hz;
     let mut labels = Vec::new();
+    // The console's safety filter, as every command to the robot passes it (the expert must work
+    // with its rate limits, not only without them).
+    let hold = Command { body_q: sim.robot().q, ..Command::default() };
+    let mut filter = crate::control::safety::SafetyFilter::new(crate::control::safety::SafetyConfig::default(), hold);
     while sim.time() < f64::from(timeout) && !expert.done() {
         observe(&sim, expert.stage())?;
-        let cmd = expert.act(&sim.privileged(), dt);
+        let p = sim.privileged();
+        let mut cmd = expert.act(&p, dt);
         labels.push(expert.stage());
+        if filter.apply(&mut cmd).is_err() {
+            cmd = filter.hold();
+        }
         sim.apply_command(&cmd, 0.3);
         sim.advance(dt);
     }

@@ -78,11 +78,14 @@ pub struct SimSnapshot {
 pub struct PeerOptions {
     /// Render and publish the head camera.
     pub camera: bool,
+    /// The locomotion FSM id published on `rt/sportmodestate` (500, the walking controller; tests
+    /// set another to see the console refuse to drive a robot that is not walking).
+    pub fsm_id: u32,
 }
 
 impl Default for PeerOptions {
     fn default() -> PeerOptions {
-        PeerOptions { camera: true }
+        PeerOptions { camera: true, fsm_id: 500 }
     }
 }
 
@@ -134,6 +137,7 @@ impl SimPeer {
             false => None,
         };
         let camera_stats = camera.as_ref().map(CameraPublisher::stats);
+        let fsm_id = options.fsm_id;
 
         let mut subs = Vec::new();
         {
@@ -257,7 +261,7 @@ impl SimPeer {
                             }
                         }
                         if step.is_multiple_of(20) {
-                            let s = SportModeState { fsm_id: 500, ..SportModeState::default() };
+                            let s = SportModeState { fsm_id, ..SportModeState::default() };
                             let _ = sport_state_pub.put(s.to_bytes()).wait();
                             let door = sim.door();
                             *lock(&snapshot) = Some(SimSnapshot {

@@ -35,6 +35,8 @@ pub struct SimRobot {
     pub base_velocity: [f32; 3],
     velocity_cmd: [f32; 3],
     velocity_until: f64,
+    /// An external push on the base (robot frame, m/s) until a time: a shove or a slip.
+    shove: ([f32; 2], f64),
     /// Body joint positions.
     pub q: [f32; BODY_JOINTS],
     /// Body joint velocities.
@@ -61,6 +63,7 @@ impl SimRobot {
             base_velocity: [0.0; 3],
             velocity_cmd: [0.0; 3],
             velocity_until: 0.0,
+            shove: ([0.0; 2], 0.0),
             q: default,
             dq: [0.0; BODY_JOINTS],
             tau: [0.0; BODY_JOINTS],
@@ -105,6 +108,12 @@ impl SimRobot {
         self.velocity_until = now + f64::from(duration.clamp(0.0, 864_000.0));
     }
 
+    /// Pushes the base with `v` (robot frame, m/s) on top of what it walks for `duration` s: a
+    /// shove, or feet slipping (evaluation injects it to make a press fail).
+    pub fn shove(&mut self, v: [f32; 2], duration: f32, now: f64) {
+        self.shove = (v, now + f64::from(duration.max(0.0)));
+    }
+
     /// The velocity being followed now (zero once the last command's duration has passed).
     pub fn velocity_command(&self, now: f64) -> [f32; 3] {
         if now < self.velocity_until { self.velocity_cmd } else { [0.0; 3] }
@@ -143,7 +152,11 @@ impl SimRobot {
         for (v, c) in self.base_velocity.iter_mut().zip(cmd) {
             *v += (c - *v) * a;
         }
-        let [vx, vy, w] = self.base_velocity;
+        let [mut vx, mut vy, w] = self.base_velocity;
+        if now < self.shove.1 {
+            vx += self.shove.0[0];
+            vy += self.shove.0[1];
+        }
         let (s, c) = self.base.yaw.sin_cos();
         let next = BasePose {
             x: self.base.x + (c * vx - s * vy) * dt,

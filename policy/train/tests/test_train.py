@@ -1,0 +1,124 @@
+"""The training pipeline end to end on a tiny recorded run: the run store reader, one training
+step per model kind, a resume, and the export through the contract.
+
+Needs the training environment (torch, onnx, onnxruntime, mcap; ``scripts/check`` makes it under
+``target/trainenv``) and the ``stageact`` binary (``STAGEACT_BIN``) to record the run with.
+
+    STAGEACT_BIN=target/debug/stageact target/trainenv/bin/python -m unittest discover policy/train/tests
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import unittest
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from stageact import export, train  # noqa: E402
+from stageact.contract import ACTION_NAMES, STATE_NAMES  # noqa: E402
+from stageact.data import DataError, decode_run, load_episodes  # noqa: E402
+
+BIN = os.environ.get("STAGEACT_BIN", str(Path(__file__).resolve().parents[3] / "target/debug/stageact"))
+
+
+class Pipeline(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.tmp = tempfile.TemporaryDirectory(prefix="stageact-train-test-")
+        cls.data = Path(cls.tmp.name) / "demos"
+        # Seed 3 is latched in the 50 % mix: S1 and S2 in 2.5 s.
+        subprocess.run(
+            [BIN, "demos", "--n", "1", "--seed", "3", "--timeout", "2.5", "--jobs", "1", "--out", str(cls.data)],
+            check=True,
+            capture_output=True,
+        )
+        cls.run_dir = cls.data / "runs" / "1"
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.tmp.cleanup()
+
+    def test_the_reader_joins_each_tick_to_its_frame_at_model_size(self):
+        ep = decode_run(self.run_dir, 120, 160)
+        summary = json.loads((self.run_dir / "summary.json").read_text())
+        self.assertEqual(ep.seed, 3)
+        self.assertEqual(ep.door, summary["truth"]["variant"])
+        self.assertEqual(ep.images.shape[1:], (120, 160, 3))
+        self.assertEqual(ep.images.dtype, np.uint8)
+        self.assertEqual(ep.qpos.shape, (len(ep), len(STATE_NAMES)))
+        self.assertEqual(ep.actions.shape, (len(ep), len(ACTION_NAMES)))
+        self.assertGreater(len(ep), 60)
+        self.assertTrue((ep.stages >= 0).all(), "every acting tick carries the expert's stage")
+        self.assertEqual(int(ep.stages[0]), 0, "episodes start in S1")
+        # The frames change as the robot turns and walks: not one image repeated.
+        self.assertGreater(float(np.abs(ep.images[-1].astype(int) - ep.images[0].astype(int)).mean()), 1.0)
+
+    def test_a_run_that_is_not_a_run_is_named(self):
+        with self.assertRaises(DataError) as e:
+            decode_run(Path(self.tmp.name), 120, 160)
+        self.assertIn("summary.json", str(e.exception))
+
+    def test_failed_runs_are_skipped_unless_asked_and_the_cache_is_reused(self):
+        cache = Path(self.tmp.name) / "cache-a"
+        with self.assertRaises(DataError) as e:
+            load_episodes([self.data], 120, 160, cache, include_failed=False, workers=1, log=lambda *_: None)
+        self.assertIn("no usable runs", str(e.exception))
+        eps = load_episodes([self.data], 120, 160, cache, include_failed=True, workers=1)
+        self.assertEqual(len(eps), 1)
+        files = list(cache.glob("*.npz"))
+        self.assertEqual(len(files), 1)
+        mtime = files[0].stat().st_mtime_ns
+        load_episodes([self.data], 120, 160, cache, include_failed=True, workers=1)
+        self.assertEqual(files[0].stat().st_mtime_ns, mtime, "decoded once")
+
+    def test_one_step_of_each_model_trains_resumes_and_exports(self):
+        for kind in ("stageact", "act", "act-history"):
+            with self.subTest(kind=kind):
+                out = Path(self.tmp.name) / f"train-{kind}"
+                args = ["--data", str(self.data), "--out", str(out), "--kind", kind, "--batch", "8", "--include-failed",
+                        "--cache", str(Path(self.tmp.name) / "cache-b"), "--no-progress", "--checkpoint-every", "1",
+                        "--d-model", "32", "--history", "2"]
+                self.assertEqual(train.main(args + ["--steps", "1"]), 0)
+                meta = json.loads((out / "train.json").read_text())
+                self.assertEqual(meta["step"], 1)
+                self.assertEqual(meta["data"]["seeds"], [3])
+                # Resuming: the next call continues at step 1, not from scratch.
+                self.assertEqual(train.main(args + ["--steps", "2"]), 0)
+                self.assertEqual(json.loads((out / "train.json").read_text())["step"], 2)
+                self.assertEqual(len(json.loads((out / "train.json").read_text())["history"]), 2)
+                onnx_path = out / f"{kind}.onnx"
+                self.assertEqual(export.main(["--checkpoint", str(out / "checkpoint.pt"), "--out", str(onnx_path)]), 0)
+                golden = json.loads((out / f"{kind}.golden.json").read_text())
+                self.assertEqual(len(golden["cases"]), 2)
+                self.assertEqual(np.asarray(golden["cases"][0]["actions"]).shape, (100, 32))
+                import onnx
+
+                props = {p.key: p.value for p in onnx.load(str(onnx_path)).metadata_props}
+                self.assertEqual(props["stageact.num_stages"], "5" if kind == "stageact" else "0")
+                self.assertEqual(props.get("stageact.history"), "2" if kind == "act-history" else None)
+                training = json.loads(props["stageact.training"])
+                self.assertEqual((training["steps"], training["data"]["seeds"]), (2, [3]))
+                self.assertIn("git_commit", training)
+
+    def test_a_fixed_seed_reproduces_the_batches(self):
+        eps = load_episodes([self.data], 120, 160, Path(self.tmp.name) / "cache-c", include_failed=True, workers=1)
+        cfg = train.Config(num_stages=5)
+        stats = train.compute_stats(eps, 0.01, 5)
+        import torch
+
+        b = train.Batches(eps, cfg, stats, 4, torch.device("cpu"))
+        x, y = b.draw(5, 17, 8), b.draw(5, 17, 8)
+        for k in x:
+            self.assertTrue(torch.equal(x[k], y[k]), k)
+        self.assertFalse(torch.equal(b.draw(5, 18, 8)["images"], x["images"]))
+
+
+if __name__ == "__main__":
+    unittest.main()
