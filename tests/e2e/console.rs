@@ -373,6 +373,130 @@ fn a_cross_site_form_cannot_take_control_or_start_the_robot() {
     assert_eq!(code, 200, "{reply}");
 }
 
+/// DNS rebinding (issue 22): a request whose `Host` names another server is refused, for REST,
+/// the page and the WebSocket alike, even with the token; the console's own names are served. The
+/// page opened with `?token=` sets the cookie and redirects to itself without the token, and every
+/// answer carries the security headers (CSP without inline script, no framing, nosniff, no referrer).
+#[test]
+fn foreign_hosts_are_refused_the_token_leaves_the_url_and_answers_carry_the_security_headers() {
+    let c = console::start(&["--allowed-host", "g1-console.lab"]);
+    let bearer = format!("Bearer {}", c.token());
+    let port = c.addr().port();
+    let ws_key = [("Upgrade", "websocket"), ("Connection", "Upgrade"), ("Sec-WebSocket-Version", "13")];
+    for host in [format!("rebind.example:{port}"), format!("127.0.0.2:{port}"), "localhost.evil.example".into()] {
+        for path in ["/api/status", "/", "/healthz"] {
+            let (code, reply) = http(&c, "GET", path, &[("Host", &host), ("Authorization", &bearer)], "");
+            assert_eq!(code, 403, "{host} {path}: {reply}");
+            assert!(reply.contains("--allowed-host"), "{reply}");
+        }
+        let mut upgrade = ws_key.to_vec();
+        upgrade.extend([("Host", host.as_str()), ("Sec-WebSocket-Key", "dGhlIHNhbXBsZSBub25jZQ==")]);
+        let path = format!("/ws?token={}", c.token());
+        assert_eq!(http(&c, "GET", &path, &upgrade, "").0, 403, "{host}: WebSocket");
+        let (code, _) = http(
+            &c,
+            "POST",
+            "/api/commands",
+            &[("Host", &host), ("Authorization", &bearer)],
+            r#"{"type":"acquire_control"}"#,
+        );
+        assert_eq!(code, 403, "{host}: a command");
+    }
+    for host in [c.addr().to_string(), format!("localhost:{port}"), format!("G1-Console.lab:{port}")] {
+        let (code, reply) = http(&c, "GET", "/api/status", &[("Host", &host), ("Authorization", &bearer)], "");
+        assert_eq!(code, 200, "{host}: {reply}");
+    }
+    let (_, status) = api(&c, "GET", "/api/status", "");
+    assert!(status["control"]["holder"].is_null() && status["run"].is_null(), "{status}");
+
+    // The page with ?token=: 303 to the same page without it, the cookie set; the page by cookie.
+    let (code, head, _) = console::http_raw(&c, "GET", &format!("/?name=alice&token={}", c.token()), &[], "");
+    assert_eq!(code, 303, "{head}");
+    let lower = head.to_ascii_lowercase();
+    assert!(lower.contains("\r\nlocation: /?name=alice\r\n"), "{head}");
+    assert!(lower.contains(&format!("set-cookie: stageact_token={}; httponly; samesite=strict", c.token())), "{head}");
+    let cookie = format!("stageact_token={}", c.token());
+    let (code, head, body) = console::http_raw(&c, "GET", "/?name=alice", &[("Cookie", &cookie)], "");
+    assert_eq!(code, 200, "{head}");
+    assert!(String::from_utf8_lossy(&body).contains("StageACT Console"));
+    let lower = head.to_ascii_lowercase();
+    for h in [
+        "content-security-policy: default-src 'none'; script-src 'self';",
+        "frame-ancestors 'none'",
+        "x-frame-options: deny",
+        "x-content-type-options: nosniff",
+        "referrer-policy: no-referrer",
+        "cross-origin-resource-policy: same-origin",
+    ] {
+        assert!(lower.contains(h), "the page lacks {h:?}: {head}");
+    }
+    assert!(!lower.contains("unsafe-inline") && !lower.contains("set-cookie"), "{head}");
+    // Refusals carry them too.
+    let (code, head, _) = console::http_raw(&c, "GET", "/api/status", &[], "");
+    assert_eq!(code, 401);
+    assert!(head.to_ascii_lowercase().contains("x-content-type-options: nosniff"), "{head}");
+}
+
+/// `--tls-cert/--tls-key` (issue 22): the console speaks HTTPS with the given certificate (a
+/// self-signed one here, trusted by the client), the cookie is `Secure`, plain HTTP on the port
+/// gets no answer, and a bad certificate file is refused at start, by name.
+#[test]
+fn the_console_serves_https_with_the_given_certificate() {
+    use std::io::{Read as _, Write as _};
+    let dir = stageact_tests::scratch_dir("tls");
+    let generated = rcgen::generate_simple_self_signed(vec!["localhost".into(), "127.0.0.1".into()]).unwrap();
+    let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
+    std::fs::write(&cert, generated.cert.pem()).unwrap();
+    std::fs::write(&key, generated.signing_key.serialize_pem()).unwrap();
+    let (cert_s, key_s) = (cert.display().to_string(), key.display().to_string());
+
+    let bad = dir.join("bad.pem");
+    std::fs::write(&bad, "-----BEGIN NOTHING-----\n").unwrap();
+    let bad_s = bad.display().to_string();
+    let cli = <stageact_server::cli::Cli as clap::Parser>::parse_from([
+        "stageact",
+        "serve",
+        "--bind",
+        "127.0.0.1:0",
+        "--tls-cert",
+        &bad_s,
+        "--tls-key",
+        &key_s,
+    ]);
+    let stageact_server::cli::Command::Serve(args) = cli.command else { panic!("serve") };
+    let e = stageact_server::cli::serve::Console::start(&args).unwrap_err().to_string();
+    assert!(e.contains("--tls-cert") && e.contains("bad.pem"), "{e}");
+
+    let c = console::start(&["--tls-cert", &cert_s, "--tls-key", &key_s]);
+    assert!(c.url().starts_with("https://"), "{}", c.url());
+    let mut roots = rustls::RootCertStore::empty();
+    roots.add(generated.cert.der().clone()).unwrap();
+    #[allow(deprecated)] // ring: no post-quantum key exchange, as the server (http/tls.rs)
+    let provider = std::sync::Arc::new(rustls::crypto::ring::default_provider());
+    let config = rustls::ClientConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .unwrap()
+        .with_root_certificates(roots)
+        .with_no_client_auth();
+    let name = rustls::pki_types::ServerName::try_from("localhost").unwrap();
+    let conn = rustls::ClientConnection::new(std::sync::Arc::new(config), name).unwrap();
+    let tcp = std::net::TcpStream::connect(c.addr()).unwrap();
+    tcp.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let mut tls = rustls::StreamOwned::new(conn, tcp);
+    let req = format!("GET /?token={} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n", c.token());
+    tls.write_all(req.as_bytes()).unwrap();
+    let mut reply = Vec::new();
+    let _ = tls.read_to_end(&mut reply); // the server may close without close_notify
+    let reply = String::from_utf8_lossy(&reply);
+    assert!(reply.starts_with("HTTP/1.1 303"), "{reply}");
+    assert!(reply.to_ascii_lowercase().contains("samesite=strict; path=/; secure"), "{reply}");
+
+    let (code, _) = http(&c, "GET", "/healthz", &[], "");
+    assert_ne!(code, 200, "plain HTTP on the TLS port");
+    drop(c);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// The Unitree remote's stop chord (L2+B) in a `rt/lowstate` aborts a running run at once, with
 /// no browser involved: the bridge stops the robot from its state callback and the loop ends the
 /// run as aborted by the remote. (The chord comes from a Zenoh session on the simulator's endpoint,

@@ -214,7 +214,8 @@ pub mod console {
         (code, serde_json::from_str(&body).unwrap_or_else(|e| panic!("{method} {path}: not JSON ({e}): {body}")))
     }
 
-    /// A plain HTTP/1.1 request: status, head, body bytes.
+    /// A plain HTTP/1.1 request: status, head, body bytes. `Host` is the console's address unless
+    /// `headers` name one.
     pub fn http_raw(
         console: &Console,
         method: &str,
@@ -224,7 +225,10 @@ pub mod console {
     ) -> (u16, String, Vec<u8>) {
         let mut s = TcpStream::connect(console.addr()).unwrap();
         s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-        let mut req = format!("{method} {path} HTTP/1.1\r\nHost: {}\r\n", console.addr());
+        let mut req = format!("{method} {path} HTTP/1.1\r\n");
+        if !headers.iter().any(|(k, _)| k.eq_ignore_ascii_case("host")) {
+            req.push_str(&format!("Host: {}\r\n", console.addr()));
+        }
         if !headers.iter().any(|(k, _)| k.eq_ignore_ascii_case("connection")) {
             req.push_str("Connection: close\r\n");
         }

@@ -5,6 +5,7 @@
 // STAGEACT_BIN overrides the binary, CHROMIUM the browser (default /usr/bin/chromium).
 
 import { spawn } from "node:child_process";
+import { createServer, request as httpRequest } from "node:http";
 import { mkdirSync, mkdtempSync, rmSync, writeFileSync } from "node:fs";
 import { tmpdir } from "node:os";
 import { dirname, join, resolve } from "node:path";
@@ -69,10 +70,95 @@ async function open(name) {
   const page = await context.newPage();
   const errors = [];
   page.on("pageerror", (e) => errors.push(e.message));
+  // Every Content-Security-Policy violation the page meets (the console's own code must cause none).
+  await context.addInitScript(() => {
+    window.__csp = [];
+    document.addEventListener("securitypolicyviolation", (e) => window.__csp.push(`${e.violatedDirective}: ${e.blockedURI}`));
+  });
   await page.goto(`${base}/?token=${TOKEN}&name=${name}`);
   await page.waitForSelector("#link.live", { timeout: 20000 });
+  assert.ok(!page.url().includes("token="), `the token left the address bar: ${page.url()}`);
   return { context, page, errors };
 }
+
+const cspViolations = (page) => page.evaluate(() => window.__csp);
+
+/** The console's status as a script sees it (the token in the Authorization header). */
+async function status() {
+  const r = await fetch(`${base}/api/status`, { headers: { authorization: `Bearer ${TOKEN}` } });
+  assert.equal(r.status, 200);
+  return r.json();
+}
+
+test("a page on another local port cannot take control or start the robot", { timeout: 60000 }, async () => {
+  // The operator's browser has the console open (so it holds the cookie) ...
+  const { context, page } = await open("operator");
+  // ... and another page on the same machine, another port (a notebook, a dev server), tries a
+  // text/plain form (no CORS preflight) and a no-cors fetch with the cookie.
+  const evil = createServer((req, res) => {
+    res.writeHead(200, { "content-type": "text/html" });
+    res.end(`<!doctype html><title>evil</title>
+<form id="f" method="POST" action="${base}/api/commands" enctype="text/plain">
+<input name='{"type":"acquire_control","a":"' value='"}'></form>
+<script>
+fetch("${base}/api/commands", { method: "POST", mode: "no-cors", credentials: "include",
+  headers: { "content-type": "text/plain" }, body: JSON.stringify({ type: "start", stage_source: "oracle" }) })
+  .finally(() => { document.title = "fetched"; document.getElementById("f").submit(); });
+</script>`);
+  });
+  await new Promise((ok) => evil.listen(0, "127.0.0.1", ok));
+  const evilUrl = `http://127.0.0.1:${evil.address().port}/`;
+  const before = await (await fetch(`${base}/metrics`, { headers: { authorization: `Bearer ${TOKEN}` } })).text();
+  const attacker = await context.newPage();
+  await attacker.goto(evilUrl);
+  await attacker.waitForURL(`${base}/api/commands`, { timeout: 10000 });
+  const answer = await attacker.textContent("body");
+  assert.match(answer, /^403: /, `the form's answer: ${answer}`);
+  const after = await (await fetch(`${base}/metrics`, { headers: { authorization: `Bearer ${TOKEN}` } })).text();
+  const refused = (m) => Number(m.match(/^stageact_unauthorized_total (\S+)/m)?.[1] ?? "NaN");
+  assert.ok(refused(after) >= refused(before) + 2, `refused requests: ${refused(before)} → ${refused(after)}`);
+  const s = await status();
+  assert.equal(s.control.holder, null, `control went to ${JSON.stringify(s.control.holder)}`);
+  assert.equal(s.run, null, `a run started: ${JSON.stringify(s.run)}`);
+  await attacker.screenshot({ path: join(artifacts, "cross-site-refused.png") });
+  evil.close();
+
+  // A request that names another host (a DNS-rebinding page) is refused too.
+  const rebound = await new Promise((ok, fail) => {
+    const u = new URL(base);
+    const req = httpRequest(
+      { host: u.hostname, port: u.port, path: "/api/status", headers: { host: `rebind.example:${u.port}`, authorization: `Bearer ${TOKEN}` } },
+      (res) => ok(res.statusCode),
+    );
+    req.on("error", fail);
+    req.end();
+  });
+  assert.equal(rebound, 403);
+
+  // The console's own page still works, and met no CSP violation.
+  assert.deepEqual(await cspViolations(page), []);
+  await context.close();
+});
+
+test("the Content-Security-Policy blocks inline script injected into the page", { timeout: 60000 }, async () => {
+  const { context, page } = await open("csp");
+  const ran = await page.evaluate(async () => {
+    const s = document.createElement("script");
+    s.textContent = "window.__injected = true;";
+    document.body.append(s);
+    const img = document.createElement("img");
+    img.setAttribute("src", "data:image/gif;base64,R0lGODlhAQABAAAAACw=");
+    img.setAttribute("onerror", "window.__injected = true");
+    img.setAttribute("onload", "window.__injected = true");
+    document.body.append(img);
+    await new Promise((r) => setTimeout(r, 300));
+    return window.__injected === true;
+  });
+  assert.equal(ran, false, "an injected inline script ran");
+  const violations = await cspViolations(page);
+  assert.ok(violations.some((v) => v.startsWith("script-src")), `violations: ${JSON.stringify(violations)}`);
+  await context.close();
+});
 
 const frameId = (page) => page.$eval("#camera", (c) => Number(c.dataset.frame ?? "-1"));
 
@@ -154,8 +240,18 @@ test("live supervision, prompting, lease, abort, then review", { timeout: 240000
   await page.waitForSelector('#runs-table tr.run[data-id="1"]', { timeout: 10000 });
   const row = await page.$eval('#runs-table tr.run[data-id="1"]', (r) => r.textContent);
   assert.match(row, /failed/);
+  // Run notes are operator text: an HTML payload in them stays text (and the CSP would block it).
+  const payload = `<script>window.__injected = true</script><img src=x onerror="window.__injected = true">`;
+  const edit = await fetch(`${base}/api/runs/1`, {
+    method: "PATCH",
+    headers: { authorization: `Bearer ${TOKEN}`, "content-type": "application/json" },
+    body: JSON.stringify({ notes: payload }),
+  });
+  assert.equal(edit.status, 200, await edit.text());
   await page.click('#runs-table tr.run[data-id="1"]');
   await page.waitForSelector("#scrub");
+  assert.equal(await page.$eval('textarea[name="notes"]', (t) => t.value), payload, "the notes shown as written");
+  assert.equal(await page.evaluate(() => window.__injected), undefined, "markup in the notes ran");
   await page.$eval("#scrub", (s) => {
     s.value = "1.5";
     s.dispatchEvent(new Event("input"));
@@ -174,6 +270,8 @@ test("live supervision, prompting, lease, abort, then review", { timeout: 240000
   assert.match(two, /1\/1/);
   await page.screenshot({ path: join(artifacts, "evaluation.png"), fullPage: true });
 
+  assert.deepEqual(await cspViolations(page), [], "the console's own pages met no CSP violation");
+  assert.deepEqual(await cspViolations(b.page), [], "nor the second browser's");
   assert.deepEqual(a.errors, [], "no page errors");
   assert.deepEqual(b.errors, [], "no page errors in the second browser");
   await a.context.close();

@@ -1,12 +1,7 @@
-// REST helpers for the review pages (the page's cookie, or ?token=, carries the token).
-
-import { token } from "./conn";
+// REST helpers for the review pages (the page's HttpOnly cookie carries the token).
 
 function headers(): Record<string, string> {
-  const h: Record<string, string> = { "content-type": "application/json" };
-  const t = token();
-  if (t) h.authorization = `Bearer ${t}`;
-  return h;
+  return { "content-type": "application/json" };
 }
 
 export async function getJson<T>(path: string): Promise<T> {
@@ -21,13 +16,6 @@ export async function patchJson<T>(path: string, value: unknown): Promise<T> {
   const body = (await r.json()) as unknown;
   if (!r.ok) throw new Error(`${path}: ${(body as { error?: string }).error ?? r.status}`);
   return body as T;
-}
-
-/** A URL with the token appended when the page has one (for <img> and downloads). */
-export function withToken(path: string): string {
-  const t = token();
-  if (!t) return path;
-  return `${path}${path.includes("?") ? "&" : "?"}token=${encodeURIComponent(t)}`;
 }
 
 export interface StageResult {

@@ -15,10 +15,6 @@ export interface Handlers {
 /** Nothing for this long (status comes at 5 Hz) means the link is stale. */
 export const STALE_MS = 1500;
 
-export function token(): string | null {
-  return new URLSearchParams(location.search).get("token");
-}
-
 export function operatorName(): string {
   const fromUrl = new URLSearchParams(location.search).get("name");
   if (fromUrl) {
@@ -33,11 +29,12 @@ export function operatorName(): string {
   return n;
 }
 
-/** POSTs a client message over REST (the fallback path; the page's cookie carries the token). */
+/**
+ * POSTs a client message over REST (the fallback path). The page's HttpOnly cookie carries the
+ * token: the server took it out of the URL when the page was opened with `?token=`.
+ */
 export async function postCommand(msg: ClientMessage, name: string): Promise<{ ok: boolean; error?: string }> {
   const headers: Record<string, string> = { "content-type": "application/json", "x-client-name": name };
-  const t = token();
-  if (t) headers.authorization = `Bearer ${t}`;
   const r = await fetch("/api/commands", { method: "POST", headers, body: JSON.stringify(msg) });
   return (await r.json()) as { ok: boolean; error?: string };
 }
@@ -80,8 +77,6 @@ export class Connection {
 
   private open(): void {
     const q = new URLSearchParams({ name: this.name });
-    const t = token();
-    if (t) q.set("token", t);
     const proto = location.protocol === "https:" ? "wss" : "ws";
     const ws = new WebSocket(`${proto}://${location.host}/ws?${q}`);
     ws.binaryType = "arraybuffer";

@@ -6,7 +6,7 @@
 import uPlot from "uplot";
 import { Connection, LinkState } from "./conn";
 import { RateMeter, SeriesRing } from "./ring";
-import { CameraFrame, ClientMessage, STAGES, ServerEvent, ServerMessage, Stage, Tick, parseSequence } from "./protocol";
+import { CameraFrame, ClientMessage, STAGES, ServerEvent, ServerMessage, Stage, Tick, describeLocomotion, parseSequence } from "./protocol";
 import { el } from "./dom";
 
 const STAGE_TEXT: Record<Stage, string> = {
@@ -409,6 +409,7 @@ export class LivePage {
       ["overruns / starved", `${s.loop.overruns} / ${s.loop.starved}`],
       ["inference", fmt(s.loop.inference_ms, "ms")],
       ["arms", `${s.streams.arm_phase} (weight ${s.streams.arm_weight.toFixed(2)})`],
+      ["locomotion", describeLocomotion(s.streams)],
       ["frames skipped here", String(this.framesDropped)],
       ["recorder", s.recorder ? (s.recorder.error ? `FAULT: ${s.recorder.error}` : s.recorder.recording ? `recording run #${s.recorder.recording}` : "idle") : "off"],
     ];
@@ -425,3 +426,4 @@ export class LivePage {
     return this.name;
   }
 }
+

@@ -1,5 +1,5 @@
 import { describe, expect, it } from "vitest";
-import { ProtocolError, decodeCamera, parseSequence, parseServerMessage } from "./protocol";
+import { ProtocolError, decodeCamera, describeLocomotion, parseSequence, parseServerMessage } from "./protocol";
 
 function cameraFrame(kind: number, id: number, t: number, jpeg: number[]): ArrayBuffer {
   const buf = new ArrayBuffer(16 + jpeg.length);
@@ -64,5 +64,21 @@ describe("parseSequence", () => {
   it("names the entry that is not a stage", () => {
     expect(() => parseSequence("S1 S6")).toThrow(/"S6" is not a stage/);
     expect(() => parseSequence("  ")).toThrow(/expected stages/);
+  });
+});
+
+describe("describeLocomotion", () => {
+  const base = { lowstate_age_ms: 2, camera_age_ms: 30, arm_phase: "off", arm_weight: 0 };
+  it("says whether the FSM walks with arm control, and why not", () => {
+    expect(describeLocomotion({ ...base, fsm_id: 500, fsm_mode: 0, sport_state_age_ms: 40, locomotion_refusal: null })).toBe(
+      "FSM 500 (mode 0): walking, arms accepted",
+    );
+    expect(describeLocomotion({ ...base, fsm_id: 1, fsm_mode: 0, sport_state_age_ms: 40, locomotion_refusal: "FSM 1 is damping" })).toBe(
+      "FSM 1 (mode 0): NOT READY — FSM 1 is damping",
+    );
+    expect(describeLocomotion({ ...base, fsm_id: null, fsm_mode: null, sport_state_age_ms: null, locomotion_refusal: "none received" })).toBe(
+      "no rt/sportmodestate: NOT READY — none received",
+    );
+    expect(describeLocomotion(base)).toBe("—");
   });
 });

@@ -55,7 +55,18 @@ export interface Status {
     starved: number;
     [k: string]: unknown;
   };
-  streams: { lowstate_age_ms: number | null; camera_age_ms: number | null; arm_phase: string; arm_weight: number };
+  streams: {
+    lowstate_age_ms: number | null;
+    camera_age_ms: number | null;
+    arm_phase: string;
+    arm_weight: number;
+    /** The locomotion FSM (`rt/sportmodestate`); null before the first. */
+    fsm_id?: number | null;
+    fsm_mode?: number | null;
+    sport_state_age_ms?: number | null;
+    /** Why a run cannot start in this locomotion state (null: walking with arm control). */
+    locomotion_refusal?: string | null;
+  };
   recorder: { recording: number | null; error: string | null; dropped: number; bytes: number } | null;
   [k: string]: unknown;
 }
@@ -179,4 +190,11 @@ export function parseSequence(text: string): Stage[] {
     need((STAGES as readonly string[]).includes(s), `sequence: ${JSON.stringify(p)} is not a stage (S1…S5)`);
     return s as Stage;
   });
+}
+
+/** The locomotion FSM as the health panel shows it: id, mode, and whether a run may start. */
+export function describeLocomotion(st: Status["streams"]): string {
+  if (st.fsm_id === undefined) return "—";
+  const fsm = st.fsm_id === null ? "no rt/sportmodestate" : `FSM ${st.fsm_id} (mode ${st.fsm_mode ?? "?"})`;
+  return st.locomotion_refusal ? `${fsm}: NOT READY — ${st.locomotion_refusal}` : `${fsm}: walking, arms accepted`;
 }

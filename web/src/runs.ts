@@ -4,7 +4,7 @@
 // Deep links: #/runs/<id>?t=<seconds>.
 
 import uPlot from "uplot";
-import { RunSummary, Series, getJson, patchJson, withToken } from "./api";
+import { RunSummary, Series, getJson, patchJson } from "./api";
 import { STAGES } from "./protocol";
 import { el, fmt } from "./dom";
 
@@ -110,7 +110,7 @@ export class RunsPage {
       el("a", { href: "#/runs" }, "← runs"),
       el("h2", {}, `Run #${s.id} · ${result}`),
       el("span", { class: "muted" }, `${s.started_at} · ${s.model.name} (${s.model.sha256.slice(0, 12)}) · ${s.stage_source} · ${fmt(s.duration_s)} s${s.episode_seed !== null ? ` · seed ${s.episode_seed}` : ""} · ${s.status}`),
-      el("a", { href: withToken(`/api/runs/${id}/mcap`), download: `stageact-run-${id}.mcap`, id: "download" }, "Download MCAP"),
+      el("a", { href: `/api/runs/${id}/mcap`, download: `stageact-run-${id}.mcap`, id: "download" }, "Download MCAP"),
     );
     this.root.append(head);
     if (s.recording.error) this.root.append(el("p", { class: "error" }, `Recording: ${s.recording.error}`));
@@ -212,7 +212,7 @@ export class RunsPage {
       return;
     }
     this.frameBusy = true;
-    fetch(withToken(`/api/runs/${id}/frame?t=${t.toFixed(3)}`))
+    fetch(`/api/runs/${id}/frame?t=${t.toFixed(3)}`)
       .then(async (r) => {
         if (!r.ok) throw new Error(`frame: ${r.status}`);
         const at = r.headers.get("x-frame-time") ?? "?";

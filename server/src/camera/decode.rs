@@ -62,6 +62,71 @@ pub struct CameraLayout {
     pub eye: Eye,
 }
 
+/// The columns of a received frame that the policy gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Crop {
+    /// The first column kept.
+    pub x0: usize,
+    /// How many columns are kept.
+    pub width: usize,
+    /// Columns that belong to the head camera(s), from the left.
+    pub head_width: usize,
+    /// Whether the head part is binocular (wider than 2:1), so one eye was chosen.
+    pub binocular: bool,
+}
+
+impl CameraLayout {
+    /// Which columns of a `w`×`h` frame the policy gets, or why such a frame is refused.
+    pub fn crop(&self, w: usize, h: usize) -> Result<Crop, String> {
+        let head_width = match self.head_columns {
+            // Wider than a binocular head (2 × 4:3 = 2.67:1): wrist cameras are appended, and
+            // guessing which columns are the head would feed the policy the wrong image.
+            None if w > 3 * h => {
+                return Err(format!(
+                    "camera frame is {w}x{h}, wider than a binocular head: the image server appends wrist cameras; \
+                     say which columns are the head with --head-columns (Unitree's image server with a binocular \
+                     head and two wrist cameras: --head-columns {})",
+                    h * 8 / 3
+                ));
+            }
+            None => w,
+            Some(c) if c > 0 && c <= w => c,
+            Some(c) => {
+                return Err(format!("camera frame is {w}x{h}: head_columns {c} does not fit (expected 1..={w})"));
+            }
+        };
+        let binocular = head_width as f64 / h.max(1) as f64 > 2.0;
+        let (x0, width) = match (binocular, self.eye) {
+            (true, Eye::Left) => (0, head_width / 2),
+            (true, Eye::Right) => (head_width / 2, head_width / 2),
+            _ => (0, head_width),
+        };
+        Ok(Crop { x0, width, head_width, binocular })
+    }
+}
+
+impl Crop {
+    /// One line for an operator: what of a `w`×`h` frame the policy gets.
+    pub fn describe(&self, w: usize, h: usize, eye: Eye) -> String {
+        let head = if self.head_width == w {
+            format!("{w}x{h}, all of it the head")
+        } else {
+            format!("{w}x{h}, head = columns 0..{} (the rest: wrist cameras, dropped)", self.head_width)
+        };
+        let kind = if self.binocular { "binocular" } else { "monocular" };
+        let eye = match (self.binocular, eye) {
+            (true, Eye::Both) | (false, _) => "the whole head image".to_owned(),
+            (true, e) => format!("the {} eye", if e == Eye::Left { "left" } else { "right" }),
+        };
+        format!(
+            "{head}; {kind} head → the policy gets {eye}: columns {}..{} ({}x{h})",
+            self.x0,
+            self.x0 + self.width,
+            self.width
+        )
+    }
+}
+
 /// What one decode produced.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Decoded {
@@ -100,29 +165,7 @@ impl FrameDecoder {
         self.full.resize(size, 0);
         dec.decode_into(&mut self.full).map_err(|e| format!("camera frame {w}x{h}: corrupt JPEG data: {e}"))?;
 
-        let head_w = match self.layout.head_columns {
-            // Wider than a binocular head (2 × 4:3 = 2.67:1): wrist cameras are appended, and
-            // guessing which columns are the head would feed the policy the wrong image.
-            None if w > 3 * h => {
-                return Err(format!(
-                    "camera frame is {w}x{h}, wider than a binocular head: the image server appends wrist cameras; \
-                     say which columns are the head with --head-columns (Unitree's image server with a binocular \
-                     head and two wrist cameras: --head-columns {})",
-                    h * 8 / 3
-                ));
-            }
-            None => w,
-            Some(c) if c > 0 && c <= w => c,
-            Some(c) => {
-                return Err(format!("camera frame is {w}x{h}: head_columns {c} does not fit (expected 1..={w})"));
-            }
-        };
-        let binocular = head_w as f64 / h.max(1) as f64 > 2.0;
-        let (x0, crop_w) = match (binocular, self.layout.eye) {
-            (true, Eye::Left) => (0, head_w / 2),
-            (true, Eye::Right) => (head_w / 2, head_w / 2),
-            _ => (0, head_w),
-        };
+        let Crop { x0, width: crop_w, .. } = self.layout.crop(w, h)?;
         out.resize(crop_w * h * 3, 0);
         if crop_w == w {
             out.copy_from_slice(&self.full);
@@ -222,6 +265,26 @@ mod tests {
         let layout = CameraLayout { head_columns: Some(128), eye: Eye::Right };
         FrameDecoder::new(layout).decode(&j, &mut out).unwrap();
         assert!(near(px(&out, 64, 8, 20), [0, 0, 255]), "right eye");
+    }
+
+    #[test]
+    fn the_crop_is_described_as_the_operator_needs_it() {
+        let unitree = CameraLayout { head_columns: Some(1280), eye: Eye::Left };
+        let c = unitree.crop(2560, 480).unwrap();
+        assert_eq!(c, Crop { x0: 0, width: 640, head_width: 1280, binocular: true });
+        assert_eq!(
+            c.describe(2560, 480, Eye::Left),
+            "2560x480, head = columns 0..1280 (the rest: wrist cameras, dropped); binocular head → the policy gets \
+             the left eye: columns 0..640 (640x480)"
+        );
+        let right = CameraLayout { head_columns: Some(1280), eye: Eye::Right }.crop(2560, 480).unwrap();
+        assert_eq!((right.x0, right.width), (640, 640));
+        let mono = CameraLayout::default().crop(640, 480).unwrap();
+        assert_eq!(
+            mono.describe(640, 480, Eye::Left),
+            "640x480, all of it the head; monocular head → the policy gets the whole head image: columns 0..640 (640x480)"
+        );
+        assert!(CameraLayout::default().crop(2560, 480).unwrap_err().contains("--head-columns 1280"));
     }
 
     #[test]

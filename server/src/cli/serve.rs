@@ -97,6 +97,17 @@ pub struct ServeArgs {
     /// Access token (default: $STAGEACT_TOKEN, else generated and printed).
     #[arg(long)]
     pub token: Option<String>,
+    /// A host name the console also answers to, besides its bound address and `localhost` (a
+    /// DNS name of the lab PC, a reverse proxy's name); repeatable. Requests naming any other
+    /// host are refused (DNS rebinding).
+    #[arg(long, value_name = "NAME")]
+    pub allowed_host: Vec<String>,
+    /// Serve HTTPS with this PEM certificate chain (with --tls-key): for a non-loopback bind.
+    #[arg(long, value_name = "PEM", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The PEM private key for --tls-cert.
+    #[arg(long, value_name = "PEM", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
     /// Safety limits: `first-run` for the first sessions on a robot (0.3 m/s, 0.3 rad/s, joint
     /// targets at most 0.02 rad per tick); with a `[safety]` table, the lower of each motion limit.
     #[arg(long, value_enum, default_value_t = Profile::Standard)]
@@ -189,6 +200,7 @@ pub struct Console {
     shutdown: Option<tokio::sync::oneshot::Sender<()>>,
     addr: SocketAddr,
     token: String,
+    tls: bool,
     safety: SafetyConfig,
     state: Arc<AppState>,
     camera: Option<Camera>,
@@ -222,6 +234,15 @@ impl Console {
         if !args.bind.ip().is_loopback() && given.is_none() {
             anyhow::bail!("--bind {}: a non-loopback address needs --token (or STAGEACT_TOKEN)", args.bind);
         }
+        // Bad certificate files are refused before anything runs.
+        let tls = match (&args.tls_cert, &args.tls_key) {
+            (Some(cert), Some(key)) => {
+                let files = http::tls::TlsFiles { cert: cert.clone(), key: key.clone() };
+                files.server_config().map_err(anyhow::Error::msg)?;
+                Some(files)
+            }
+            _ => None,
+        };
         let token = match &given {
             Some(t) if t.len() < 16 => anyhow::bail!("--token: expected at least 16 characters, found {}", t.len()),
             Some(t) => t.clone(),
@@ -354,12 +375,14 @@ impl Console {
             next_client: AtomicU64::new(1),
             robot: format!("{robot_desc}; camera {camera_spec}"),
             runs: store.clone(),
+            hosts: http::guard::HostPolicy::new(addr.ip(), &args.allowed_host),
+            tls: tls.is_some(),
         });
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
         let server = runtime.spawn({
             let state = Arc::clone(&state);
             async move {
-                http::serve_on(state, listener, async move {
+                http::serve_on(state, listener, tls, async move {
                     let _ = rx.await;
                 })
                 .await
@@ -372,6 +395,7 @@ impl Console {
             shutdown: Some(tx),
             addr,
             token,
+            tls: state.tls,
             safety,
             state,
             camera: Some(camera),
@@ -399,6 +423,11 @@ impl Console {
     /// Where the web server listens.
     pub fn addr(&self) -> SocketAddr {
         self.addr
+    }
+
+    /// The console's address as a URL base: `http://ADDR` or, with --tls-cert, `https://ADDR`.
+    pub fn url(&self) -> String {
+        format!("{}://{}", if self.tls { "https" } else { "http" }, self.addr)
     }
 
     /// The access token.
@@ -529,7 +558,13 @@ impl Drop for Console {
 pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
     let console = Console::start(args)?;
     let addr = console.addr();
-    println!("StageACT console: http://{addr}/?token={}", console.token());
+    println!("StageACT console: {}/?token={}", console.url(), console.token());
+    if !addr.ip().is_loopback() && args.tls_cert.is_none() {
+        eprintln!(
+            "warning: serving plain HTTP on {addr}, a non-loopback address: the token, the camera and every command \
+             cross the network unencrypted. Use --tls-cert/--tls-key, or a TLS reverse proxy (README, Threat model)."
+        );
+    }
     println!("  robot:  {}", console.state().robot);
     println!("  model:  {}", console.state().model_path);
     println!("  runs:   {}", console.runs().dir().display());

@@ -278,7 +278,7 @@ pub struct LoopHealth {
 }
 
 /// Stream ages.
-#[derive(Debug, Clone, Copy, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize)]
 pub struct StreamHealth {
     /// `rt/lowstate` age, ms (None: never received).
     pub lowstate_age_ms: Option<f64>,
@@ -288,6 +288,14 @@ pub struct StreamHealth {
     pub arm_phase: ArmPhase,
     /// arm_sdk weight.
     pub arm_weight: f32,
+    /// The locomotion FSM from `rt/sportmodestate`: id and mode (None: none received).
+    pub fsm_id: Option<u32>,
+    /// The FSM's mode.
+    pub fsm_mode: Option<u32>,
+    /// `rt/sportmodestate` age, ms.
+    pub sport_state_age_ms: Option<f64>,
+    /// Why the locomotion state rules out a run (None: walking with arm control).
+    pub locomotion_refusal: Option<String>,
 }
 
 /// What `status` carries (the server adds `you` and `viewers`).
@@ -893,6 +901,10 @@ impl Loop {
             camera_age_ms: camera_age.map(ms),
             arm_phase: self.obs.arm_phase,
             arm_weight: self.obs.arm_weight,
+            fsm_id: self.obs.fsm.map(|f| f.0),
+            fsm_mode: self.obs.fsm.map(|f| f.1),
+            sport_state_age_ms: self.obs.sport_state_age.map(ms),
+            locomotion_refusal: crate::bridge::locomotion_refusal(&self.obs, LOCOMOTION_STATE_TIMEOUT),
         };
         // Never wait for a reader: skip this refresh if the snapshot is being copied.
         if let Ok(mut s) = self.outputs.status.try_lock() {

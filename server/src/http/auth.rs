@@ -2,8 +2,10 @@
 //!
 //! Every route but `/healthz` needs the token: `Authorization: Bearer T`, `?token=T` (how a
 //! browser opens the page and the WebSocket), or the `stageact_token` cookie, which a request
-//! authenticated by the query parameter gets set (HttpOnly, SameSite=Strict) so the page's later
-//! requests carry it. Comparison is constant-time.
+//! authenticated by the query parameter gets set (HttpOnly, SameSite=Strict, Secure over TLS) so
+//! the page's later requests carry it. The page itself, opened with `?token=`, is answered with a
+//! redirect to the same address without the token (the cookie set), so the token does not stay in
+//! the address bar, the history or a screenshot. Comparison is constant-time.
 //!
 //! Cross-site requests are refused before the token is even looked at ([`cross_site`]): a request
 //! that changes state (anything but GET, HEAD and OPTIONS) must not come from another origin (its
@@ -115,13 +117,34 @@ pub async fn require_token(State(state): State<Arc<AppState>>, request: Request,
         )
             .into_response();
     }
-    let mut response = next.run(request).await;
+    // The page opened with `?token=`: set the cookie and send the browser to the same page without
+    // the token, so it stays out of the history, the address bar and screenshots.
+    let page = from_query && request.method() == Method::GET && request.uri().path() == "/";
+    let mut response = if page {
+        let rest = without_token(request.uri().query());
+        let location = if rest.is_empty() { "/".to_owned() } else { format!("/?{rest}") };
+        (StatusCode::SEE_OTHER, [(header::LOCATION, location)]).into_response()
+    } else {
+        next.run(request).await
+    };
+    let secure = if state.tls { "; Secure" } else { "" };
     if from_query
-        && let Ok(v) = HeaderValue::from_str(&format!("{COOKIE}={}; HttpOnly; SameSite=Strict; Path=/", state.token))
+        && let Ok(v) =
+            HeaderValue::from_str(&format!("{COOKIE}={}; HttpOnly; SameSite=Strict; Path=/{secure}", state.token))
     {
         response.headers_mut().append(header::SET_COOKIE, v);
     }
     response
+}
+
+/// A query string without its `token=` pairs.
+fn without_token(query: Option<&str>) -> String {
+    query
+        .unwrap_or("")
+        .split('&')
+        .filter(|kv| !kv.is_empty() && !kv.starts_with("token="))
+        .collect::<Vec<_>>()
+        .join("&")
 }
 
 /// Whether a WebSocket upgrade's `Origin` (if any) is this server: same host and port as `Host`.
@@ -154,6 +177,10 @@ mod tests {
         assert!(
             constant_time_eq(b"abc", b"abc") && !constant_time_eq(b"abc", b"abd") && !constant_time_eq(b"ab", b"abc")
         );
+        assert_eq!(without_token(Some("token=abc&name=alice")), "name=alice");
+        assert_eq!(without_token(Some("name=a&token=abc&x=1")), "name=a&x=1");
+        assert_eq!(without_token(Some("token=abc")), "");
+        assert_eq!(without_token(None), "");
         let t = generate_token().unwrap();
         assert_eq!(t.len(), 32);
         assert_ne!(t, generate_token().unwrap());

@@ -1,10 +1,13 @@
 //! The HTTP side of the console (axum): the WebSocket `/ws`, REST for scripts, `/metrics`,
-//! `/healthz`, and the token check in front of all of it but `/healthz`.
+//! `/healthz`, the `Host` check and security headers in front of all of it, and the token check in
+//! front of all of it but `/healthz`; plain HTTP, or HTTPS with `--tls-cert`/`--tls-key` (rustls).
 //!
 //! | module | owns |
 //! | --- | --- |
-//! | [`auth`] | the access token (header, `?token=`, or the cookie the page gets), constant-time comparison, the Origin check |
+//! | [`auth`] | the access token (header, `?token=`, or the cookie the page gets), constant-time comparison, the cross-site and Origin checks |
+//! | [`guard`] | the `Host` check against DNS rebinding, the Content-Security-Policy and the other security headers |
 //! | [`runs`] | run review: list with filters, one run, series, the frame at a time, MCAP download, edits, Tables I/II |
+//! | [`tls`] | the certificate and key for HTTPS (PEM files), loaded into a rustls server configuration |
 //! | [`ui`] | the browser UI: the committed `static/` build, embedded in the binary |
 //! | [`ws`] | one task per WebSocket client: hello, 5 Hz status, ticks, events, camera frames (latest-wins), inputs with a rate limit |
 //!
@@ -13,11 +16,12 @@
 //! counted in `/metrics`), never the control loop or the other clients.
 
 pub mod auth;
+pub mod guard;
 pub mod runs;
+pub mod tls;
 pub mod ui;
 pub mod ws;
 
-use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Duration;
@@ -77,6 +81,10 @@ pub struct AppState {
     pub robot: String,
     /// The recorded runs.
     pub runs: crate::record::store::RunStore,
+    /// The names this server answers to.
+    pub hosts: guard::HostPolicy,
+    /// Whether the console is served over TLS (the cookie is then `Secure`).
+    pub tls: bool,
 }
 
 impl std::fmt::Debug for AppState {
@@ -132,26 +140,35 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/api/runs/{id}/mcap", get(runs::mcap))
         .route("/api/tables", get(runs::tables_route))
         .layer(axum::middleware::from_fn_with_state(Arc::clone(&state), auth::require_token));
-    Router::new().route("/healthz", get(|| async { "ok\n" })).merge(protected).with_state(state)
+    Router::new()
+        .route("/healthz", get(|| async { "ok\n" }))
+        .merge(protected)
+        .layer(axum::middleware::from_fn_with_state(Arc::clone(&state), guard::check_host_and_secure))
+        .with_state(state)
 }
 
-/// Binds and serves until `shutdown` resolves.
-pub async fn serve(
-    state: Arc<AppState>,
-    addr: SocketAddr,
-    shutdown: impl Future<Output = ()> + Send + 'static,
-) -> std::io::Result<()> {
-    let listener = tokio::net::TcpListener::bind(addr).await?;
-    serve_on(state, listener, shutdown).await
-}
-
-/// Serves on a bound listener (tests bind port 0 themselves).
+/// Serves on a bound listener (tests bind port 0 themselves) until `shutdown` resolves: plain
+/// HTTP, or HTTPS when `tls` is given.
 pub async fn serve_on(
     state: Arc<AppState>,
     listener: tokio::net::TcpListener,
+    tls: Option<tls::TlsFiles>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    axum::serve(listener, router(state)).with_graceful_shutdown(shutdown).await
+    let app = router(state);
+    let Some(files) = tls else {
+        return axum::serve(listener, app).with_graceful_shutdown(shutdown).await;
+    };
+    let config = files.server_config().map_err(std::io::Error::other)?;
+    let handle = axum_server::Handle::new();
+    tokio::spawn({
+        let handle = handle.clone();
+        async move {
+            shutdown.await;
+            handle.graceful_shutdown(Some(Duration::from_secs(1)));
+        }
+    });
+    axum_server::from_tcp_rustls(listener.into_std()?, config)?.handle(handle).serve(app.into_make_service()).await
 }
 
 /// The status as JSON, with `you` for `client`.
@@ -332,7 +349,7 @@ async fn metrics(State(state): State<Arc<AppState>>) -> Response {
     metric(
         "unauthorized_total",
         "counter",
-        "Requests without a valid token.",
+        "Requests refused: no valid token, cross-site, or a Host this console does not answer to.",
         st.unauthorized.load(Ordering::Relaxed) as f64,
     );
     if let Some(r) = &s.recorder {
