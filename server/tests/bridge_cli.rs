@@ -239,3 +239,60 @@ fn echo_refuses_unknown_keys_and_bad_scopes() {
     let e = assert_one_line_failure(&stageact(&["bridge", "echo", "--scope", "a/*", "--count", "1"]));
     assert!(e.contains("scope"), "{e}");
 }
+
+/// `bridge echo --camera` against a stand-in for Unitree's image server (a ZeroMQ PUB socket in
+/// this process sending its shipped layout: a binocular head, 1280×480, with two wrist cameras
+/// beside it, 2560×480): without `--head-columns` the frame is refused and the fix is named; with
+/// `--head-columns 1280` echo says the policy gets the left eye, columns 0..640.
+#[test]
+fn echo_camera_shows_what_of_a_2560_px_frame_the_policy_gets() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let img = image::RgbImage::from_fn(2560, 480, |x, y| image::Rgb([(x % 251) as u8, (y % 241) as u8, 90]));
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80).encode_image(&img).unwrap();
+    let done = std::sync::Arc::new(AtomicBool::new(false));
+    let (tx, rx) = std::sync::mpsc::channel();
+    let server = {
+        let done = std::sync::Arc::clone(&done);
+        std::thread::Builder::new()
+            .name("fake-image-server".into())
+            .spawn(move || {
+                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+                rt.block_on(async move {
+                    use zeromq::{Socket as _, SocketSend as _};
+                    let mut socket = zeromq::PubSocket::new();
+                    let endpoint = socket.bind("tcp://127.0.0.1:0").await.unwrap();
+                    tx.send(endpoint.to_string()).unwrap();
+                    while !done.load(Ordering::Relaxed) {
+                        socket.send(zeromq::ZmqMessage::from(jpeg.clone())).await.unwrap();
+                        tokio::time::sleep(std::time::Duration::from_millis(33)).await;
+                    }
+                });
+            })
+            .unwrap()
+    };
+    let camera = rx.recv().unwrap().replacen("tcp://", "zmq://", 1);
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let listen = format!("tcp/127.0.0.1:{port}");
+    let echo = |extra: &[&str]| {
+        let mut args = vec!["bridge", "echo", "--listen", &listen, "--camera", &camera, "--duration", "3"];
+        args.extend_from_slice(extra);
+        let out = stageact(&args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let refused = echo(&[]);
+    assert!(refused.contains("camera frame is 2560x480") && refused.contains("--head-columns 1280"), "{refused}");
+    let cut = echo(&["--head-columns", "1280"]);
+    assert!(
+        cut.contains(
+            "2560x480, head = columns 0..1280 (the rest: wrist cameras, dropped); binocular head → the policy gets \
+             the left eye: columns 0..640 (640x480)"
+        ),
+        "{cut}"
+    );
+    let right = echo(&["--head-columns", "1280", "--eye", "right"]);
+    assert!(right.contains("the right eye: columns 640..1280 (640x480)"), "{right}");
+    done.store(true, Ordering::Relaxed);
+    server.join().unwrap();
+}

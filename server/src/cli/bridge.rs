@@ -24,6 +24,7 @@ use zenoh::Wait;
 use zenoh::sample::Sample;
 
 use crate::bridge::{Keys, Mode, SessionOptions};
+use crate::camera::{Camera, CameraLayout, CameraSpec, Eye};
 use crate::robot::{AnyMessage, MessageType};
 use crate::sync::lock;
 
@@ -95,9 +96,17 @@ pub struct EchoArgs {
     /// the console reads or writes, plus rt/lowcmd.
     #[arg(long = "key", value_name = "TOPIC")]
     pub keys: Vec<String>,
-    /// Also watch this Zenoh key as a camera (one JPEG per sample), e.g. rt/camera/head.
-    #[arg(long, value_name = "KEY")]
-    pub camera_key: Option<String>,
+    /// Also watch a camera, as `serve --camera` takes it (`zmq://HOST:PORT` for Unitree's image
+    /// server, `zenoh:KEY`), through the console's own decoder: the frame's size and which
+    /// columns the policy would get with --head-columns and --eye.
+    #[arg(long, value_name = "SPEC")]
+    pub camera: Option<CameraSpec>,
+    /// With --camera: the columns, from the left, that are the head camera (as for `serve`).
+    #[arg(long, value_name = "N", requires = "camera")]
+    pub head_columns: Option<usize>,
+    /// With --camera: which eye of a binocular head the policy gets (as for `serve`).
+    #[arg(long, value_enum, default_value_t = Eye::Left)]
+    pub eye: Eye,
 }
 
 /// `bridge decode`.
@@ -166,22 +175,6 @@ fn read(path: &Path) -> anyhow::Result<Vec<u8>> {
     std::fs::read(path).with_context(|| format!("failed to read {}", path.display()))
 }
 
-/// What a watched key carries.
-#[derive(Debug, Clone, Copy)]
-enum Kind {
-    Msg(MessageType),
-    Jpeg,
-}
-
-impl Kind {
-    fn name(self) -> &'static str {
-        match self {
-            Kind::Msg(t) => t.name(),
-            Kind::Jpeg => "JPEG",
-        }
-    }
-}
-
 #[derive(Debug, Default)]
 struct EchoStream {
     received: u64,
@@ -193,19 +186,19 @@ struct EchoStream {
 }
 
 /// The G1 keys (topic, unscoped) and what they carry.
-fn echo_topics() -> Vec<(&'static str, Kind)> {
+fn echo_topics() -> Vec<(&'static str, MessageType)> {
     use MessageType as T;
     vec![
-        ("rt/lowstate", Kind::Msg(T::LowState)),
-        ("rt/dex3/left/state", Kind::Msg(T::HandState)),
-        ("rt/dex3/right/state", Kind::Msg(T::HandState)),
-        ("rt/sportmodestate", Kind::Msg(T::SportModeState)),
-        ("rt/api/sport/response", Kind::Msg(T::Response)),
-        ("rt/arm_sdk", Kind::Msg(T::LowCmd)),
-        ("rt/dex3/left/cmd", Kind::Msg(T::HandCmd)),
-        ("rt/dex3/right/cmd", Kind::Msg(T::HandCmd)),
-        ("rt/api/sport/request", Kind::Msg(T::Request)),
-        ("rt/lowcmd", Kind::Msg(T::LowCmd)),
+        ("rt/lowstate", T::LowState),
+        ("rt/dex3/left/state", T::HandState),
+        ("rt/dex3/right/state", T::HandState),
+        ("rt/sportmodestate", T::SportModeState),
+        ("rt/api/sport/response", T::Response),
+        ("rt/arm_sdk", T::LowCmd),
+        ("rt/dex3/left/cmd", T::HandCmd),
+        ("rt/dex3/right/cmd", T::HandCmd),
+        ("rt/api/sport/request", T::Request),
+        ("rt/lowcmd", T::LowCmd),
     ]
 }
 
@@ -238,14 +231,11 @@ fn summarise(msg: &AnyMessage) -> String {
 fn echo(args: &EchoArgs) -> anyhow::Result<()> {
     let keys = Keys::new(args.zenoh.scope.as_deref())?;
     let prefix = keys.lowstate.strip_suffix("rt/lowstate").unwrap_or_default().to_owned();
-    let mut topics: Vec<(String, Kind)> = echo_topics()
+    let topics: Vec<(String, MessageType)> = echo_topics()
         .into_iter()
         .filter(|(t, _)| args.keys.is_empty() || args.keys.iter().any(|k| k.trim_matches('/') == *t))
         .map(|(t, k)| (t.to_owned(), k))
         .collect();
-    if let Some(cam) = &args.camera_key {
-        topics.push((cam.trim_matches('/').to_owned(), Kind::Jpeg));
-    }
     for k in &args.keys {
         if !topics.iter().any(|(t, _)| t == k.trim_matches('/')) {
             anyhow::bail!(
@@ -263,6 +253,15 @@ fn echo(args: &EchoArgs) -> anyhow::Result<()> {
         if prefix.is_empty() { String::new() } else { format!(" under {prefix}") }
     );
 
+    let layout = CameraLayout { head_columns: args.head_columns, eye: args.eye };
+    let camera = match &args.camera {
+        Some(spec) => {
+            let spec = scoped(spec, &prefix);
+            Some((Camera::start(&spec, layout, Some(&session))?, spec))
+        }
+        None => None,
+    };
+
     let start = Instant::now();
     let total = Arc::new(AtomicU64::new(0));
     let streams: Arc<Mutex<Vec<EchoStream>>> =
@@ -276,22 +275,15 @@ fn echo(args: &EchoArgs) -> anyhow::Result<()> {
             .declare_subscriber(key.clone())
             .callback(move |sample: Sample| {
                 let bytes = sample.payload().to_bytes();
-                let decoded = match kind {
-                    Kind::Msg(t) => AnyMessage::decode(t, &bytes, true).map(Some).map_err(|e| e.to_string()),
-                    Kind::Jpeg => Ok(None),
-                };
-                let summary = match &decoded {
-                    Ok(Some(m)) => summarise(m),
-                    Ok(None) => format!("{} bytes", bytes.len()),
-                    Err(_) => String::new(),
-                };
+                let decoded = AnyMessage::decode(kind, &bytes, true).map_err(|e| e.to_string());
+                let summary = decoded.as_ref().map(summarise).unwrap_or_default();
                 if json {
                     let line = serde_json::json!({
                         "key": key_for_cb,
                         "type": kind.name(),
                         "t": start.elapsed().as_secs_f64(),
                         "bytes": bytes.len(),
-                        "message": decoded.as_ref().ok().and_then(|m| m.as_ref()),
+                        "message": decoded.as_ref().ok(),
                         "error": decoded.as_ref().err(),
                     });
                     let mut out = std::io::stdout().lock();
@@ -363,6 +355,9 @@ fn echo(args: &EchoArgs) -> anyhow::Result<()> {
                     out += &format!("{:<28} last error: {e}\n", "");
                 }
             }
+            if let Some((cam, spec)) = &camera {
+                out += &camera_report(cam, spec, layout);
+            }
             let _ = std::io::stdout().lock().write_all(out.as_bytes());
         }
         if done {
@@ -370,6 +365,39 @@ fn echo(args: &EchoArgs) -> anyhow::Result<()> {
         }
     }
     drop(subscribers);
+    drop(camera);
     session.close().wait().map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
     Ok(())
+}
+
+/// A Zenoh camera key under the bridge's scope, as the subscriber sees it.
+fn scoped(spec: &CameraSpec, prefix: &str) -> CameraSpec {
+    match spec {
+        CameraSpec::Zenoh(key) if !prefix.is_empty() && !key.starts_with(prefix) => {
+            CameraSpec::Zenoh(format!("{prefix}{key}"))
+        }
+        other => other.clone(),
+    }
+}
+
+/// The camera's lines of the echo table: counters, the frame's size and what the policy gets.
+fn camera_report(cam: &Camera, spec: &CameraSpec, layout: CameraLayout) -> String {
+    let feed = cam.feed();
+    let st = feed.stats();
+    let age = feed.age().map_or("-".to_owned(), |a| format!("{:.0}", a.as_secs_f64() * 1e3));
+    let mut out = format!(
+        "camera {spec}: {} received, {} decoded, {} errors, age {age} ms\n",
+        st.received, st.decoded, st.decode_errors
+    );
+    if let Some(f) = feed.latest() {
+        let (w, h) = f.source_size;
+        match layout.crop(w, h) {
+            Ok(c) => out += &format!("  {}\n", c.describe(w, h, layout.eye)),
+            Err(e) => out += &format!("  {e}\n"),
+        }
+    }
+    if let Some(e) = feed.last_error() {
+        out += &format!("  last error: {e}\n");
+    }
+    out
 }
