@@ -497,6 +497,54 @@ fn the_console_serves_https_with_the_given_certificate() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The config file's `[bridge]` table reaches the wire: a joint's gains given there are what
+/// `rt/arm_sdk` carries once a run engages the arms (watched from a third Zenoh session, as the
+/// robot receives them); a table that would leave a joint limp is refused at start, by name.
+#[test]
+fn the_bridge_table_sets_the_gains_on_the_wire_and_a_limp_joint_is_refused() {
+    use stageact_server::robot::{AnyMessage, MessageType, joints::BODY};
+    use zenoh::Wait as _;
+    let bad = console::config("bridge-bad", "[bridge.gains]\nwaist = { kp = 0 }\n");
+    let cli = <stageact_server::cli::Cli as clap::Parser>::parse_from([
+        "stageact",
+        "serve",
+        "--bind",
+        "127.0.0.1:0",
+        "--config",
+        &bad,
+    ]);
+    let stageact_server::cli::Command::Serve(args) = cli.command else { panic!("serve") };
+    let e = stageact_server::cli::serve::Console::start(&args).unwrap_err().to_string();
+    assert!(e.contains("[bridge.gains] waist.kp: expected 0 < kp ≤ 500, found 0"), "{e}");
+
+    let good = console::config(
+        "bridge-good",
+        "[bridge]\narm_ramp_up = 300\n[bridge.gains]\nleft_elbow = { kp = 55, kd = 2.5 }\n",
+    );
+    let c = console::start(&["--config", &good]);
+    let elbow = BODY.iter().position(|j| j.name == "left_elbow").unwrap();
+    let session = stageact_server::bridge::SessionOptions::connect_to(c.sim_endpoint().unwrap()).open().unwrap();
+    let (tx, rx) = std::sync::mpsc::sync_channel(1024);
+    let _sub = session
+        .declare_subscriber("rt/arm_sdk")
+        .callback(move |s| {
+            if let Ok(AnyMessage::LowCmd(cmd)) = AnyMessage::decode(MessageType::LowCmd, &s.payload().to_bytes(), true)
+            {
+                let _ = tx.try_send((cmd.motor_cmd[29].q, cmd.motor_cmd[elbow].kp, cmd.motor_cmd[elbow].kd));
+            }
+        })
+        .wait()
+        .unwrap();
+    let mut op = ws(&c, "erin");
+    op.send(&json!({"type": "acquire_control"}));
+    op.send(&json!({"type": "start", "stage_source": "constant", "stage": "S1"}));
+    op.until("running", Duration::from_secs(10), running);
+    let (weight, kp, kd) = std::iter::from_fn(|| rx.recv_timeout(Duration::from_secs(2)).ok())
+        .find(|(w, _, _)| *w > 0.99)
+        .expect("rt/arm_sdk at weight 1");
+    assert_eq!((kp, kd), (55.0, 2.5), "left_elbow's gains at weight {weight}");
+}
+
 /// The Unitree remote's stop chord (L2+B) in a `rt/lowstate` aborts a running run at once, with
 /// no browser involved: the bridge stops the robot from its state callback and the loop ends the
 /// run as aborted by the remote. (The chord comes from a Zenoh session on the simulator's endpoint,

@@ -7,6 +7,7 @@
 //! | --- | --- |
 //! | [`session`] | Zenoh session options (peer/client, endpoints, scouting, config file) and the scoped [`Keys`] |
 //! | [`arm`] | the `rt/arm_sdk` stream: weight ramp, velocity-limited stepping toward the target, gains; the Dex-3 command stream |
+//! | [`settings`] | the config file's `[bridge]` table: gains per group or joint, joint set, ramps, rates, dead-man time, CRC check |
 //! | [`rpc`] | LocoClient `SetVelocity` / `StopMove` requests on `rt/api/sport/request` and response matching by request id |
 //! | [`zenoh_robot`] | [`ZenohRobot`]: subscribers → observation snapshot, the 250 Hz publisher thread |
 //!
@@ -26,11 +27,13 @@ use crate::robot::joints::{BODY_JOINTS, HAND_JOINTS};
 pub mod arm;
 pub mod rpc;
 pub mod session;
+pub mod settings;
 pub mod zenoh_robot;
 
 pub use arm::{ArmConfig, ArmPhase, HandConfig};
 pub use rpc::SportConfig;
 pub use session::{Keys, Mode, SessionOptions};
+pub use settings::BridgeSettings;
 pub use zenoh_robot::{BridgeConfig, ZenohRobot};
 
 /// The latest robot state, copied out of the bridge by [`Robot::observe`]. Arrays are in robot

@@ -142,6 +142,8 @@ struct FileConfig {
     #[serde(default)]
     safety: Option<SafetyConfig>,
     #[serde(default)]
+    bridge: Option<crate::bridge::BridgeSettings>,
+    #[serde(default)]
     recording: Option<RecordingConfig>,
 }
 
@@ -230,6 +232,11 @@ impl Console {
         let safety = file.safety.unwrap_or_default();
         safety.validate().map_err(|e| anyhow::anyhow!("--config: {e}"))?;
         let safety = safety.with_profile(args.profile);
+        let bridge_config = file
+            .bridge
+            .as_ref()
+            .map_or_else(|| Ok(BridgeConfig::default()), |b| b.apply(BridgeConfig::default()))
+            .map_err(|e| anyhow::anyhow!("--config: {e}"))?;
         let given = args.token.clone().or_else(|| std::env::var("STAGEACT_TOKEN").ok().filter(|t| !t.is_empty()));
         if !args.bind.ip().is_loopback() && given.is_none() {
             anyhow::bail!("--bind {}: a non-loopback address needs --token (or STAGEACT_TOKEN)", args.bind);
@@ -328,7 +335,7 @@ impl Console {
             }
         };
         let session = opts.open()?;
-        let robot: Arc<dyn Robot> = Arc::new(ZenohRobot::start(&session, &keys, BridgeConfig::default())?);
+        let robot: Arc<dyn Robot> = Arc::new(ZenohRobot::start(&session, &keys, bridge_config)?);
         let camera = Camera::start(
             &camera_spec,
             CameraLayout { eye: args.eye, head_columns: args.head_columns },
