@@ -37,11 +37,17 @@ impl Drop for Server {
 }
 
 fn serve(data: &Path) -> Server {
+    serve_logging_to(data, Stdio::inherit(), &[])
+}
+
+/// [`serve`] with its standard error (the log) going to `stderr`, and `extra` flags.
+fn serve_logging_to(data: &Path, stderr: Stdio, extra: &[&str]) -> Server {
     let mut child = Command::new(env!("CARGO_BIN_EXE_stageact"))
+        .args(extra)
         .args(["serve", "--bind", "127.0.0.1:0", "--token", TOKEN, "--duration", "120", "--data-dir"])
         .arg(data)
         .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
+        .stderr(stderr)
         .spawn()
         .unwrap();
     let mut out = BufReader::new(child.stdout.take().unwrap());
@@ -205,7 +211,9 @@ fn a_run_stopped_by_sigterm_is_closed_cleanly_not_interrupted() {
     let _serial = one_at_a_time();
     let data = scratch().join("sigterm");
     std::fs::create_dir_all(&data).unwrap();
-    let mut server = serve(&data);
+    let log_path = data.join("serve.log");
+    let log = std::fs::File::create(&log_path).unwrap();
+    let mut server = serve_logging_to(&data, Stdio::from(log), &["--log-format", "json"]);
     let id = run_for(&server, Duration::from_millis(1500));
 
     let pid = server.child.id().to_string();
@@ -229,6 +237,20 @@ fn a_run_stopped_by_sigterm_is_closed_cleanly_not_interrupted() {
     assert!(summary["end"]["reason"].as_str().unwrap().contains("shutting down"), "{summary}");
     let d = read::run_data(&run.join("run.mcap")).unwrap();
     assert!(!d.recovery_mode, "a finished, indexed MCAP: {summary}");
+    // The log (--log-format json): one JSON object a line, the run's start and its end with the
+    // reason, each with the run's id.
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    let lines: Vec<Value> = log
+        .lines()
+        .filter(|l| l.starts_with('{'))
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not JSON ({e}): {l}")))
+        .collect();
+    let of_run = |kind: &str| lines.iter().find(|l| l["event"] == kind && l["run"] == id).cloned();
+    let started = of_run("run_started").unwrap_or_else(|| panic!("no run_started line in:\n{log}"));
+    assert_eq!(started["level"], "INFO", "{started}");
+    let ended = of_run("abort").or_else(|| of_run("run_finished")).unwrap_or_else(|| panic!("no end in:\n{log}"));
+    assert!(ended["message"].as_str().unwrap().contains("shutting down"), "{ended}");
+    assert!(ended["timestamp"].is_string() && ended["tick"].as_u64().unwrap() > 0, "{ended}");
     assert!(d.ticks.len() >= 30, "{} ticks", d.ticks.len());
     drop(server);
     // Restarting finds nothing to recover.

@@ -22,9 +22,41 @@ use clap::{Parser, Subcommand};
 #[derive(Debug, Parser)]
 #[command(name = "stageact", version, about, long_about = None)]
 pub struct Cli {
+    /// How log lines are written to standard error: `text` for a terminal, `json` (one object a
+    /// line) for a log collector. Which lines: `RUST_LOG` (default `info` for stageact, `warn`
+    /// for the libraries), e.g. `RUST_LOG=stageact_server=debug`.
+    #[arg(long, global = true, value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
     /// What to do.
     #[command(subcommand)]
     pub command: Command,
+}
+
+/// `--log-format`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object per line (timestamp, level, target, fields).
+    Json,
+}
+
+/// Installs the process's log subscriber: `RUST_LOG`'s filter (default: `info` for this crate,
+/// `warn` for the rest), to standard error, as text or JSON lines. Call once, from `main`.
+pub fn init_logging(format: LogFormat) {
+    use tracing_subscriber::EnvFilter;
+    // wgpu's EGL probe logs a failed DRI2 driver as an error before it falls back to the software
+    // renderer that works; that line would only alarm.
+    let filter = EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| EnvFilter::new("warn,stageact_server=info,wgpu_hal::gles::egl=off"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let result = match format {
+        LogFormat::Text => builder.try_init(),
+        LogFormat::Json => builder.json().with_current_span(false).flatten_event(true).try_init(),
+    };
+    if let Err(e) = result {
+        eprintln!("warning: logging not set up: {e}");
+    }
 }
 
 /// Top-level subcommands.

@@ -211,6 +211,7 @@ pub struct Console {
     sim: Option<crate::sim::SimPeer>,
     sim_endpoint: Option<String>,
     recorder: Option<Recorder>,
+    event_log: Option<control::event_log::EventLog>,
     store: RunStore,
     recovered: Vec<String>,
     _sessions: Vec<zenoh::Session>,
@@ -386,6 +387,8 @@ impl Console {
             tls: tls.is_some(),
         });
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let event_log = control::event_log::EventLog::start(state.control.outputs().events.subscribe())
+            .context("starting the event-log thread")?;
         let server = runtime.spawn({
             let state = Arc::clone(&state);
             async move {
@@ -411,6 +414,7 @@ impl Console {
             sim,
             sim_endpoint,
             recorder: Some(recorder),
+            event_log: Some(event_log),
             store,
             recovered,
             _sessions: sessions,
@@ -550,8 +554,10 @@ impl Drop for Console {
         // The loop ends a run in progress (aborted, reason shutdown) and hands its end to the
         // recorder, which must still be there to write it.
         self.state.control.shutdown();
-        // After the loop (its sender) is gone: the recorder finishes an open run and exits.
+        // After the loop (its sender) is gone: the recorder finishes an open run and exits, and
+        // the event log writes the shutdown's events.
         drop(self.recorder.take());
+        drop(self.event_log.take());
         drop(self.camera.take());
         if let Some(r) = self.robot.take() {
             r.stop();

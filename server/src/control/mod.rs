@@ -4,6 +4,7 @@
 //! | --- | --- |
 //! | [`safety`] | the safety filter (limits, step and velocity bounds) and the watchdog timeouts |
 //! | [`actions`] | model state/action names ⇄ the bridge's observation and command |
+//! | [`event_log`] | every control event as one log line (a task on the runtime, not the control thread) |
 //! | [`inference`] | the `inference` thread that runs the policy off the control thread |
 //! | [`run`] | stage sources: operator, sequence programs, oracle, constant, random |
 //!
@@ -18,6 +19,7 @@
 //! ends the run on its next tick.
 
 pub mod actions;
+pub mod event_log;
 pub mod inference;
 pub mod run;
 pub mod safety;
