@@ -251,7 +251,7 @@ fn echo_camera_shows_what_of_a_2560_px_frame_the_policy_gets() {
     let mut jpeg = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80).encode_image(&img).unwrap();
     let done = std::sync::Arc::new(AtomicBool::new(false));
-    let (tx, rx) = std::sync::mpsc::channel();
+    let (tx, rx) = std::sync::mpsc::sync_channel(1);
     let server = {
         let done = std::sync::Arc::clone(&done);
         std::thread::Builder::new()
