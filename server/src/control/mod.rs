@@ -317,6 +317,36 @@ pub struct Status {
     pub recorder: Option<RecorderStatus>,
 }
 
+/// Why a client message did not take effect: the one error of the command path, for the
+/// WebSocket's `error` replies and REST's status codes.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum CommandError {
+    /// The loop's bounded input queue is full (a burst beyond what the loop drains per tick).
+    #[error("the control loop's input queue is full; try again")]
+    QueueFull,
+    /// The loop has stopped (the console is shutting down).
+    #[error("the control loop has stopped")]
+    Stopped,
+    /// The loop did not answer in time.
+    #[error("the control loop did not answer within 1 s")]
+    Timeout,
+    /// The loop refused the message, with its reason (not the holder, no fresh state, …).
+    #[error("{0}")]
+    Refused(String),
+}
+
+impl CommandError {
+    /// The HTTP status a REST caller gets: 503 (queue full, loop stopped: try again later), 504
+    /// (no answer in time), 409 (refused, with the reason).
+    pub fn http_status(&self) -> u16 {
+        match self {
+            CommandError::QueueFull | CommandError::Stopped => 503,
+            CommandError::Timeout => 504,
+            CommandError::Refused(_) => 409,
+        }
+    }
+}
+
 /// The loop's outputs other threads read.
 #[derive(Debug)]
 pub struct Outputs {
@@ -351,20 +381,20 @@ impl std::fmt::Debug for ControlHandle {
 
 impl ControlHandle {
     /// Hands an input to the loop without waiting; a full queue refuses it (counted).
-    pub fn send(&self, input: Input) -> Result<(), String> {
+    pub fn send(&self, input: Input) -> Result<(), CommandError> {
         match self.tx.try_send(input) {
             Ok(()) => Ok(()),
             Err(TrySendError::Full(_)) => {
                 self.outputs.inputs_dropped.fetch_add(1, Ordering::Relaxed);
-                Err("the control loop's input queue is full; try again".into())
+                Err(CommandError::QueueFull)
             }
-            Err(TrySendError::Disconnected(_)) => Err("the control loop has stopped".into()),
+            Err(TrySendError::Disconnected(_)) => Err(CommandError::Stopped),
         }
     }
 
     /// Abort from any client: stops the robot at once from this thread (non-blocking: velocity 0 +
     /// StopMove, arms hold their measured position), then lets the loop end the run.
-    pub fn abort(&self, client: ClientId, name: &str) -> Result<(), String> {
+    pub fn abort(&self, client: ClientId, name: &str) -> Result<(), CommandError> {
         self.robot.stop();
         self.send(Input::Message { client, name: name.to_owned(), msg: ClientMessage::Abort, reply: None })
     }

@@ -38,7 +38,7 @@ use stageact_policy::Contract;
 use tokio::sync::{oneshot, watch};
 
 use crate::camera::CameraFeed;
-use crate::control::{ControlHandle, Input, Status, status};
+use crate::control::{CommandError, ControlHandle, Input, Status, status};
 use crate::protocol::{ClientMessage, camera_header};
 
 /// The REST client's identity (scripts share one).
@@ -212,7 +212,7 @@ pub fn client_name(headers: &HeaderMap) -> String {
 }
 
 /// Hands a message to the loop and waits (up to 1 s) for its answer.
-pub async fn submit(state: &AppState, client: u64, name: &str, msg: ClientMessage) -> Result<(), String> {
+pub async fn submit(state: &AppState, client: u64, name: &str, msg: ClientMessage) -> Result<(), CommandError> {
     if msg == ClientMessage::Abort {
         return state.control.abort(client, name);
     }
@@ -224,18 +224,18 @@ pub type Answer = oneshot::Receiver<Result<(), String>>;
 
 /// Hands `msg` to the control loop without waiting for its answer (an error only when the loop's
 /// queue is full or the loop has stopped): what a reader that must keep reading uses.
-pub fn enqueue(state: &AppState, client: u64, name: &str, msg: ClientMessage) -> Result<Answer, String> {
+pub fn enqueue(state: &AppState, client: u64, name: &str, msg: ClientMessage) -> Result<Answer, CommandError> {
     let (tx, rx) = oneshot::channel();
     state.control.send(Input::Message { client, name: name.to_owned(), msg, reply: Some(tx) })?;
     Ok(rx)
 }
 
 /// Waits (1 s at most) for the answer of an [`enqueue`]d message.
-pub async fn answer(rx: Answer) -> Result<(), String> {
+pub async fn answer(rx: Answer) -> Result<(), CommandError> {
     match tokio::time::timeout(Duration::from_secs(1), rx).await {
-        Ok(Ok(r)) => r,
-        Ok(Err(_)) => Err("the control loop stopped".into()),
-        Err(_) => Err("the control loop did not answer within 1 s".into()),
+        Ok(Ok(r)) => r.map_err(CommandError::Refused),
+        Ok(Err(_)) => Err(CommandError::Stopped),
+        Err(_) => Err(CommandError::Timeout),
     }
 }
 
@@ -262,7 +262,7 @@ async fn api_commands(State(state): State<Arc<AppState>>, headers: HeaderMap, bo
         Ok(()) => Json(json!({"ok": true})).into_response(),
         Err(e) => {
             state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
-            error(StatusCode::CONFLICT, &e)
+            error(StatusCode::from_u16(e.http_status()).unwrap_or(StatusCode::CONFLICT), &e.to_string())
         }
     }
 }
@@ -380,4 +380,29 @@ async fn metrics(State(state): State<Arc<AppState>>) -> Response {
         b.lowstate.crc_errors as f64,
     );
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The loop's answers become the command path's one error type, and REST's status codes.
+    #[test]
+    fn answers_map_to_typed_errors_and_status_codes() {
+        let rt = tokio::runtime::Builder::new_current_thread().enable_time().build().unwrap();
+        let (tx, rx) = oneshot::channel();
+        tx.send(Err("not the holder".into())).unwrap();
+        let refused = rt.block_on(answer(rx)).unwrap_err();
+        assert_eq!(refused, CommandError::Refused("not the holder".into()));
+        let (tx, rx) = oneshot::channel::<Result<(), String>>();
+        drop(tx);
+        assert_eq!(rt.block_on(answer(rx)).unwrap_err(), CommandError::Stopped);
+        let (_tx, rx) = oneshot::channel::<Result<(), String>>();
+        assert_eq!(rt.block_on(answer(rx)).unwrap_err(), CommandError::Timeout);
+        let codes: Vec<u16> = [CommandError::QueueFull, CommandError::Stopped, CommandError::Timeout, refused]
+            .iter()
+            .map(CommandError::http_status)
+            .collect();
+        assert_eq!(codes, [503, 503, 504, 409]);
+    }
 }

@@ -111,7 +111,7 @@ async fn forward_answers(
     while let Some(p) = pending.recv().await {
         let refused = match p {
             Pending::Refused(message) => Some(message),
-            Pending::Sent(rx) => answer(rx).await.err(),
+            Pending::Sent(rx) => answer(rx).await.err().map(|e| e.to_string()),
         };
         if let Some(message) = refused {
             state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
@@ -137,7 +137,9 @@ async fn read_messages(
     while let Some(Ok(msg)) = rx.next().await {
         let next = match msg {
             Message::Text(body) => match serde_json::from_str::<ClientMessage>(body.as_str()) {
-                Ok(ClientMessage::Abort) => state.control.abort(id, name).err().map(Pending::Refused),
+                Ok(ClientMessage::Abort) => {
+                    state.control.abort(id, name).err().map(|e| Pending::Refused(e.to_string()))
+                }
                 Ok(m) => {
                     let now = Instant::now();
                     bucket = (bucket + now.duration_since(refilled).as_secs_f64() * RATE).min(BURST);
@@ -148,7 +150,7 @@ async fn read_messages(
                         bucket -= 1.0;
                         Some(match enqueue(state, id, name, m) {
                             Ok(rx) => Pending::Sent(rx),
-                            Err(e) => Pending::Refused(e),
+                            Err(e) => Pending::Refused(e.to_string()),
                         })
                     }
                 }
