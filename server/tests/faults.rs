@@ -1,0 +1,191 @@
+//! Faults as an operator meets them, across processes: `stageact serve --robot zenoh` as a child
+//! process talking over Zenoh to `stageact sim`, a second child process playing the robot (state,
+//! FSM, camera on `rt/camera/head`). The robot process is killed mid-run and started again; the
+//! console faults the run and is usable again without a restart.
+
+#![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+const TOKEN: &str = "fault-test-token-0123456789";
+
+/// A child process, killed when dropped.
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn robot(endpoint: &str) -> Proc {
+    Proc(
+        Command::new(env!("CARGO_BIN_EXE_stageact"))
+            .args(["sim", "--listen", endpoint])
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap(),
+    )
+}
+
+fn console(endpoint: &str, data: &Path, log: &Path) -> (Proc, SocketAddr) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_stageact"))
+        .args(["--log-format", "json", "serve", "--robot", "zenoh", "--connect", endpoint])
+        .args(["--camera", "zenoh:rt/camera/head", "--bind", "127.0.0.1:0", "--token", TOKEN, "--duration", "120"])
+        .arg("--data-dir")
+        .arg(data)
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(log).unwrap())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    let addr = loop {
+        line.clear();
+        assert!(out.read_line(&mut line).unwrap() > 0, "stageact serve exited before printing its URL");
+        if let Some(rest) = line.strip_prefix("StageACT console: http://") {
+            break rest.split('/').next().unwrap().parse().unwrap();
+        }
+    };
+    std::thread::Builder::new()
+        .name("serve-stdout".into())
+        .spawn(move || {
+            let mut sink = Vec::new();
+            let _ = out.read_to_end(&mut sink);
+        })
+        .unwrap();
+    (Proc(child), addr)
+}
+
+fn request(addr: SocketAddr, method: &str, path: &str, body: &str) -> (u16, Value) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {TOKEN}\r\nConnection: close\r\n\
+         Content-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+        body.len()
+    )
+    .unwrap();
+    let mut raw = String::new();
+    let _ = s.read_to_string(&mut raw);
+    let code = raw.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+    let body = raw.split_once("\r\n\r\n").map_or("", |(_, b)| b);
+    (code, serde_json::from_str(body).unwrap_or(Value::Null))
+}
+
+/// Starts a run (retrying while the robot's streams arrive: start is refused until they are
+/// fresh); returns its id.
+fn start_run(addr: SocketAddr, within: Duration) -> u64 {
+    let (code, v) = request(addr, "POST", "/api/commands", r#"{"type": "acquire_control"}"#);
+    assert_eq!(code, 200, "{v}");
+    let end = Instant::now() + within;
+    let mut last = Value::Null;
+    while Instant::now() < end {
+        let (code, v) =
+            request(addr, "POST", "/api/commands", r#"{"type": "start", "stage_source": "constant", "stage": "S1"}"#);
+        if code == 200 {
+            // The status snapshot is refreshed at 5 Hz.
+            let shown = Instant::now() + Duration::from_secs(2);
+            while Instant::now() < shown {
+                let run = run_state(addr);
+                if run["state"] == "running" || run["state"] == "arming" {
+                    return run["id"].as_u64().unwrap();
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            panic!("started, but the status never showed the run: {}", run_state(addr));
+        }
+        last = v;
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    panic!("start refused for {within:?}: {last}");
+}
+
+fn run_state(addr: SocketAddr) -> Value {
+    request(addr, "GET", "/api/status", "").1["run"].clone()
+}
+
+#[test]
+fn the_robot_process_killed_mid_run_faults_the_run_and_the_console_recovers_when_it_returns() {
+    let dir = std::env::temp_dir().join(format!("stageact-faults-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut sim = robot(&endpoint);
+    let log = dir.join("serve.log");
+    let (_serve, addr) = console(&endpoint, &dir.join("data"), &log);
+
+    let first = start_run(addr, Duration::from_secs(60));
+    // Keep the lease's heartbeat fresh while the run goes.
+    let heartbeat = || request(addr, "POST", "/api/commands", r#"{"type": "heartbeat"}"#);
+    for _ in 0..6 {
+        heartbeat();
+        std::thread::sleep(Duration::from_millis(250));
+    }
+    assert_eq!(run_state(addr)["state"], "running");
+
+    // The robot process dies (SIGKILL: no goodbye on the wire).
+    sim.0.kill().unwrap();
+    let killed = Instant::now();
+    sim.0.wait().unwrap();
+    let run = loop {
+        let run = run_state(addr);
+        if run["state"] != "running" {
+            break run;
+        }
+        assert!(killed.elapsed() < Duration::from_secs(3), "still running 3 s after the robot died: {run}");
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    let faulted_after = killed.elapsed();
+    assert_eq!(run["id"], first);
+    assert_eq!(run["end"]["result"], "faulted", "{run}");
+    let reason = run["end"]["reason"].as_str().unwrap_or_default().to_owned();
+    assert!(reason.contains("rt/lowstate") || reason.contains("state"), "the reason names the stale stream: {reason}");
+    // The default state_timeout is 100 ms; the loop checks every tick (33 ms), the status
+    // snapshot is refreshed at 5 Hz.
+    println!("run faulted {faulted_after:?} after the robot process was killed: {reason}");
+    assert!(faulted_after < Duration::from_millis(500), "faulted only after {faulted_after:?}");
+    // The loop faulted the run at the first tick past the 100 ms limit: the state's age it saw.
+    let age: f64 = reason
+        .split(" ms old")
+        .next()
+        .and_then(|h| h.rsplit(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no age in the reason: {reason}"));
+    assert!((100.0..=100.0 + 2.0 * 33.4).contains(&age), "faulted at a state age of {age} ms: {reason}");
+
+    // While the robot is gone, a new run is refused with the reason.
+    let (code, v) = request(addr, "POST", "/api/commands", r#"{"type": "start", "stage_source": "constant"}"#);
+    assert_eq!(code, 409, "{v}");
+
+    // The robot comes back on the same endpoint: the console reconnects and runs again, no restart.
+    let returned = Instant::now();
+    let _sim = robot(&endpoint);
+    let second = start_run(addr, Duration::from_secs(60));
+    println!("a new run started {:?} after the robot process came back", returned.elapsed());
+    assert!(second > first);
+    heartbeat();
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(run_state(addr)["state"], "running", "the second run runs");
+
+    // The fault is in the log once, with the run's id and the reason.
+    let text = std::fs::read_to_string(&log).unwrap();
+    let faults: Vec<Value> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|l| l["event"] == "fault" && l["run"] == first)
+        .collect();
+    assert_eq!(faults.len(), 1, "one fault line for run {first}:\n{text}");
+    assert_eq!(faults[0]["level"], "WARN", "{}", faults[0]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
