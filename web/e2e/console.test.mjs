@@ -277,3 +277,121 @@ test("live supervision, prompting, lease, abort, then review", { timeout: 240000
   await a.context.close();
   await b.context.close();
 });
+
+const SIZES = [
+  [1280, 800],
+  [1440, 900],
+  [1920, 1080],
+];
+
+/** What is wrong with the page's layout, as a person would see it (empty: nothing). */
+function layoutProblems(page) {
+  return page.evaluate(() => {
+    const out = [];
+    const doc = document.documentElement;
+    if (doc.scrollWidth > window.innerWidth + 1) out.push(`the page scrolls sideways: ${doc.scrollWidth} > ${window.innerWidth}`);
+    for (const p of document.querySelectorAll(".panel")) {
+      if (p.offsetParent === null) continue;
+      if (p.scrollWidth > p.clientWidth + 1) out.push(`panel .${[...p.classList].join(".")} is cut off: ${p.scrollWidth} > ${p.clientWidth} px`);
+    }
+    for (const holder of document.querySelectorAll(".plot")) {
+      if (holder.offsetParent === null) continue;
+      const w = holder.querySelector(".uplot")?.getBoundingClientRect().width ?? 0;
+      const cw = holder.getBoundingClientRect().width;
+      if (Math.abs(w - cw) > 0.1 * cw) out.push(`a plot ${w.toFixed(0)} px wide in its ${cw.toFixed(0)} px panel`);
+    }
+    for (const tr of document.querySelectorAll("table.runs tr.run")) {
+      const lines = new Set([...tr.querySelectorAll("td")].map((td) => Math.round(td.getBoundingClientRect().top)));
+      if (lines.size > 1) out.push(`run row ${tr.dataset.id}: its cells on ${lines.size} lines`);
+    }
+    return out;
+  });
+}
+
+/** A script's command (the token in Authorization). */
+async function command(msg) {
+  const r = await fetch(`${base}/api/commands`, {
+    method: "POST",
+    headers: { authorization: `Bearer ${TOKEN}`, "content-type": "application/json", "x-client-name": "script" },
+    body: JSON.stringify(msg),
+  });
+  return { status: r.status, body: await r.json() };
+}
+
+async function until(what, f, ms = 10000) {
+  const end = Date.now() + ms;
+  for (;;) {
+    const v = await f();
+    if (v) return v;
+    if (Date.now() > end) throw new Error(`timed out waiting for ${what}`);
+    await new Promise((r) => setTimeout(r, 50));
+  }
+}
+
+test("every page looks right at 1280, 1440 and 1920 px, and a finished run's clock stops", { timeout: 240000 }, async () => {
+  // Two more short runs from a script, so the list has several; the last one is left running.
+  assert.equal((await command({ type: "take_control" })).status, 200);
+  for (let i = 0; i < 3; i++) {
+    await until("the run to start", async () => (await command({ type: "start", stage_source: "operator" })).status === 200);
+    await until("the run to run", async () => (await status()).run?.state === "running");
+    if (i < 2) {
+      await command({ type: "abort" });
+      await until("the run to end", async () => (await status()).run?.state !== "running");
+    }
+  }
+  const heartbeat = setInterval(() => void command({ type: "heartbeat" }), 500);
+  try {
+    for (const [width, height] of SIZES) {
+      const context = await browser.newContext({ viewport: { width, height } });
+      const page = await context.newPage();
+      const errors = [];
+      page.on("pageerror", (e) => errors.push(e.message));
+      page.on("console", (m) => m.type() === "error" && errors.push(m.text()));
+      await page.goto(`${base}/?token=${TOKEN}&name=look-${width}#/live`);
+      await page.waitForSelector("#link.live", { timeout: 20000 });
+      await page.waitForFunction(() => document.querySelector("#run-state")?.textContent?.startsWith("RUNNING"), null, { timeout: 10000 });
+      await page.waitForFunction(() => Number(document.querySelector("#camera")?.dataset.frame ?? "-1") >= 0, null, { timeout: 20000 });
+      const pages = [
+        ["live", async () => {}],
+        ["runs", async () => {
+          await page.evaluate(() => (location.hash = "#/runs"));
+          await page.waitForSelector('#runs-table tr.run[data-id="3"]', { timeout: 10000 });
+        }],
+        ["run-viewer", async () => {
+          await page.evaluate(() => (location.hash = "#/runs/1"));
+          await page.waitForSelector("#scrub", { timeout: 10000 });
+          await page.waitForFunction(() => document.querySelectorAll(".plot .uplot").length >= 3, null, { timeout: 10000 });
+        }],
+        ["evaluation", async () => {
+          await page.evaluate(() => (location.hash = "#/eval"));
+          await page.waitForSelector("#table-two tr td", { timeout: 10000 });
+        }],
+      ];
+      for (const [name, go] of pages) {
+        await go();
+        await page.waitForTimeout(300); // one frame of layout after the data arrived
+        const problems = await layoutProblems(page);
+        await page.screenshot({ path: join(artifacts, `${name}-${width}.png`), fullPage: true });
+        assert.deepEqual(problems, [], `${name} at ${width}×${height}`);
+      }
+      assert.deepEqual(errors, [], `console errors at ${width}×${height}`);
+      await context.close();
+    }
+  } finally {
+    clearInterval(heartbeat);
+  }
+
+  // A finished run's clock stops where it ended.
+  await command({ type: "abort" });
+  const context = await browser.newContext({ viewport: { width: 1440, height: 900 } });
+  const page = await context.newPage();
+  await page.goto(`${base}/?token=${TOKEN}&name=clock#/live`);
+  await page.waitForFunction(() => /FINISHED/.test(document.querySelector("#run-state")?.textContent ?? ""), null, { timeout: 10000 });
+  const clock = () => page.$eval("#run-state", (e) => e.textContent.match(/([0-9.]+) s/)?.[1]);
+  const t0 = await clock();
+  await page.waitForTimeout(1500);
+  assert.equal(await clock(), t0, "the clock of a finished run kept counting");
+  // The model line says whether the policy takes the stage.
+  assert.match(await page.textContent("#model-line"), /stageact_door\.onnx · takes the stage \(5 stages\)/);
+  await context.close();
+});

@@ -8,6 +8,7 @@ import { Connection, LinkState } from "./conn";
 import { RateMeter, SeriesRing } from "./ring";
 import { CameraFrame, ClientMessage, STAGES, ServerEvent, ServerMessage, Stage, Tick, describeLocomotion, parseSequence } from "./protocol";
 import { el } from "./dom";
+import { fillWidth, yRange } from "./plot";
 
 const STAGE_TEXT: Record<Stage, string> = {
   S1: "search for the handle",
@@ -28,6 +29,7 @@ export class LivePage {
   private readonly cameraInfo: HTMLElement;
   private readonly stageButtons = new Map<Stage, HTMLButtonElement>();
   private readonly stageNote: HTMLElement;
+  private readonly modelLine: HTMLElement;
   private readonly runLine: HTMLElement;
   private readonly errorLine: HTMLElement;
   private readonly health: HTMLElement;
@@ -84,10 +86,11 @@ export class LivePage {
       bar.append(b);
     }
     this.stageNote = el("div", { class: "stage-note", id: "stage-note" }, "no run");
-    stages.append(bar, this.stageNote);
+    this.modelLine = el("div", { class: "model-line muted", id: "model-line" }, "model: —");
+    stages.append(this.modelLine, bar, this.stageNote);
 
     // Run controls.
-    this.controls = el("div", { class: "panel run" });
+    this.controls = el("div", { class: "panel run-panel" });
     this.runLine = el("div", { class: "run-line", id: "run-state" }, "idle");
     const preset = el("select", { id: "preset", title: "Where the stages come from" });
     for (const [v, label] of [
@@ -165,7 +168,7 @@ export class LivePage {
           title,
           width: 460,
           height: 150,
-          scales: { x: { time: false } },
+          scales: { x: { time: false }, y: { range: yRange } },
           legend: { live: false },
           series: [{ label: "t (s)" }, ...series.map((s) => ({ ...s, width: 1.5, spanGaps: false }))],
           axes: [{ stroke: "#aab" }, { stroke: "#aab", size: 50 }],
@@ -173,6 +176,7 @@ export class LivePage {
         [[], ...series.map(() => [])],
         holder,
       );
+      fillWidth(u, holder, 150);
       this.plots.push(u);
       this.rings.push(ring);
     };
@@ -261,6 +265,13 @@ export class LivePage {
   message(m: ServerMessage): void {
     switch (m.type) {
       case "hello": {
+        const stages = Number(m.model.num_stages ?? 0);
+        const file = m.model.path.split("/").pop() ?? m.model.path;
+        this.modelLine.textContent =
+          stages > 0
+            ? `model: ${file} · takes the stage (${stages} stages) · chunk ${m.model.chunk_size}`
+            : `model: ${file} · a baseline without a stage input: prompts change the run's stage label, not what the policy does`;
+        this.modelLine.classList.toggle("no-stage", stages === 0);
         this.jointSelect.innerHTML = "";
         const joints = m.action_names.filter((a) => !a.startsWith("base_"));
         for (const a of joints) this.jointSelect.append(el("option", { value: a }, a));

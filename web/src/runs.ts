@@ -6,6 +6,7 @@
 import uPlot from "uplot";
 import { RunSummary, Series, getJson, patchJson } from "./api";
 import { STAGES } from "./protocol";
+import { fillWidth, yRange } from "./plot";
 import { el, fmt } from "./dom";
 
 const STAGE_COLOURS: Record<string, string> = { S1: "#5c6bc0", S2: "#26a69a", S3: "#ffa726", S4: "#ef5350", S5: "#8d6e63" };
@@ -143,7 +144,7 @@ export class RunsPage {
           title,
           width: 560,
           height: 150,
-          scales: { x: { time: false, min: 0, max: duration } },
+          scales: { x: { time: false, min: 0, max: duration }, y: { range: yRange } },
           series: [{ label: "t (s)" }, ...labels.map(([label, stroke]) => ({ label, stroke, width: 1.5 }))],
           axes: [{ stroke: "#aab" }, { stroke: "#aab", size: 50 }],
           cursor: { drag: { x: false, y: false } },
@@ -151,6 +152,7 @@ export class RunsPage {
         [series.t, ...data] as uPlot.AlignedData,
         holder,
       );
+      fillWidth(u, holder, 150);
       this.plots.push(u);
     };
     mk("Velocity command (as sent)", [series.velocity.vx, series.velocity.vy, series.velocity.yaw_rate], [

@@ -205,7 +205,7 @@ pub struct RunStatus {
     pub state: RunState,
     /// Stage.
     pub stage: Stage,
-    /// Seconds since start.
+    /// Seconds since start (until it finished, for a finished run).
     pub elapsed_s: f64,
     /// The stage source.
     pub stage_source: StageSourceKind,
@@ -429,6 +429,8 @@ struct ActiveRun {
     stage: Stage,
     source: StageSource,
     started: Instant,
+    /// When it finished (its clock stops there).
+    ended: Option<Instant>,
     end: Option<RunEnd>,
     outcome: Option<Outcome>,
     arming_since: Instant,
@@ -921,7 +923,7 @@ impl Loop {
             id: r.id,
             state: r.state,
             stage: r.stage,
-            elapsed_s: now.saturating_duration_since(r.started).as_secs_f64(),
+            elapsed_s: r.ended.unwrap_or(now).saturating_duration_since(r.started).as_secs_f64(),
             stage_source: r.source.kind(),
             end: r.end.clone(),
             outcome: r.outcome.clone(),
@@ -1138,6 +1140,7 @@ impl Loop {
         }
         self.robot.stop();
         run.state = RunState::Finished;
+        run.ended = Some(now);
         run.end = Some(end);
         run.truth = self.sim.as_ref().and_then(|o| o.truth());
         let record = self.cfg.recorder.as_ref().map(|_| Record::Finish {
@@ -1280,6 +1283,7 @@ impl Loop {
                     stage: first,
                     source,
                     started: now,
+                    ended: None,
                     end: None,
                     outcome: None,
                     arming_since: now,
