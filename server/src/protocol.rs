@@ -35,6 +35,13 @@ pub enum ClientMessage {
         /// For `random`: the seed and the mean dwell time per stage, s.
         #[serde(default)]
         seed: Option<u64>,
+        /// Simulator only: the episode's seed (default: the next, base + k − 1 for the k-th run).
+        #[serde(default)]
+        episode_seed: Option<u64>,
+        /// Simulator only: the door (default: the one `serve --variant` chose, or the seed's in a
+        /// mix).
+        #[serde(default)]
+        door: Option<Door>,
     },
     /// Set the stage now.
     PromptStage {
@@ -202,6 +209,16 @@ pub enum EventKind {
     Released,
     /// A write error stopped the run's recording (the run goes on).
     RecordingFault,
+}
+
+/// A simulated door, as a `start` may ask for it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Door {
+    /// Spring-latched: S1→S2→S3→S4→S5.
+    Latched,
+    /// Latch disabled: S1→S4→S5.
+    NoLatch,
 }
 
 /// One event, as sent (`type: "event"`) and recorded.

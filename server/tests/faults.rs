@@ -164,6 +164,11 @@ fn the_robot_process_killed_mid_run_faults_the_run_and_the_console_recovers_when
         .unwrap_or_else(|| panic!("no age in the reason: {reason}"));
     assert!((100.0..=100.0 + 2.0 * 33.4).contains(&age), "faulted at a state age of {age} ms: {reason}");
 
+    // A real robot's door is the one in front of it: a start that picks a simulated one is refused.
+    let (code, v) = request(addr, "POST", "/api/commands", r#"{"type": "start", "door": "no_latch"}"#);
+    assert_eq!(code, 409, "{v}");
+    assert!(v["error"].as_str().unwrap().contains("simulated episode"), "{v}");
+
     // While the robot is gone, a new run is refused with the reason.
     let (code, v) = request(addr, "POST", "/api/commands", r#"{"type": "start", "stage_source": "constant"}"#);
     assert_eq!(code, 409, "{v}");

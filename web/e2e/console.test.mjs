@@ -395,3 +395,32 @@ test("every page looks right at 1280, 1440 and 1920 px, and a finished run's clo
   assert.match(await page.textContent("#model-line"), /stageact_door\.onnx · takes the stage \(5 stages\)/);
   await context.close();
 });
+
+test("an operator starts the latch-free S1→S4→S5 episode from the page: door, seed and sequence", { timeout: 60000 }, async () => {
+  const { context, page, errors } = await open("carol");
+  await page.waitForSelector("#episode:not([hidden])", { timeout: 5000 });
+  await page.click("#take");
+  await page.waitForFunction(() => document.querySelector("#control")?.textContent?.includes("you (carol) hold control"));
+  await page.selectOption("#preset", "skip");
+  await page.selectOption("#advance", "oracle");
+  await page.selectOption("#door", "no_latch");
+  await page.fill("#episode-seed", "-1");
+  await page.click("#start");
+  await page.waitForFunction(() => document.querySelector("#live-error")?.textContent?.includes("episode seed"), null, { timeout: 3000 });
+  await page.fill("#episode-seed", "7");
+  await page.click("#start");
+  await page.waitForFunction(() => document.querySelector("#run-state")?.textContent?.startsWith("RUNNING"), null, { timeout: 20000 });
+  const running = (await status()).run;
+  assert.equal(running.episode_seed, 7, JSON.stringify(running));
+  assert.equal(running.stage_source, "sequence", JSON.stringify(running));
+  await page.waitForTimeout(1500);
+  await page.keyboard.press("Escape");
+  await page.waitForFunction(() => /FINISHED/.test(document.querySelector("#run-state")?.textContent ?? ""), null, { timeout: 3000 });
+  const ended = await until("the run's ground truth", async () => {
+    const r = (await status()).run;
+    return r?.truth ? r : null;
+  });
+  assert.equal(ended.truth.variant, "no_latch", `the simulated door: ${JSON.stringify(ended.truth)}`);
+  assert.deepEqual(errors, []);
+  await context.close();
+});

@@ -6,7 +6,7 @@
 import uPlot from "uplot";
 import { Connection, LinkState } from "./conn";
 import { RateMeter, SeriesRing } from "./ring";
-import { CameraFrame, ClientMessage, STAGES, ServerEvent, ServerMessage, Stage, Tick, describeLocomotion, parseSequence } from "./protocol";
+import { CameraFrame, ClientMessage, STAGES, ServerEvent, ServerMessage, Stage, Tick, describeLocomotion, episodeChoice, parseSequence } from "./protocol";
 import { el } from "./dom";
 import { fillWidth, yRange } from "./plot";
 
@@ -30,6 +30,7 @@ export class LivePage {
   private readonly stageButtons = new Map<Stage, HTMLButtonElement>();
   private readonly stageNote: HTMLElement;
   private readonly modelLine: HTMLElement;
+  private readonly episodeRow: HTMLElement;
   private readonly runLine: HTMLElement;
   private readonly errorLine: HTMLElement;
   private readonly health: HTMLElement;
@@ -110,10 +111,22 @@ export class LivePage {
     preset.addEventListener("change", () => {
       custom.hidden = preset.value !== "custom";
     });
+    // The simulator's episode: which door, which seed (shown only when the robot is simulated).
+    this.episodeRow = el("div", { class: "row", id: "episode", hidden: "" });
+    const door = el("select", { id: "door", title: "The simulated door of the next run" });
+    door.append(
+      el("option", { value: "" }, "door: as served"),
+      el("option", { value: "latched" }, "door: latched"),
+      el("option", { value: "no_latch" }, "door: latch-free"),
+    );
+    const seed = el("input", { id: "episode-seed", placeholder: "episode seed (blank = next)", size: "22", inputmode: "numeric" });
+    this.episodeRow.append(door, seed);
     const start = el("button", { id: "start", class: "primary" }, "Start");
     start.addEventListener("click", () => {
       try {
-        this.command(this.startMessage(preset.value, custom.value, advance.value as "operator" | "oracle"));
+        const msg = this.startMessage(preset.value, custom.value, advance.value as "operator" | "oracle");
+        const episode = this.conn.hello?.simulator ? episodeChoice(door.value, seed.value) : {};
+        this.command(msg.type === "start" ? { ...msg, ...episode } : msg);
       } catch (e) {
         this.error((e as Error).message);
       }
@@ -150,7 +163,7 @@ export class LivePage {
     this.outcome.append(el("span", {}, "Outcome: "), ok, failedAt, bad, note);
     const keys = el("div", { class: "keys muted" });
     keys.innerHTML = "Keys: <kbd>1</kbd>–<kbd>5</kbd> prompt stage · <kbd>N</kbd> next · <kbd>Space</kbd> pause/resume · <kbd>Esc</kbd> abort (any page)";
-    this.controls.append(this.runLine, row1, row2, this.outcome, this.errorLine, keys);
+    this.controls.append(this.runLine, row1, this.episodeRow, row2, this.outcome, this.errorLine, keys);
 
     // Plots.
     const plotBox = el("div", { class: "panel plots" });
@@ -272,6 +285,7 @@ export class LivePage {
             ? `model: ${file} · takes the stage (${stages} stages) · chunk ${m.model.chunk_size}`
             : `model: ${file} · a baseline without a stage input: prompts change the run's stage label, not what the policy does`;
         this.modelLine.classList.toggle("no-stage", stages === 0);
+        this.episodeRow.hidden = m.simulator !== true;
         this.jointSelect.innerHTML = "";
         const joints = m.action_names.filter((a) => !a.startsWith("base_"));
         for (const a of joints) this.jointSelect.append(el("option", { value: a }, a));

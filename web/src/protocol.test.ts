@@ -1,5 +1,5 @@
 import { describe, expect, it } from "vitest";
-import { ProtocolError, decodeCamera, describeLocomotion, parseSequence, parseServerMessage } from "./protocol";
+import { ProtocolError, decodeCamera, describeLocomotion, episodeChoice, parseSequence, parseServerMessage } from "./protocol";
 
 function cameraFrame(kind: number, id: number, t: number, jpeg: number[]): ArrayBuffer {
   const buf = new ArrayBuffer(16 + jpeg.length);
@@ -80,5 +80,17 @@ describe("describeLocomotion", () => {
       "no rt/sportmodestate: NOT READY — none received",
     );
     expect(describeLocomotion(base)).toBe("—");
+  });
+});
+
+describe("episodeChoice", () => {
+  it("adds the door and seed the operator chose, nothing for the defaults", () => {
+    expect(episodeChoice("", "")).toEqual({});
+    expect(episodeChoice("no_latch", " 12 ")).toEqual({ door: "no_latch", episode_seed: 12 });
+    expect(episodeChoice("latched", "")).toEqual({ door: "latched" });
+  });
+  it("names what is wrong with a bad seed", () => {
+    expect(() => episodeChoice("", "-3")).toThrow('episode seed: expected a whole number ≥ 0 (blank = the next), found "-3"');
+    expect(() => episodeChoice("", "1.5")).toThrow(/episode seed/);
   });
 });

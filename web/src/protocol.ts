@@ -13,6 +13,8 @@ export interface Hello {
   name: string;
   role: "controller" | "viewer";
   robot: string;
+  /** The robot is the built-in simulator: a start may choose the door and the episode seed. */
+  simulator?: boolean;
   model: { path: string; control_hz: number; chunk_size: number; [k: string]: unknown };
   state_names: string[];
   action_names: string[];
@@ -178,7 +180,17 @@ export type ClientMessage =
   | { type: "acquire_control" | "release_control" | "take_control" | "heartbeat" }
   | { type: "next_stage" | "pause" | "resume" | "abort" | "release" }
   | { type: "prompt_stage"; stage: Stage }
-  | { type: "start"; stage_source: string; sequence?: Stage[]; stage?: Stage; advance?: "operator" | "oracle" }
+  | {
+      type: "start";
+      stage_source: string;
+      sequence?: Stage[];
+      stage?: Stage;
+      advance?: "operator" | "oracle";
+      /** Simulator only: the episode's seed (default: the next one). */
+      episode_seed?: number;
+      /** Simulator only: the door (default: the one the server was started with). */
+      door?: "latched" | "no_latch";
+    }
   | { type: "mark_outcome"; success: boolean; failed_stage: Stage | null; note: string };
 
 /** Parses "S1, S4 S5" into stages; throws naming the bad entry. */
@@ -197,4 +209,17 @@ export function describeLocomotion(st: Status["streams"]): string {
   if (st.fsm_id === undefined) return "—";
   const fsm = st.fsm_id === null ? "no rt/sportmodestate" : `FSM ${st.fsm_id} (mode ${st.fsm_mode ?? "?"})`;
   return st.locomotion_refusal ? `${fsm}: NOT READY — ${st.locomotion_refusal}` : `${fsm}: walking, arms accepted`;
+}
+
+/** The episode part of a `start` from the page's door and seed fields (simulator only). */
+export function episodeChoice(door: string, seed: string): { door?: "latched" | "no_latch"; episode_seed?: number } {
+  const out: { door?: "latched" | "no_latch"; episode_seed?: number } = {};
+  if (door === "latched" || door === "no_latch") out.door = door;
+  else need(door === "", `door: expected latched or no_latch, found ${JSON.stringify(door)}`);
+  const t = seed.trim();
+  if (t !== "") {
+    need(/^[0-9]+$/.test(t), `episode seed: expected a whole number ≥ 0 (blank = the next), found ${JSON.stringify(seed)}`);
+    out.episode_seed = Number(t);
+  }
+  return out;
 }

@@ -182,6 +182,8 @@ fn run_block(
             stage: Some(Stage::S1),
             advance: Advance::Operator,
             seed: Some(seed),
+            episode_seed: None,
+            door: None,
         };
         let e = driver.episode(start, end_rule(args.timeout))?;
         anyhow::ensure!(e.seed == seed, "the driver ran seed {} for {seed}", e.seed);

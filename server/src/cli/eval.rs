@@ -243,7 +243,15 @@ fn stage_source_start(args: &EvalArgs, source: EvalSource, seed: u64) -> anyhow:
         (Some(s), _) => s.first().copied(),
         _ => Some(stage),
     };
-    Ok(ClientMessage::Start { stage_source, sequence, stage: first, advance: Advance::Oracle, seed: Some(seed) })
+    Ok(ClientMessage::Start {
+        stage_source,
+        sequence,
+        stage: first,
+        advance: Advance::Oracle,
+        seed: Some(seed),
+        episode_seed: None,
+        door: None,
+    })
 }
 
 /// A block of one cell's seeds: what one driver runs.

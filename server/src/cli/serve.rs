@@ -382,6 +382,7 @@ impl Console {
             stats: ServerStats::default(),
             next_client: AtomicU64::new(1),
             robot: format!("{robot_desc}; camera {camera_spec}"),
+            simulator: sim_endpoint.is_some(),
             runs: store.clone(),
             hosts: http::guard::HostPolicy::new(addr.ip(), &args.allowed_host),
             tls: tls.is_some(),

@@ -59,8 +59,9 @@ pub trait SimHooks: Send {
     fn oracle(&self) -> Option<Stage>;
     /// The episode's ground truth so far, as JSON.
     fn truth(&self) -> Option<serde_json::Value>;
-    /// Starts a new episode with `seed` (applied by the simulator at its next step).
-    fn reset(&self, seed: u64);
+    /// Starts a new episode with `seed` and, if given, this door instead of the simulator's own
+    /// choice (applied by the simulator at its next step).
+    fn reset(&self, seed: u64, door: Option<crate::protocol::Door>);
     /// The seed of the loop's first episode; its k-th run gets seed + k − 1.
     fn base_seed(&self) -> u64;
 }
@@ -1239,7 +1240,7 @@ impl Loop {
                 }
                 Ok(())
             }
-            ClientMessage::Start { stage_source, sequence, stage, advance, seed } => {
+            ClientMessage::Start { stage_source, sequence, stage, advance, seed, episode_seed, door } => {
                 let recorded_sequence = sequence.clone();
                 if let Some(r) = &self.run
                     && !matches!(r.state, RunState::Idle | RunState::Finished)
@@ -1248,6 +1249,11 @@ impl Loop {
                 }
                 let source = StageSource::new(stage_source, sequence, stage, advance, seed, self.sim.is_some())
                     .map_err(|e| format!("start: {e}"))?;
+                if self.sim.is_none() && (episode_seed.is_some() || door.is_some()) {
+                    return Err("start: episode_seed and door choose a simulated episode; this console drives a \
+                                robot, whose door is the one in front of it"
+                        .into());
+                }
                 if stage_source == StageSourceKind::Expert && self.demonstrator.is_none() {
                     return Err(
                         "start: stage_source expert: this console has no demonstrator (stageact demos has)".into()
@@ -1260,9 +1266,12 @@ impl Loop {
                 let id = self.next_run_id;
                 // In the simulator every run is a fresh episode (the k-th run of this loop gets seed
                 // base + k − 1); it engages once the new state is in.
-                let episode_seed = self.sim.as_ref().map(|o| o.base_seed() + (id - self.cfg.first_run_id.max(1)));
+                let episode_seed = self
+                    .sim
+                    .as_ref()
+                    .map(|o| episode_seed.unwrap_or_else(|| o.base_seed() + (id - self.cfg.first_run_id.max(1))));
                 if let (Some(sim), Some(seed)) = (&self.sim, episode_seed) {
-                    sim.reset(seed);
+                    sim.reset(seed, door);
                     if let Some(d) = self.demonstrator.as_mut() {
                         d.reset(seed);
                     }
@@ -1294,6 +1303,9 @@ impl Loop {
                 });
                 self.set_stage_vec(first);
                 let detail = match episode_seed {
+                    Some(seed) if door.is_some() => {
+                        format!("stage source {stage_source:?}, simulator episode seed {seed}, door {door:?}")
+                    }
                     Some(seed) => format!("stage source {stage_source:?}, simulator episode seed {seed}"),
                     None => format!("stage source {stage_source:?}"),
                 };

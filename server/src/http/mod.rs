@@ -79,6 +79,9 @@ pub struct AppState {
     pub next_client: AtomicU64,
     /// A description of the robot side (for `hello`).
     pub robot: String,
+    /// Whether the robot is the built-in simulator (`hello.simulator`: the page offers the door
+    /// and episode seed of a `start`).
+    pub simulator: bool,
     /// The recorded runs.
     pub runs: crate::record::store::RunStore,
     /// The names this server answers to.

@@ -197,6 +197,7 @@ async fn write_messages(
         "name": name,
         "role": if holder.as_ref().is_some_and(|h| h.0 == id) { "controller" } else { "viewer" },
         "robot": state.robot,
+        "simulator": state.simulator,
         "model": {
             "path": state.model_path,
             "chunk_size": c.chunk_size,

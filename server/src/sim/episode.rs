@@ -23,6 +23,15 @@ pub enum DoorVariant {
     NoLatch,
 }
 
+impl From<crate::protocol::Door> for DoorVariant {
+    fn from(d: crate::protocol::Door) -> Self {
+        match d {
+            crate::protocol::Door::Latched => DoorVariant::Latched,
+            crate::protocol::Door::NoLatch => DoorVariant::NoLatch,
+        }
+    }
+}
+
 /// Which doors a set of episodes opens: one variant, or a seeded mix.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum DoorMix {

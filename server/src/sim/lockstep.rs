@@ -187,8 +187,9 @@ impl SimHooks for LockstepHooks {
         serde_json::to_value(lock(&self.sim).truth()).ok()
     }
 
-    fn reset(&self, seed: u64) {
-        *lock(&self.sim) = Sim::new(EpisodeParams::from_seed(seed, self.doors.variant(seed)));
+    fn reset(&self, seed: u64, door: Option<crate::protocol::Door>) {
+        let variant = door.map_or_else(|| self.doors.variant(seed), super::DoorVariant::from);
+        *lock(&self.sim) = Sim::new(EpisodeParams::from_seed(seed, variant));
     }
 
     fn base_seed(&self) -> u64 {

@@ -104,7 +104,7 @@ pub enum PeerError {
 pub struct SimPeer {
     stop: Arc<AtomicBool>,
     link_down: Arc<AtomicBool>,
-    reset: Arc<Mutex<Option<u64>>>,
+    reset: Arc<Mutex<Option<(u64, Option<super::DoorVariant>)>>>,
     variant: super::DoorVariant,
     base_seed: u64,
     thread: Option<JoinHandle<()>>,
@@ -207,7 +207,7 @@ impl SimPeer {
 
         let stop = Arc::new(AtomicBool::new(false));
         let link_down = Arc::new(AtomicBool::new(false));
-        let reset: Arc<Mutex<Option<u64>>> = Arc::new(Mutex::new(None));
+        let reset: Arc<Mutex<Option<(u64, Option<super::DoorVariant>)>>> = Arc::new(Mutex::new(None));
         let (variant, base_seed) = (sim.params().variant, sim.params().seed);
         let snapshot = Arc::new(Mutex::new(None));
         let thread = {
@@ -224,8 +224,8 @@ impl SimPeer {
                     let mut next = Instant::now();
                     let mut step: u64 = 0;
                     while !stop.load(Ordering::Acquire) {
-                        if let Some(seed) = lock(&reset).take() {
-                            sim = Sim::new(super::EpisodeParams::from_seed(seed, variant));
+                        if let Some((seed, door)) = lock(&reset).take() {
+                            sim = Sim::new(super::EpisodeParams::from_seed(seed, door.unwrap_or(variant)));
                             *lock(&snapshot) = None;
                         }
                         let inbox = std::mem::take(&mut *lock(&inbox));
@@ -335,7 +335,7 @@ impl SimPeer {
 #[derive(Debug, Clone)]
 pub struct PeerHooks {
     snapshot: Arc<Mutex<Option<SimSnapshot>>>,
-    reset: Arc<Mutex<Option<u64>>>,
+    reset: Arc<Mutex<Option<(u64, Option<super::DoorVariant>)>>>,
     base_seed: u64,
 }
 
@@ -348,8 +348,8 @@ impl crate::control::SimHooks for PeerHooks {
         lock(&self.snapshot).as_ref().and_then(|s| serde_json::to_value(&s.truth).ok())
     }
 
-    fn reset(&self, seed: u64) {
-        *lock(&self.reset) = Some(seed);
+    fn reset(&self, seed: u64, door: Option<crate::protocol::Door>) {
+        *lock(&self.reset) = Some((seed, door.map(super::DoorVariant::from)));
     }
 
     fn base_seed(&self) -> u64 {
