@@ -32,6 +32,10 @@ use crate::robot::{
 use crate::stage::Stage;
 use crate::sync::lock;
 
+
+/// A pending episode reset: the seed, and the door when the run asked for one.
+type ResetRequest = Arc<Mutex<Option<(u64, Option<super::DoorVariant>)>>>;
+
 /// Status code for an API the simulator does not implement.
 pub const CODE_UNSUPPORTED: i32 = 3104;
 
@@ -104,7 +108,7 @@ pub enum PeerError {
 pub struct SimPeer {
     stop: Arc<AtomicBool>,
     link_down: Arc<AtomicBool>,
-    reset: Arc<Mutex<Option<(u64, Option<super::DoorVariant>)>>>,
+    reset: ResetRequest,
     variant: super::DoorVariant,
     base_seed: u64,
     thread: Option<JoinHandle<()>>,
@@ -207,7 +211,7 @@ impl SimPeer {
 
         let stop = Arc::new(AtomicBool::new(false));
         let link_down = Arc::new(AtomicBool::new(false));
-        let reset: Arc<Mutex<Option<(u64, Option<super::DoorVariant>)>>> = Arc::new(Mutex::new(None));
+        let reset: ResetRequest = Arc::new(Mutex::new(None));
         let (variant, base_seed) = (sim.params().variant, sim.params().seed);
         let snapshot = Arc::new(Mutex::new(None));
         let thread = {
@@ -335,7 +339,7 @@ impl SimPeer {
 #[derive(Debug, Clone)]
 pub struct PeerHooks {
     snapshot: Arc<Mutex<Option<SimSnapshot>>>,
-    reset: Arc<Mutex<Option<(u64, Option<super::DoorVariant>)>>>,
+    reset: ResetRequest,
     base_seed: u64,
 }
 
