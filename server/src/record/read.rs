@@ -8,7 +8,6 @@ use std::fs;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::Path;
 
-use mcap::read::Options as ReadOptions;
 use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedReaderOptions};
 use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader};
 use serde::Deserialize;
@@ -147,6 +146,11 @@ struct Timing {
     inference_ms: f64,
 }
 
+/// The largest record or decompressed chunk a reader accepts (ours are a few MB at most): a
+/// corrupt length field must not make it allocate exabytes, which aborts the process — the
+/// console, mid-run — instead of failing the read.
+pub const RECORD_LIMIT: usize = 256 << 20;
+
 /// Calls `f(topic, log_time, sequence, data)` for every message in the file (optionally only `topics`),
 /// through the index when there is a summary, else in recovery mode. Returns (recovery mode,
 /// what stopped a recovery read).
@@ -157,10 +161,11 @@ pub fn for_each_message(
     mut f: impl FnMut(&str, u64, u32, &[u8]) -> Result<(), String>,
 ) -> Result<(bool, Option<String>), String> {
     let mut file = fs::File::open(path).map_err(|e| format!("opening: {e}"))?;
+    let size = file.metadata().map_err(|e| format!("reading its size: {e}"))?.len();
     let summary = read_summary(&mut file)?;
     match summary {
         Some(summary) if !summary.chunk_indexes.is_empty() || summary.channels.is_empty() => {
-            let mut opts = IndexedReaderOptions::new();
+            let mut opts = IndexedReaderOptions::new().with_record_length_limit(RECORD_LIMIT);
             if let Some(t) = topics {
                 opts = opts.include_topics(t.iter().copied());
             }
@@ -172,6 +177,12 @@ pub fn for_each_message(
             while let Some(ev) = reader.next_event() {
                 match ev.map_err(|e| e.to_string())? {
                     IndexedReadEvent::ReadChunkRequest { offset, length } => {
+                        if offset.saturating_add(length as u64) > size {
+                            return Err(format!(
+                                "the chunk index points past the end of the file ({length} bytes at {offset}, file \
+                                 {size} bytes): a damaged summary"
+                            ));
+                        }
                         file.seek(SeekFrom::Start(offset)).map_err(|e| e.to_string())?;
                         buf.resize(length, 0);
                         file.read_exact(&mut buf).map_err(|e| format!("reading a chunk at {offset}: {e}"))?;
@@ -187,32 +198,87 @@ pub fn for_each_message(
         }
         _ => {
             let bytes = fs::read(path).map_err(|e| format!("reading: {e}"))?;
-            let mut stopped = None;
-            let stream = mcap::MessageStream::new_with_options(&bytes, ReadOptions::IgnoreEndMagic.into())
-                .map_err(|e| format!("not an MCAP file: {e}"))?;
-            for m in stream {
-                match m {
-                    Ok(m) => {
-                        if topics.is_some_and(|t| !t.contains(&m.channel.topic.as_str())) {
-                            continue;
-                        }
-                        if window.is_some_and(|(a, b)| m.log_time < a || m.log_time > b) {
-                            continue;
-                        }
-                        f(&m.channel.topic, m.log_time, m.sequence, &m.data)?;
-                    }
-                    Err(e) => {
-                        // A crash cuts the file mid-record: everything before is good.
-                        if !matches!(e, mcap::McapError::UnexpectedEof) {
-                            stopped = Some(e.to_string());
-                        }
-                        break;
-                    }
+            let stopped = read_linear(&bytes, |ch, header, data| {
+                if topics.is_some_and(|t| !t.contains(&ch.topic.as_str())) {
+                    return Ok(());
                 }
-            }
+                if window.is_some_and(|(a, b)| header.log_time < a || header.log_time > b) {
+                    return Ok(());
+                }
+                f(&ch.topic, header.log_time, header.sequence, data)
+            })?;
             Ok((true, stopped))
         }
     }
+}
+
+/// A channel as recovery mode meets it: its own record and its schema's.
+#[derive(Debug, Clone, Default)]
+struct LinearChannel {
+    topic: String,
+    message_encoding: String,
+    metadata: BTreeMap<String, String>,
+    /// (name, encoding, data), if the channel has one.
+    schema: Option<(String, String, Vec<u8>)>,
+}
+
+/// Recovery mode: every message in file order, chunks decompressed, without the summary; a cut
+/// at the end (a crash mid-record) ends the read quietly, other damage is returned as what
+/// stopped it. Records are limited to [`RECORD_LIMIT`] bytes (mcap's `MessageStream` sets no
+/// limit, so a corrupt length inside a chunk would make it allocate without bound).
+fn read_linear(
+    bytes: &[u8],
+    mut f: impl FnMut(&LinearChannel, &mcap::records::MessageHeader, &[u8]) -> Result<(), String>,
+) -> Result<Option<String>, String> {
+    use mcap::records::Record;
+    use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default().with_skip_end_magic(true).with_record_length_limit(RECORD_LIMIT),
+    );
+    let mut schemas: BTreeMap<u16, (String, String, Vec<u8>)> = BTreeMap::new();
+    let mut channels: BTreeMap<u16, LinearChannel> = BTreeMap::new();
+    let mut at = 0usize;
+    while let Some(ev) = reader.next_event() {
+        let ev = match ev {
+            Ok(ev) => ev,
+            // A crash cuts the file mid-record: everything before is good.
+            Err(mcap::McapError::UnexpectedEof) => return Ok(None),
+            Err(e) => return Ok(Some(e.to_string())),
+        };
+        match ev {
+            LinearReadEvent::ReadRequest(n) => {
+                let k = n.min(bytes.len() - at);
+                reader.insert(k).copy_from_slice(&bytes[at..at + k]);
+                reader.notify_read(k);
+                at += k;
+            }
+            LinearReadEvent::Record { opcode, data } => match mcap::parse_record(opcode, data) {
+                Ok(Record::Schema { header, data }) => {
+                    schemas.insert(header.id, (header.name, header.encoding, data.into_owned()));
+                }
+                Ok(Record::Channel(c)) => {
+                    let schema = schemas.get(&c.schema_id).cloned();
+                    channels.insert(
+                        c.id,
+                        LinearChannel {
+                            topic: c.topic,
+                            message_encoding: c.message_encoding,
+                            metadata: c.metadata,
+                            schema,
+                        },
+                    );
+                }
+                Ok(Record::Message { header, data }) => {
+                    if let Some(ch) = channels.get(&header.channel_id) {
+                        f(ch, &header, &data)?;
+                    }
+                }
+                Ok(_) => {}
+                Err(e) => return Ok(Some(format!("a damaged record (opcode {opcode:#04x}): {e}"))),
+            },
+        }
+    }
+    Ok(None)
 }
 
 fn read_summary(file: &mut fs::File) -> Result<Option<mcap::Summary>, String> {
@@ -372,44 +438,32 @@ pub fn rewrite_recovered(path: &Path, kept: &Path) -> Result<Recovered, String> 
         .create(std::io::BufWriter::new(out))
         .map_err(|e| e.to_string())?;
     let mut r = Recovered::default();
-    let mut ids: BTreeMap<u16, u16> = BTreeMap::new();
     let (mut first, mut last) = (None, 0u64);
-    let stream = mcap::MessageStream::new_with_options(&bytes, ReadOptions::IgnoreEndMagic.into())
-        .map_err(|e| format!("{}: not an MCAP file: {e}", path.display()))?;
-    for m in stream {
-        let m = match m {
-            Ok(m) => m,
-            Err(mcap::McapError::UnexpectedEof) => break,
-            Err(e) => {
-                r.stopped_by = Some(e.to_string());
-                break;
-            }
-        };
-        let id = match ids.get(&m.channel.id) {
+    if !bytes.starts_with(mcap::MAGIC) {
+        return Err(format!("{}: not an MCAP file (no magic at the start)", path.display()));
+    }
+    let mut by_topic: BTreeMap<String, u16> = BTreeMap::new();
+    r.stopped_by = read_linear(&bytes, |ch, header, data| {
+        let id = match by_topic.get(&ch.topic) {
             Some(id) => *id,
             None => {
-                let schema = match &m.channel.schema {
-                    Some(s) => w.add_schema(&s.name, &s.encoding, &s.data).map_err(|e| e.to_string())?,
+                let schema = match &ch.schema {
+                    Some((name, encoding, data)) => w.add_schema(name, encoding, data).map_err(|e| e.to_string())?,
                     None => 0,
                 };
-                let id = w
-                    .add_channel(schema, &m.channel.topic, &m.channel.message_encoding, &m.channel.metadata)
-                    .map_err(|e| e.to_string())?;
-                ids.insert(m.channel.id, id);
+                let id =
+                    w.add_channel(schema, &ch.topic, &ch.message_encoding, &ch.metadata).map_err(|e| e.to_string())?;
+                by_topic.insert(ch.topic.clone(), id);
                 id
             }
         };
-        let header = mcap::records::MessageHeader {
-            channel_id: id,
-            sequence: m.sequence,
-            log_time: m.log_time,
-            publish_time: m.publish_time,
-        };
-        w.write_to_known_channel(&header, &m.data).map_err(|e| e.to_string())?;
-        *r.messages.entry(m.channel.topic.clone()).or_insert(0) += 1;
-        first.get_or_insert(m.log_time);
-        last = last.max(m.log_time);
-    }
+        let header = mcap::records::MessageHeader { channel_id: id, ..*header };
+        w.write_to_known_channel(&header, data).map_err(|e| e.to_string())?;
+        *r.messages.entry(ch.topic.clone()).or_insert(0) += 1;
+        first.get_or_insert(header.log_time);
+        last = last.max(header.log_time);
+        Ok(())
+    })?;
     w.finish().map_err(|e| format!("finishing {}: {e}", tmp.display()))?;
     // Flush and sync the rewritten file before it replaces anything.
     let file = w.into_inner().into_inner().map_err(|e| format!("flushing {}: {}", tmp.display(), e.error()))?;

@@ -32,7 +32,6 @@ use crate::robot::{
 use crate::stage::Stage;
 use crate::sync::lock;
 
-
 /// A pending episode reset: the seed, and the door when the run asked for one.
 type ResetRequest = Arc<Mutex<Option<(u64, Option<super::DoorVariant>)>>>;
 
