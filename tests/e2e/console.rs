@@ -291,10 +291,12 @@ fn only_the_lease_holder_starts_and_prompts_and_viewers_can_abort() {
     b.send(&json!({"type": "prompt_stage", "stage": "S3"}));
     assert!(is(&b.until("refused prompt", Duration::from_secs(2), |v| is(v, "error")), "error"));
     b.send(&json!({"type": "acquire_control"}));
-    b.until("refused acquire", Duration::from_secs(2), |v| is(v, "error"));
-    // A malformed message gets an error and the connection stays up.
+    let e = b.until("refused acquire", Duration::from_secs(2), |v| is(v, "error"));
+    assert!(e["message"].as_str().unwrap().starts_with("acquire_control: holder holds control"), "{e}");
+    // A malformed message gets an error naming it, and the connection stays up.
     b.send(&json!({"type": "launch_rockets"}));
-    b.until("an error for the unknown type", Duration::from_secs(2), |v| is(v, "error"));
+    let e = b.until("an error for the unknown type", Duration::from_secs(2), |v| is(v, "error"));
+    assert!(e["message"].as_str().unwrap().contains("unknown variant `launch_rockets`"), "{e}");
     b.send(&json!({"type": "abort"}));
     let e = a.until("the viewer's abort", Duration::from_secs(2), |v| event(v, "abort"));
     assert_eq!(e["source"], "operator:viewer");

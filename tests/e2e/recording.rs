@@ -125,8 +125,12 @@ fn a_simulator_run_is_recorded_to_mcap_and_reads_back_in_rust_python_and_the_rev
 
     // The Python reader agrees on channels, schemas, counts, events; every frame is a JPEG.
     let py = python_read(&path);
-    let counts = &s["recording"]["messages"];
-    for (topic, n) in counts.as_object().unwrap() {
+    let counts = s["recording"]["messages"].as_object().unwrap();
+    let ours: std::collections::BTreeSet<&String> = counts.keys().collect();
+    let theirs: std::collections::BTreeSet<&String> = py["channels"].as_object().unwrap().keys().collect();
+    assert!(ours.len() >= 6, "the summary names every topic: {ours:?}");
+    assert_eq!(ours, theirs, "the topics the summary counts and the ones the Python reader finds");
+    for (topic, n) in counts {
         assert_eq!(&py["channels"][topic]["count"], n, "{topic}: python {py}");
     }
     assert_eq!(py["channels"]["/camera/head"]["schema"], "foxglove.CompressedImage");

@@ -216,12 +216,14 @@ test("live supervision, prompting, lease, abort, then review", { timeout: 240000
   console.log(`main-thread work: ${JSON.stringify(perf)}`);
   writeFileSync(join(artifacts, "main-thread.json"), JSON.stringify(perf, null, 2));
   assert.ok(perf.messagesPerS > 20, `messages per second: ${perf.messagesPerS}`);
-  // The budget (under 10 % of the main thread for our handlers and drawing) is a benchmark
-  // figure, measured on a quiet machine and kept in BENCHMARKS.md from main-thread.json. Here,
-  // with the console, the simulator's software renderer and Chromium sharing two cores, the test
-  // only catches a page that has gone badly wrong (say, redrawing every plot per message).
+  // The budget is under 10 % of the main thread for our handlers and drawing (100 ms/s), on a
+  // quiet machine (BENCHMARKS.md keeps the figure from main-thread.json). Here the console, the
+  // simulator's software renderer and Chromium share two cores, and the page measured 50–67 ms/s
+  // with no long task; the test asserts 150 ms/s (15 %) and at most two long tasks in 5 s, so a
+  // page that redraws every plot per message, or blocks the thread, fails.
   const mainThread = perf.handlerMsPerS + perf.drawMsPerS;
-  assert.ok(mainThread < 300, `main-thread ms per second: ${mainThread} (a sanity bound of 300; the budget is 100)`);
+  assert.ok(mainThread < 150, `main-thread ms per second: ${mainThread} (bound 150 on loaded cores; the budget is 100)`);
+  assert.ok(perf.longTasks <= 2, `long tasks (> 50 ms) in 5 s: ${perf.longTasks} (${perf.longTaskMs} ms)`);
 
   await page.screenshot({ path: join(artifacts, "live.png") });
 

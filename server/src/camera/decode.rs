@@ -296,9 +296,12 @@ mod tests {
             assert!(e.contains("camera frame"), "{e}");
         }
         let j = jpeg(32, 16, false);
-        let e = d.decode(&j[..j.len() / 2], &mut out);
-        // zune-jpeg may fill a truncated scan with grey rather than fail; either way no panic.
-        let _ = e;
+        // zune-jpeg may fill a truncated scan with grey rather than fail: either an error that
+        // names the frame, or a whole frame of the right size.
+        match d.decode(&j[..j.len() / 2], &mut out) {
+            Ok(r) => assert_eq!((r.width, r.height, out.len()), (32, 16, 32 * 16 * 3)),
+            Err(e) => assert!(e.starts_with("camera frame") && e.contains("JPEG"), "{e}"),
+        }
         let layout = CameraLayout { head_columns: Some(100), ..CameraLayout::default() };
         let e = FrameDecoder::new(layout).decode(&j, &mut out).unwrap_err();
         assert!(e.contains("head_columns 100"), "{e}");
