@@ -310,7 +310,15 @@ mod tests {
     #[test]
     fn rewires_the_three_channel_stem_only_and_keeps_the_output() {
         if tract_linalg::routines::conv_w4_f32().is_none() {
-            return; // No direct kernel on this host: nothing to rewire, nothing to check.
+            // tract has this kernel on every x86-64 CPU with AVX2+FMA (all our CI machines): there
+            // its absence is a failure, not a skip. Elsewhere say that nothing was checked.
+            #[cfg(target_arch = "x86_64")]
+            assert!(
+                !(is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")),
+                "tract's direct conv kernel is missing on an AVX2+FMA x86-64 host"
+            );
+            eprintln!("skipped: no direct conv kernel in tract on this host; nothing to rewire");
+            return;
         }
         let mut tuned = bundled_decluttered();
         assert_eq!(direct_convs_for_few_inputs(&mut tuned).unwrap(), 1);
