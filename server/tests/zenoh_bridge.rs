@@ -107,12 +107,15 @@ fn state_in_commands_out_over_two_zenoh_sessions() {
         .wait()
         .unwrap();
 
-    // The robot publishes its state at ~200 Hz until told to stop.
+    // The robot publishes its state at ~200 Hz, from when it is told to start (after the bridge
+    // has been asked to engage without state) until told to stop.
     let publishing = Arc::new(AtomicBool::new(true));
+    let started = Arc::new(AtomicBool::new(false));
     let state_pub = {
         let keys = keys.clone();
         let robot = robot.clone();
         let publishing = Arc::clone(&publishing);
+        let started = Arc::clone(&started);
         std::thread::Builder::new()
             .name("fake-robot".into())
             .spawn(move || {
@@ -120,6 +123,9 @@ fn state_in_commands_out_over_two_zenoh_sessions() {
                 let left = robot.declare_publisher(keys.hand_state[0].clone()).wait().unwrap();
                 let right = robot.declare_publisher(keys.hand_state[1].clone()).wait().unwrap();
                 let mut tick = 0;
+                while !started.load(Ordering::Acquire) {
+                    std::thread::sleep(Duration::from_millis(2));
+                }
                 while publishing.load(Ordering::Relaxed) {
                     tick += 1;
                     low.put(lowstate(tick)).wait().unwrap();
@@ -142,13 +148,12 @@ fn state_in_commands_out_over_two_zenoh_sessions() {
     let bridge = ZenohRobot::start(&console, &keys, cfg).unwrap();
     let mut obs = Observation::default();
 
-    // Before any state, engaging is refused with a reason.
-    // (The state may already be flowing if discovery is quick, so only check when it is not.)
+    // Before any state (the robot has not started publishing), engaging is refused with a reason.
     bridge.observe(&mut obs);
-    if obs.lowstate_age.is_none() {
-        let e = bridge.engage().unwrap_err().to_string();
-        assert!(e.contains("rt/lowstate"), "{e}");
-    }
+    assert!(obs.lowstate_age.is_none(), "no state has been published yet");
+    let e = bridge.engage().unwrap_err().to_string();
+    assert!(e.contains("rt/lowstate"), "{e}");
+    started.store(true, Ordering::Release);
 
     // State reaches the snapshot.
     wait_for("rt/lowstate in the observation", Duration::from_secs(10), || {
