@@ -192,6 +192,22 @@ fn sidecar_overrides_metadata_and_a_wrong_dimension_is_named() {
     let file = ModelFile::open(&onnx, &Sidecar::Auto).unwrap();
     assert_eq!(file.contract.norm_stage.mode(), "mean_std");
     assert_eq!(file.sidecar.as_deref(), Some(dir.join("m.json").as_path()));
+    // ... and inference uses it: with the sidecar, stage s gives what the file's own statistics
+    // give for (s − 0.2) / 0.4.
+    assert_eq!(ModelFile::open(&onnx, &Sidecar::Ignore).unwrap().contract.norm_stage.mode(), "identity");
+    let load = |sidecar| Policy::load(&onnx, &LoadOptions { threads: 1, sidecar, ..LoadOptions::default() }).unwrap();
+    let (rgb, w, h) = read_png(&model("stageact_tiny.golden.0.png"));
+    let q = vec![0.1f32; 29];
+    let stage = [0.0f32, 0.0, 1.0, 0.0, 0.0];
+    let normalised: Vec<f32> = stage.iter().map(|s| (s - 0.2) / 0.4).collect();
+    let mut with = load(Sidecar::Auto);
+    let a = with.run(&Observation { frame: Frame::rgb(&rgb, w, h), qpos: &q, stage: &stage }).unwrap().to_vec();
+    let mut own = load(Sidecar::Ignore);
+    let b = own.run(&Observation { frame: Frame::rgb(&rgb, w, h), qpos: &q, stage: &normalised }).unwrap().to_vec();
+    let c = own.run(&Observation { frame: Frame::rgb(&rgb, w, h), qpos: &q, stage: &stage }).unwrap().to_vec();
+    let diff = |x: &[f32], y: &[f32]| x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+    assert!(diff(&a, &b) < 1e-5, "the sidecar's statistics at inference: {:e}", diff(&a, &b));
+    assert!(diff(&a, &c) > 1e-3, "the sidecar changed nothing at inference: {:e}", diff(&a, &c));
 
     // A sidecar claiming a state of 30 joints no longer fits the names or the graph.
     std::fs::write(dir.join("m.json"), r#"{"stageact.state_dim": "30"}"#).unwrap();
