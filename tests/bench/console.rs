@@ -4,7 +4,16 @@
 //!
 //! ```sh
 //! cargo run -p stageact-tests --bin console-bench -- [--viewers 50] [--seconds 300] [--aborts 20]
+//! cargo run -p stageact-tests --bin console-bench -- --soak MINUTES [--viewers 20] [--run-seconds 20] [--warmup-runs 1] [--check]
 //! ```
+//!
+//! `--soak`: runs back to back for MINUTES (operator-prompted, aborted after `--run-seconds`),
+//! with the viewers connected throughout and a chatty operator (a heartbeat for every message it
+//! receives, a prompt each second). Reports resident memory and open file descriptors after the
+//! first run (`--warmup-runs N`: after the N-th) and at the end, overruns, prompt → tick-with-that-stage latency (p50 / p99 / max, in
+//! ticks), and whether every recorded run reads back. `--check` exits 1 when memory grew more
+//! than 5 % after that, descriptors grew, a run does not read back, or a prompt took
+//! more than 2 ticks at p99 (overruns are reported; a debug build on two cores has some).
 //!
 //! Reports: control ticks run vs expected and overruns (missed ticks), per-tick console work p50 /
 //! p99 / max (everything but the model's own run), ticks each viewer missed, camera latency from
@@ -41,19 +50,28 @@ struct ViewerReport {
     camera_ms: Vec<f64>,
 }
 
-fn main() {
-    let viewers = arg("--viewers", 50) as usize;
-    let seconds = arg("--seconds", 300);
-    let aborts = arg("--aborts", 20);
-    let c = console::start(&[]);
-    let bearer = format!("Bearer {}", c.token());
-    eprintln!("console on {}; {viewers} viewers for {seconds} s, then {aborts} aborts", c.addr());
+fn flag(name: &str) -> bool {
+    std::env::args().any(|a| a == name)
+}
 
-    let stop = Arc::new(AtomicBool::new(false));
+/// (resident memory in KiB, open file descriptors) of this process.
+fn process_usage() -> (u64, usize) {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let rss = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+        .unwrap_or(0);
+    let fds = std::fs::read_dir("/proc/self/fd").map_or(0, Iterator::count);
+    (rss, fds)
+}
+
+/// Viewers that read everything until `stop`; each returns what it saw.
+fn spawn_viewers(c: &console::Running, n: usize, stop: &Arc<AtomicBool>) -> Vec<std::thread::JoinHandle<ViewerReport>> {
     let mut threads = Vec::new();
-    for i in 0..viewers {
-        let mut v = ws(&c, &format!("viewer-{i}"));
-        let stop = Arc::clone(&stop);
+    for i in 0..n {
+        let mut v = ws(c, &format!("viewer-{i}"));
+        let stop = Arc::clone(stop);
         threads.push(
             std::thread::Builder::new()
                 .name(format!("viewer-{i}"))
@@ -83,12 +101,157 @@ fn main() {
                             v.frames.clear();
                             seen_frames = 0;
                         }
+                        if r.camera_ms.len() > 100_000 {
+                            r.camera_ms.drain(..50_000);
+                        }
                     }
                     r
                 })
                 .unwrap(),
         );
     }
+    threads
+}
+
+/// `--soak MINUTES`.
+fn soak(minutes: f64) -> bool {
+    let viewers = arg("--viewers", 20) as usize;
+    let run_seconds = arg("--run-seconds", 20);
+    let warmup = arg("--warmup-runs", 1).max(1);
+    let c = console::start(&[]);
+    eprintln!("soak: console on {}; {viewers} viewers, runs of {run_seconds} s for {minutes} min", c.addr());
+    let stop = Arc::new(AtomicBool::new(false));
+    let threads = spawn_viewers(&c, viewers, &stop);
+    let mut op = ws(&c, "operator");
+    op.send(&json!({"type": "acquire_control"}));
+    let stages = ["S2", "S3", "S4", "S5", "S1"];
+    let deadline = Instant::now() + Duration::try_from_secs_f64(minutes * 60.0).unwrap_or(Duration::from_secs(1800));
+    let (mut runs, mut latencies, mut refused) = (Vec::new(), Vec::new(), 0u64);
+    let mut baseline = None;
+    let first_status = console::api(&c, "GET", "/api/status", "").1;
+    while Instant::now() < deadline {
+        op.send(&json!({"type": "start", "stage_source": "operator"}));
+        let t = op.until("running", Duration::from_secs(20), |v| v["type"] == "tick" && v["state"] == "running");
+        let mut last_tick = t["tick"].as_u64().unwrap();
+        let (run_start, mut next_prompt, mut k) = (Instant::now(), Instant::now() + Duration::from_secs(1), 0usize);
+        let mut pending: Option<(&str, u64)> = None;
+        while run_start.elapsed() < Duration::from_secs(run_seconds) {
+            // The operator's client keeps the frames it receives; this one does not need them
+            // (kept, they grew the process by ~0.6 MiB/s — the harness, not the console).
+            op.frames.clear();
+            let Some(m) = op.next(Duration::from_millis(20)) else { continue };
+            // Chatty: a heartbeat for every message received (within the 50/s limit).
+            op.send(&json!({"type": "heartbeat"}));
+            match m["type"].as_str() {
+                Some("tick") => {
+                    last_tick = m["tick"].as_u64().unwrap_or(last_tick);
+                    if let Some((stage, sent)) = pending
+                        && m["stage"] == stage
+                    {
+                        latencies.push((last_tick - sent) as f64);
+                        pending = None;
+                    }
+                }
+                Some("error") => refused += 1,
+                _ => {}
+            }
+            if Instant::now() >= next_prompt && pending.is_none() {
+                let stage = stages[k % stages.len()];
+                k += 1;
+                op.send(&json!({"type": "prompt_stage", "stage": stage}));
+                pending = Some((stage, last_tick));
+                next_prompt += Duration::from_secs(1);
+            }
+        }
+        op.send(&json!({"type": "abort"}));
+        let e = op.until("the abort", Duration::from_secs(5), |v| v["type"] == "event" && v["kind"] == "abort");
+        runs.push(e["run"].as_u64().unwrap());
+        // Let the recorder close the run before measuring.
+        std::thread::sleep(Duration::from_millis(500));
+        let usage = process_usage();
+        eprintln!("  run {}: resident {:.1} MiB, {} descriptors", runs.len(), usage.0 as f64 / 1024.0, usage.1);
+        if runs.len() as u64 == warmup {
+            baseline = Some(usage);
+        }
+    }
+    let end_usage = process_usage();
+    let status = console::api(&c, "GET", "/api/status", "").1;
+    stop.store(true, Ordering::Relaxed);
+    let reports: Vec<ViewerReport> = threads.into_iter().map(|t| t.join().unwrap()).collect();
+    let overruns = status["loop"]["overruns"].as_u64().unwrap() - first_status["loop"]["overruns"].as_u64().unwrap();
+    let unreadable: Vec<String> = runs
+        .iter()
+        .filter_map(|&id| match stageact_server::record::read::run_data(&c.runs().mcap_path(id)) {
+            Ok(d) if !d.ticks.is_empty() && !d.recovery_mode => None,
+            Ok(d) => Some(format!("run {id}: {} ticks, recovery mode {}", d.ticks.len(), d.recovery_mode)),
+            Err(e) => Some(format!("run {id}: {e}")),
+        })
+        .collect();
+    let (base_rss, base_fds) = baseline.unwrap_or(end_usage);
+    let growth = (end_usage.0 as f64 / base_rss.max(1) as f64 - 1.0) * 100.0;
+    let missed: u64 = reports.iter().map(|r| r.missed).sum();
+    let mut lat = latencies.clone();
+    println!("soak: {} runs in {minutes} min, {viewers} viewers, a chatty operator", runs.len());
+    println!(
+        "  resident memory: {:.1} MiB after run {warmup}, {:.1} MiB at the end ({growth:+.1} %)",
+        base_rss as f64 / 1024.0,
+        end_usage.0 as f64 / 1024.0
+    );
+    println!("  open file descriptors: {base_fds} after run {warmup}, {} at the end", end_usage.1);
+    println!("  control-loop overruns: {overruns}; viewers missed {missed} ticks (lagged)");
+    println!(
+        "  prompt → tick with that stage: p50 {:.0}, p99 {:.0}, max {:.0} ticks ({} prompts, {refused} error replies)",
+        pct(&mut lat, 0.5),
+        pct(&mut lat, 0.99),
+        pct(&mut lat, 1.0),
+        latencies.len()
+    );
+    println!("  recorded runs that read back: {} of {}", runs.len() - unreadable.len(), runs.len());
+    for u in &unreadable {
+        println!("    {u}");
+    }
+    let mut failures = Vec::new();
+    if growth > 5.0 {
+        failures.push(format!("resident memory grew {growth:.1} % after run {warmup} (budget 5 %)"));
+    }
+    if end_usage.1 > base_fds {
+        failures.push(format!("open file descriptors grew {base_fds} → {}", end_usage.1));
+    }
+    if !unreadable.is_empty() {
+        failures.push(format!("{} recorded runs do not read back", unreadable.len()));
+    }
+    if latencies.is_empty() || pct(&mut lat, 0.99) > 2.0 {
+        failures.push(format!("prompt latency p99 {:.0} ticks (budget 2)", pct(&mut lat, 0.99)));
+    }
+    for f in &failures {
+        println!("  BUDGET MISSED: {f}");
+    }
+    failures.is_empty()
+}
+
+fn main() {
+    if flag("--soak") {
+        let minutes = std::env::args()
+            .skip_while(|a| a != "--soak")
+            .nth(1)
+            .and_then(|m| m.parse::<f64>().ok())
+            .filter(|m| *m > 0.0)
+            .unwrap_or(30.0);
+        let ok = soak(minutes);
+        if flag("--check") && !ok {
+            std::process::exit(1);
+        }
+        return;
+    }
+    let viewers = arg("--viewers", 50) as usize;
+    let seconds = arg("--seconds", 300);
+    let aborts = arg("--aborts", 20);
+    let c = console::start(&[]);
+    let bearer = format!("Bearer {}", c.token());
+    eprintln!("console on {}; {viewers} viewers for {seconds} s, then {aborts} aborts", c.addr());
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let threads = spawn_viewers(&c, viewers, &stop);
 
     let mut op = ws(&c, "operator");
     op.send(&json!({"type": "acquire_control"}));
