@@ -1,7 +1,8 @@
 //! Faults as an operator meets them, across processes: `stageact serve --robot zenoh` as a child
 //! process talking over Zenoh to `stageact sim`, a second child process playing the robot (state,
 //! FSM, camera on `rt/camera/head`). The robot process is killed mid-run and started again; the
-//! console faults the run and is usable again without a restart.
+//! image server (a ZeroMQ PUB in this test, as Unitree's) is stopped mid-run and started again.
+//! Each time the console faults the run and is usable again without a restart.
 
 #![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
 
@@ -15,6 +16,13 @@ use serde_json::Value;
 
 const TOKEN: &str = "fault-test-token-0123456789";
 
+/// One pair of processes at a time: two cores do not hold two simulators and consoles at 30 Hz.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 /// A child process, killed when dropped.
 struct Proc(Child);
 
@@ -25,10 +33,11 @@ impl Drop for Proc {
     }
 }
 
-fn robot(endpoint: &str) -> Proc {
+fn robot(endpoint: &str, extra: &[&str]) -> Proc {
     Proc(
         Command::new(env!("CARGO_BIN_EXE_stageact"))
             .args(["sim", "--listen", endpoint])
+            .args(extra)
             .stdout(Stdio::null())
             .stderr(Stdio::inherit())
             .spawn()
@@ -36,10 +45,10 @@ fn robot(endpoint: &str) -> Proc {
     )
 }
 
-fn console(endpoint: &str, data: &Path, log: &Path) -> (Proc, SocketAddr) {
+fn console(endpoint: &str, camera: &str, data: &Path, log: &Path) -> (Proc, SocketAddr) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_stageact"))
         .args(["--log-format", "json", "serve", "--robot", "zenoh", "--connect", endpoint])
-        .args(["--camera", "zenoh:rt/camera/head", "--bind", "127.0.0.1:0", "--token", TOKEN, "--duration", "120"])
+        .args(["--camera", camera, "--bind", "127.0.0.1:0", "--token", TOKEN, "--duration", "120"])
         .arg("--data-dir")
         .arg(data)
         .stdout(Stdio::piped())
@@ -116,14 +125,15 @@ fn run_state(addr: SocketAddr) -> Value {
 
 #[test]
 fn the_robot_process_killed_mid_run_faults_the_run_and_the_console_recovers_when_it_returns() {
+    let _serial = one_at_a_time();
     let dir = std::env::temp_dir().join(format!("stageact-faults-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let mut sim = robot(&endpoint);
+    let mut sim = robot(&endpoint, &[]);
     let log = dir.join("serve.log");
-    let (_serve, addr) = console(&endpoint, &dir.join("data"), &log);
+    let (_serve, addr) = console(&endpoint, "zenoh:rt/camera/head", &dir.join("data"), &log);
 
     let first = start_run(addr, Duration::from_secs(60));
     // Keep the lease's heartbeat fresh while the run goes.
@@ -175,7 +185,7 @@ fn the_robot_process_killed_mid_run_faults_the_run_and_the_console_recovers_when
 
     // The robot comes back on the same endpoint: the console reconnects and runs again, no restart.
     let returned = Instant::now();
-    let _sim = robot(&endpoint);
+    let _sim = robot(&endpoint, &[]);
     let second = start_run(addr, Duration::from_secs(60));
     println!("a new run started {:?} after the robot process came back", returned.elapsed());
     assert!(second > first);
@@ -192,5 +202,104 @@ fn the_robot_process_killed_mid_run_faults_the_run_and_the_console_recovers_when
         .collect();
     assert_eq!(faults.len(), 1, "one fault line for run {first}:\n{text}");
     assert_eq!(faults[0]["level"], "WARN", "{}", faults[0]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A stand-in for Unitree's image server: a ZeroMQ PUB on `port` sending a 640×480 JPEG at
+/// ~30 Hz until dropped.
+struct ImageServer {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl ImageServer {
+    fn start(port: u16) -> ImageServer {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let img = image::RgbImage::from_fn(640, 480, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, 64]));
+        let mut jpeg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80).encode_image(&img).unwrap();
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let (tx, rx) = std::sync::mpsc::sync_channel(1);
+        let flag = std::sync::Arc::clone(&stop);
+        let thread = std::thread::Builder::new()
+            .name("image-server".into())
+            .spawn(move || {
+                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+                rt.block_on(async move {
+                    use zeromq::{Socket as _, SocketSend as _};
+                    let mut socket = zeromq::PubSocket::new();
+                    // The port may still be held for a moment after the last server closed.
+                    let mut tries = 0;
+                    while let Err(e) = socket.bind(&format!("tcp://127.0.0.1:{port}")).await {
+                        tries += 1;
+                        assert!(tries < 100, "binding the image server to {port}: {e}");
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                    }
+                    tx.send(()).unwrap();
+                    while !flag.load(Ordering::Relaxed) {
+                        let _ = socket.send(zeromq::ZmqMessage::from(jpeg.clone())).await;
+                        tokio::time::sleep(Duration::from_millis(33)).await;
+                    }
+                    let _ = socket.close().await;
+                });
+            })
+            .unwrap();
+        rx.recv().unwrap();
+        ImageServer { stop, thread: Some(thread) }
+    }
+}
+
+impl Drop for ImageServer {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+#[test]
+fn the_image_server_stopped_mid_run_faults_the_run_and_the_console_recovers_when_it_restarts() {
+    let _serial = one_at_a_time();
+    let dir = std::env::temp_dir().join(format!("stageact-faults-cam-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let free = || std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let (zenoh_port, camera_port) = (free(), free());
+    let endpoint = format!("tcp/127.0.0.1:{zenoh_port}");
+    let _sim = robot(&endpoint, &["--no-camera"]);
+    let camera = ImageServer::start(camera_port);
+    let (_serve, addr) =
+        console(&endpoint, &format!("zmq://127.0.0.1:{camera_port}"), &dir.join("data"), &dir.join("serve.log"));
+    let first = start_run(addr, Duration::from_secs(60));
+    let armed = Instant::now() + Duration::from_secs(10);
+    while run_state(addr)["state"] != "running" {
+        assert!(Instant::now() < armed, "not running 10 s after start: {}", run_state(addr));
+        request(addr, "POST", "/api/commands", r#"{"type": "heartbeat"}"#);
+        std::thread::sleep(Duration::from_millis(50));
+    }
+
+    drop(camera);
+    let stopped = Instant::now();
+    let run = loop {
+        let run = run_state(addr);
+        if run["state"] != "running" {
+            break run;
+        }
+        assert!(stopped.elapsed() < Duration::from_secs(3), "still running 3 s after the camera stopped: {run}");
+        request(addr, "POST", "/api/commands", r#"{"type": "heartbeat"}"#);
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    println!("run faulted {:?} after the image server stopped: {}", stopped.elapsed(), run["end"]["reason"]);
+    assert_eq!(run["id"], first);
+    assert_eq!(run["end"]["result"], "faulted", "{run}");
+    assert!(run["end"]["reason"].as_str().unwrap_or_default().contains("camera"), "{run}");
+
+    // The image server comes back on the same port: the console's subscriber reconnects.
+    let restarted = Instant::now();
+    let _camera = ImageServer::start(camera_port);
+    let second = start_run(addr, Duration::from_secs(30));
+    println!("a new run started {:?} after the image server restarted", restarted.elapsed());
+    assert!(second > first);
     let _ = std::fs::remove_dir_all(&dir);
 }
