@@ -18,7 +18,10 @@
 //! Reports: control ticks run vs expected and overruns (missed ticks), per-tick console work p50 /
 //! p99 / max (everything but the model's own run), ticks each viewer missed, camera latency from
 //! the simulator's capture time to a viewer (p50 / p99), abort → zero velocity on
-//! `rt/api/sport/request` (median / max).
+//! `rt/api/sport/request` (median / max). `--check` exits 1 when a budget of DESIGN §11 is missed
+//! (they are release-build budgets: per-tick work p99 ≤ 0.5 ms of CPU time, no overruns or ticks
+//! missed by viewers, every abort at zero velocity within 34 ms, camera p99 ≤ 100 ms, inference
+//! ≤ 10 ms).
 
 #![allow(clippy::unwrap_used)] // A benchmark driver: a panic is its failure report.
 
@@ -351,4 +354,33 @@ fn main() {
         pct(&mut lat, 1.0),
         &stops[..n.min(3)]
     );
+
+    // DESIGN §11's budgets (release build): `--check` fails the process on a miss. A NaN (no
+    // sample) is a miss.
+    let within = |v: f64, budget: f64| v.is_finite() && v <= budget;
+    let mut missed = Vec::new();
+    let cpu_p99 = l1["tick_cpu_p99_ms"].as_f64().unwrap_or(f64::NAN);
+    if !within(cpu_p99, 0.5) {
+        missed.push(format!("per-tick console work p99 {cpu_p99:.3} ms (budget 0.5 ms)"));
+    }
+    if overruns > 0 || viewer_missed > 0 {
+        missed.push(format!("{overruns} overruns, {viewer_missed} ticks viewers missed (budget: none)"));
+    }
+    if n < aborts as usize || !within(pct(&mut lat, 1.0), 34.0) {
+        missed
+            .push(format!("aborts: {n} of {aborts} seen, slowest {:.2} ms (budget: all, ≤ 34 ms)", pct(&mut lat, 1.0)));
+    }
+    if !within(pct(&mut cam, 0.99), 100.0) {
+        missed.push(format!("camera p99 {:.1} ms (budget 100 ms)", pct(&mut cam, 0.99)));
+    }
+    let inference = l1["inference_ms"].as_f64().unwrap_or(f64::NAN);
+    if !within(inference, 10.0) {
+        missed.push(format!("inference {inference:.1} ms (budget 10 ms)"));
+    }
+    for m in &missed {
+        println!("  BUDGET MISSED: {m}");
+    }
+    if flag("--check") && !missed.is_empty() {
+        std::process::exit(1);
+    }
 }
