@@ -45,6 +45,11 @@ pub struct ArmConfig {
     pub kp: [f32; BODY_JOINTS],
     /// Damping per body slot (N·m·s/rad).
     pub kd: [f32; BODY_JOINTS],
+    /// Gravity feed-forward: each commanded joint's `tau` holds the commanded pose against
+    /// gravity (None: `tau` 0, as before it was measured on hardware).
+    pub gravity: Option<std::sync::Arc<super::gravity::GravityModel>>,
+    /// How much of the model's torque is sent (0–1.5; 1 = all of it).
+    pub gravity_scale: f32,
 }
 
 impl Default for ArmConfig {
@@ -73,6 +78,8 @@ impl Default for ArmConfig {
             ramp_down: Duration::from_millis(2000),
             kp,
             kd,
+            gravity: None,
+            gravity_scale: 1.0,
         }
     }
 }
@@ -104,6 +111,9 @@ impl ArmConfig {
                 "arm gains of slot {bad} (`{}`): expected kp > 0 and kd > 0, found kp {} kd {}",
                 BODY[bad].name, self.kp[bad], self.kd[bad]
             ));
+        }
+        if !(self.gravity_scale.is_finite() && (0.0..=1.5).contains(&self.gravity_scale)) {
+            return Err(format!("arm gravity_scale: expected 0–1.5, found {}", self.gravity_scale));
         }
         if self.ramp_up.is_zero() || self.ramp_down.is_zero() {
             return Err("arm ramp_up / ramp_down: the weight must ramp, expected a duration > 0".into());
@@ -144,6 +154,8 @@ pub struct ArmStreamer {
     buf: Vec<u8>,
     /// Weight-0 samples sent in this release so far.
     zeros_sent: u32,
+    /// The pelvis's orientation (the IMU's quaternion, w x y z), for the gravity feed-forward.
+    orientation: [f32; 4],
 }
 
 impl ArmStreamer {
@@ -162,7 +174,14 @@ impl ArmStreamer {
             cmd,
             buf: Vec::with_capacity(LOW_CMD_SIZE),
             zeros_sent: 0,
+            orientation: [1.0, 0.0, 0.0, 0.0],
         }
+    }
+
+    /// The pelvis's latest orientation (the IMU's quaternion, w x y z): which way gravity pulls
+    /// for the feed-forward.
+    pub fn set_orientation(&mut self, q: [f32; 4]) {
+        self.orientation = q;
     }
 
     /// The settings.
@@ -248,6 +267,16 @@ impl ArmStreamer {
             let delta = (self.target[j] - self.current[j]).clamp(-max_step, max_step);
             self.current[j] += delta;
             self.cmd.motor_cmd[j].q = self.current[j];
+        }
+        if let Some(g) = &self.cfg.gravity {
+            // At the commanded pose, as Unitree's deployment does; at most half a joint's rated
+            // effort, so a wrong model cannot saturate a motor.
+            let tau = g.holding_torques(&self.current, &super::gravity::quaternion(self.orientation));
+            for &j in &self.cfg.joints {
+                let limit = 0.5 * BODY[j].effort;
+                let t = tau[j] * self.cfg.gravity_scale;
+                self.cmd.motor_cmd[j].tau = if t.is_finite() { t.clamp(-limit, limit) } else { 0.0 };
+            }
         }
         self.cmd.mode_machine = mode_machine;
         self.cmd.mode_pr = mode_pr;
@@ -382,6 +411,30 @@ mod tests {
 
     fn decode(b: &[u8]) -> LowCmd {
         LowCmd::decode_checked(b).expect("valid LowCmd_ with CRC")
+    }
+
+    /// With a gravity model, every commanded joint's `tau` is the model's holding torque at the
+    /// commanded pose (scaled, at most half the rated effort); without one it is 0.
+    #[test]
+    fn the_gravity_feed_forward_goes_out_as_tau() {
+        let model = super::super::gravity::GravityModel::from_urdf(super::super::gravity::TEST_ARM_URDF).unwrap();
+        let elbow = BODY.iter().position(|b| b.name == "left_elbow").unwrap();
+        let shoulder = BODY.iter().position(|b| b.name == "left_shoulder_pitch").unwrap();
+        let cfg = ArmConfig { gravity: Some(std::sync::Arc::new(model)), gravity_scale: 0.5, ..ArmConfig::default() };
+        let mut s = ArmStreamer::new(cfg);
+        s.engage(&[0.0; BODY_JOINTS]);
+        let bytes = s.step(Duration::from_millis(4), 5, 0).unwrap().to_vec();
+        let cmd = LowCmd::decode_checked(&bytes).unwrap();
+        assert!((cmd.motor_cmd[elbow].tau - 0.5 * -1.962).abs() < 1e-4, "{}", cmd.motor_cmd[elbow].tau);
+        // The shoulder's −13.7 N·m × 0.5 is within half its rated effort (25 N·m × 0.5).
+        assert!((cmd.motor_cmd[shoulder].tau - 0.5 * -13.734).abs() < 1e-3, "{}", cmd.motor_cmd[shoulder].tau);
+        let mut plain = ArmStreamer::new(ArmConfig::default());
+        plain.engage(&[0.0; BODY_JOINTS]);
+        let cmd = LowCmd::decode_checked(plain.step(Duration::from_millis(4), 5, 0).unwrap()).unwrap();
+        assert!(cmd.motor_cmd.iter().all(|m| m.tau == 0.0), "no feed-forward without a model");
+        assert!(
+            ArmConfig { gravity_scale: 2.0, ..ArmConfig::default() }.validate().unwrap_err().contains("gravity_scale")
+        );
     }
 
     #[test]

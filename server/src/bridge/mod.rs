@@ -8,6 +8,7 @@
 //! | [`session`] | Zenoh session options (peer/client, endpoints, scouting, config file) and the scoped [`Keys`] |
 //! | [`arm`] | the `rt/arm_sdk` stream: weight ramp, velocity-limited stepping toward the target, gains; the Dex-3 command stream |
 //! | [`settings`] | the config file's `[bridge]` table: gains per group or joint, joint set, ramps, rates, dead-man time, CRC check |
+//! | [`gravity`] | the gravity feed-forward: a URDF's links and joints, the torques that hold a pose (RNE at rest) |
 //! | [`rpc`] | LocoClient `SetVelocity` / `StopMove` requests on `rt/api/sport/request` and response matching by request id |
 //! | [`zenoh_robot`] | [`ZenohRobot`]: subscribers → observation snapshot, the 250 Hz publisher thread |
 //!
@@ -25,6 +26,7 @@ use crate::robot::ImuState;
 use crate::robot::joints::{BODY_JOINTS, HAND_JOINTS};
 
 pub mod arm;
+pub mod gravity;
 pub mod rpc;
 pub mod session;
 pub mod settings;

@@ -1,6 +1,7 @@
 //! The `[bridge]` table of the console's config file: what a lab may tune on its robot — the
 //! arm_sdk gains per joint group or joint, the joint set and the joints held, the weight ramps,
-//! the publish rates, the robot-side dead-man time, the CRC check — on top of the defaults
+//! the publish rates, the robot-side dead-man time, the CRC check, the gravity feed-forward's
+//! URDF — on top of the defaults
 //! (which come from Unitree's examples). Times are in milliseconds, as in `[safety]`; joints are
 //! named as in the URDF without `_joint` (`left_elbow`, `waist_pitch`). Unknown keys and joint
 //! names are refused by name, and the result goes through the bridge's own checks (those of
@@ -71,6 +72,10 @@ pub struct BridgeSettings {
     pub check_lowstate_crc: Option<bool>,
     /// Engaging is refused when the latest `rt/lowstate` is older than this, ms.
     pub engage_max_state_age: Option<u64>,
+    /// The robot's URDF for the gravity feed-forward (off without it).
+    pub gravity_urdf: Option<std::path::PathBuf>,
+    /// How much of the feed-forward is sent (0–1.5, default 1).
+    pub gravity_scale: Option<f32>,
 }
 
 /// A waist or arm joint by name (arm_sdk commands those only; the legs are the locomotion
@@ -112,6 +117,14 @@ impl BridgeSettings {
         }
         if let Some(v) = self.arm_ramp_down {
             arm.ramp_down = ms(v);
+        }
+        if let Some(path) = &self.gravity_urdf {
+            let model = super::gravity::GravityModel::from_urdf_file(path)
+                .map_err(|e| format!("[bridge] gravity_urdf: {e}"))?;
+            arm.gravity = Some(std::sync::Arc::new(model));
+        }
+        if let Some(v) = self.gravity_scale {
+            arm.gravity_scale = v;
         }
         if let Some(gains) = &self.gains {
             // Groups first, then single joints, so that a joint's own entry wins.
@@ -220,6 +233,22 @@ mod tests {
         assert!(e.contains("`left_knee` is not a G1 waist or arm joint"), "the legs are locomotion's: {e}");
         let e = parse("arm_joints = [\"left_elbow\"]\narm_held = [\"waist_roll\"]\n").unwrap_err();
         assert!(e.contains("[bridge] arm held: slot 13 is not among the commanded joints"), "{e}");
+    }
+
+    #[test]
+    fn the_gravity_urdf_is_loaded_or_refused_naming_the_file() {
+        let dir = std::env::temp_dir().join(format!("stageact-gravity-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let urdf = dir.join("arm.urdf");
+        std::fs::write(&urdf, super::super::gravity::TEST_ARM_URDF).unwrap();
+        let c = parse(&format!("gravity_urdf = {:?}\ngravity_scale = 0.8\n", urdf.display().to_string())).unwrap();
+        assert!((c.arm.gravity.as_ref().unwrap().mass() - 13.0).abs() < 1e-9);
+        assert_eq!(c.arm.gravity_scale, 0.8);
+        let e = parse("gravity_urdf = \"/nonexistent/g1.urdf\"\n").unwrap_err();
+        assert!(e.starts_with("[bridge] gravity_urdf: reading the URDF /nonexistent/g1.urdf"), "{e}");
+        let e = parse(&format!("gravity_urdf = {:?}\ngravity_scale = 3\n", urdf.display().to_string())).unwrap_err();
+        assert!(e.contains("gravity_scale: expected 0–1.5, found 3"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -536,10 +536,11 @@ fn publisher_loop(sh: &Shared, pubs: &Publishers) {
             put(&pubs.sport_request, bytes, &c.velocity_sent);
         }
         if arm_tick.due(now, &c.missed_periods) {
-            let (mode_machine, mode_pr) = {
+            let (mode_machine, mode_pr, orientation) = {
                 let s = lock(&sh.state);
-                (s.obs.mode_machine, s.obs.mode_pr)
+                (s.obs.mode_machine, s.obs.mode_pr, s.obs.imu.quaternion)
             };
+            arm.set_orientation(orientation);
             if let Some(bytes) = arm.step(arm_tick.period, mode_machine, mode_pr) {
                 put(&pubs.arm_sdk, bytes, &c.arm_sdk_sent);
             }
