@@ -30,7 +30,7 @@ pub enum ReviewError {
     NotFound(String),
     /// 409.
     Conflict(String),
-    /// 500.
+    /// 500: logged with its detail, answered with a reference to the log line only.
     Internal(String),
 }
 
@@ -60,7 +60,13 @@ impl IntoResponse for ReviewError {
             ReviewError::Bad(m) => (StatusCode::BAD_REQUEST, m),
             ReviewError::NotFound(m) => (StatusCode::NOT_FOUND, m),
             ReviewError::Conflict(m) => (StatusCode::CONFLICT, m),
-            ReviewError::Internal(m) => (StatusCode::INTERNAL_SERVER_ERROR, m),
+            ReviewError::Internal(m) => {
+                // The detail (paths, OS errors) goes to the log, not to the client.
+                static REF: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+                let r = REF.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                tracing::error!(reference = r, "review API: {m}");
+                (StatusCode::INTERNAL_SERVER_ERROR, format!("internal error (reference {r} in the console's log)"))
+            }
         };
         (code, Json(json!({"ok": false, "error": msg}))).into_response()
     }
@@ -350,4 +356,26 @@ pub async fn tables_route(
         tables(&selected, q.group.as_deref().unwrap_or("model")).map(Json).map_err(ReviewError::Bad)
     })
     .await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 500 says where to look, not what the server's paths and OS errors are.
+    #[test]
+    fn internal_errors_are_answered_without_internals() {
+        let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
+        let r = ReviewError::Internal("reading /srv/stageact-data/runs/7/summary.json: EIO".into()).into_response();
+        assert_eq!(r.status(), StatusCode::INTERNAL_SERVER_ERROR);
+        let body = rt.block_on(axum::body::to_bytes(r.into_body(), 4096)).unwrap();
+        let text = String::from_utf8_lossy(&body);
+        assert!(
+            text.contains("internal error (reference ") && !text.contains("/srv") && !text.contains("EIO"),
+            "{text}"
+        );
+        let r = ReviewError::NotFound("run 9: no such run".into()).into_response();
+        let body = rt.block_on(axum::body::to_bytes(r.into_body(), 4096)).unwrap();
+        assert!(String::from_utf8_lossy(&body).contains("run 9: no such run"), "refusals keep their reason");
+    }
 }
