@@ -4,7 +4,7 @@
 //!
 //! ```sh
 //! cargo run -p stageact-tests --bin console-bench -- [--viewers 50] [--seconds 300] [--aborts 20]
-//! cargo run -p stageact-tests --bin console-bench -- --soak MINUTES [--viewers 20] [--run-seconds 20] [--warmup-runs 1] [--check]
+//! cargo run -p stageact-tests --bin console-bench -- --soak MINUTES [--viewers 20] [--run-seconds 20] [--warmup-runs 1] [--prompt-ticks 2] [--check]
 //! ```
 //!
 //! `--soak`: runs back to back for MINUTES (operator-prompted, aborted after `--run-seconds`),
@@ -13,7 +13,7 @@
 //! first run (`--warmup-runs N`: after the N-th) and at the end, overruns, prompt → tick-with-that-stage latency (p50 / p99 / max, in
 //! ticks), and whether every recorded run reads back. `--check` exits 1 when memory grew more
 //! than 5 % after that, descriptors grew, a run does not read back, or a prompt took
-//! more than 2 ticks at p99 (overruns are reported; a debug build on two cores has some).
+//! more than 2 ticks at p99 (`--prompt-ticks`) (overruns are reported; a debug build on two cores has some).
 //!
 //! Reports: control ticks run vs expected and overruns (missed ticks), per-tick console work p50 /
 //! p99 / max (everything but the model's own run), ticks each viewer missed, camera latency from
@@ -121,6 +121,7 @@ fn soak(minutes: f64) -> bool {
     let viewers = arg("--viewers", 20) as usize;
     let run_seconds = arg("--run-seconds", 20);
     let warmup = arg("--warmup-runs", 1).max(1);
+    let prompt_budget = arg("--prompt-ticks", 2) as f64;
     let c = console::start(&[]);
     eprintln!("soak: console on {}; {viewers} viewers, runs of {run_seconds} s for {minutes} min", c.addr());
     let stop = Arc::new(AtomicBool::new(false));
@@ -223,8 +224,8 @@ fn soak(minutes: f64) -> bool {
     if !unreadable.is_empty() {
         failures.push(format!("{} recorded runs do not read back", unreadable.len()));
     }
-    if latencies.is_empty() || pct(&mut lat, 0.99) > 2.0 {
-        failures.push(format!("prompt latency p99 {:.0} ticks (budget 2)", pct(&mut lat, 0.99)));
+    if latencies.is_empty() || pct(&mut lat, 0.99) > prompt_budget {
+        failures.push(format!("prompt latency p99 {:.0} ticks (budget {prompt_budget})", pct(&mut lat, 0.99)));
     }
     for f in &failures {
         println!("  BUDGET MISSED: {f}");

@@ -218,12 +218,14 @@ test("live supervision, prompting, lease, abort, then review", { timeout: 240000
   assert.ok(perf.messagesPerS > 20, `messages per second: ${perf.messagesPerS}`);
   // The budget is under 10 % of the main thread for our handlers and drawing (100 ms/s), on a
   // quiet machine (BENCHMARKS.md keeps the figure from main-thread.json). Here the console, the
-  // simulator's software renderer and Chromium share two cores, and the page measured 50–67 ms/s
-  // with no long task; the test asserts 150 ms/s (15 %) and at most two long tasks in 5 s, so a
-  // page that redraws every plot per message, or blocks the thread, fails.
+  // simulator's software renderer and Chromium share two cores, and the page measured 50–67 ms/s;
+  // the test asserts 150 ms/s (15 %) and at most 500 ms of long tasks in 5 s, so a page that
+  // redraws every plot per message, or blocks the thread, fails.
   const mainThread = perf.handlerMsPerS + perf.drawMsPerS;
   assert.ok(mainThread < 150, `main-thread ms per second: ${mainThread} (bound 150 on loaded cores; the budget is 100)`);
-  assert.ok(perf.longTasks <= 2, `long tasks (> 50 ms) in 5 s: ${perf.longTasks} (${perf.longTaskMs} ms)`);
+  // Long tasks come and go with the load on the shared cores (0 on most runs, 3 of 228 ms in all
+  // on one); a page that blocks its thread for a large part of the window fails.
+  assert.ok(perf.longTaskMs <= 500, `long tasks (> 50 ms) in 5 s: ${perf.longTasks}, ${perf.longTaskMs} ms in all (bound 500 ms)`);
 
   await page.screenshot({ path: join(artifacts, "live.png") });
 
@@ -333,16 +335,18 @@ async function until(what, f, ms = 10000) {
 test("every page looks right at 1280, 1440 and 1920 px, and a finished run's clock stops", { timeout: 240000 }, async () => {
   // Two more short runs from a script, so the list has several; the last one is left running.
   assert.equal((await command({ type: "take_control" })).status, 200);
-  for (let i = 0; i < 3; i++) {
-    await until("the run to start", async () => (await command({ type: "start", stage_source: "operator" })).status === 200);
-    await until("the run to run", async () => (await status()).run?.state === "running");
-    if (i < 2) {
-      await command({ type: "abort" });
-      await until("the run to end", async () => (await status()).run?.state !== "running");
-    }
-  }
-  const heartbeat = setInterval(() => void command({ type: "heartbeat" }), 500);
+  const heartbeat = setInterval(() => void command({ type: "heartbeat" }).catch(() => {}), 500);
   try {
+    await command({ type: "abort" }); // whatever an earlier test left running
+    await until("no run in progress", async () => !["arming", "running", "paused"].includes((await status()).run?.state));
+    for (let i = 0; i < 3; i++) {
+      await until("the run to start", async () => (await command({ type: "start", stage_source: "operator" })).status === 200);
+      await until("the run to run", async () => (await status()).run?.state === "running");
+      if (i < 2) {
+        await command({ type: "abort" });
+        await until("the run to end", async () => (await status()).run?.state !== "running");
+      }
+    }
     for (const [width, height] of SIZES) {
       const context = await browser.newContext({ viewport: { width, height } });
       const page = await context.newPage();
