@@ -6,6 +6,11 @@
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
+#[path = "common/image_server.rs"]
+mod image_server;
+
+use image_server::ImageServer;
+
 fn stageact(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_stageact")).args(args).output().expect("stageact runs")
 }
@@ -246,32 +251,11 @@ fn echo_refuses_unknown_keys_and_bad_scopes() {
 /// `--head-columns 1280` echo says the policy gets the left eye, columns 0..640.
 #[test]
 fn echo_camera_shows_what_of_a_2560_px_frame_the_policy_gets() {
-    use std::sync::atomic::{AtomicBool, Ordering};
     let img = image::RgbImage::from_fn(2560, 480, |x, y| image::Rgb([(x % 251) as u8, (y % 241) as u8, 90]));
     let mut jpeg = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80).encode_image(&img).unwrap();
-    let done = std::sync::Arc::new(AtomicBool::new(false));
-    let (tx, rx) = std::sync::mpsc::sync_channel(1);
-    let server = {
-        let done = std::sync::Arc::clone(&done);
-        std::thread::Builder::new()
-            .name("fake-image-server".into())
-            .spawn(move || {
-                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-                rt.block_on(async move {
-                    use zeromq::{Socket as _, SocketSend as _};
-                    let mut socket = zeromq::PubSocket::new();
-                    let endpoint = socket.bind("tcp://127.0.0.1:0").await.unwrap();
-                    tx.send(endpoint.to_string()).unwrap();
-                    while !done.load(Ordering::Relaxed) {
-                        socket.send(zeromq::ZmqMessage::from(jpeg.clone())).await.unwrap();
-                        tokio::time::sleep(std::time::Duration::from_millis(33)).await;
-                    }
-                });
-            })
-            .unwrap()
-    };
-    let camera = rx.recv().unwrap().replacen("tcp://", "zmq://", 1);
+    let server = ImageServer::start(0, jpeg);
+    let camera = server.endpoint.replacen("tcp://", "zmq://", 1);
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let listen = format!("tcp/127.0.0.1:{port}");
     let echo = |extra: &[&str]| {
@@ -293,6 +277,5 @@ fn echo_camera_shows_what_of_a_2560_px_frame_the_policy_gets() {
     );
     let right = echo(&["--head-columns", "1280", "--eye", "right"]);
     assert!(right.contains("the right eye: columns 640..1280 (640x480)"), "{right}");
-    done.store(true, Ordering::Relaxed);
-    server.join().unwrap();
+    drop(server);
 }

@@ -6,15 +6,22 @@
 
 #![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
 
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::{SocketAddr, TcpStream};
+use std::io::{BufRead, BufReader, Read};
+use std::net::SocketAddr;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-const TOKEN: &str = "fault-test-token-0123456789";
+#[path = "common/rest.rs"]
+mod rest;
+
+#[path = "common/image_server.rs"]
+mod image_server;
+
+use image_server::ImageServer;
+use rest::{TOKEN, request};
 
 /// One pair of processes at a time: two cores do not hold two simulators and consoles at 30 Hz.
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -72,23 +79,6 @@ fn console(endpoint: &str, camera: &str, data: &Path, log: &Path) -> (Proc, Sock
         })
         .unwrap();
     (Proc(child), addr)
-}
-
-fn request(addr: SocketAddr, method: &str, path: &str, body: &str) -> (u16, Value) {
-    let mut s = TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    write!(
-        s,
-        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {TOKEN}\r\nConnection: close\r\n\
-         Content-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
-        body.len()
-    )
-    .unwrap();
-    let mut raw = String::new();
-    let _ = s.read_to_string(&mut raw);
-    let code = raw.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
-    let body = raw.split_once("\r\n\r\n").map_or("", |(_, b)| b);
-    (code, serde_json::from_str(body).unwrap_or(Value::Null))
 }
 
 /// Starts a run (retrying while the robot's streams arrive: start is refused until they are
@@ -205,59 +195,6 @@ fn the_robot_process_killed_mid_run_faults_the_run_and_the_console_recovers_when
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A stand-in for Unitree's image server: a ZeroMQ PUB on `port` sending a 640×480 JPEG at
-/// ~30 Hz until dropped.
-struct ImageServer {
-    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    thread: Option<std::thread::JoinHandle<()>>,
-}
-
-impl ImageServer {
-    fn start(port: u16) -> ImageServer {
-        use std::sync::atomic::{AtomicBool, Ordering};
-        let img = image::RgbImage::from_fn(640, 480, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, 64]));
-        let mut jpeg = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80).encode_image(&img).unwrap();
-        let stop = std::sync::Arc::new(AtomicBool::new(false));
-        let (tx, rx) = std::sync::mpsc::sync_channel(1);
-        let flag = std::sync::Arc::clone(&stop);
-        let thread = std::thread::Builder::new()
-            .name("image-server".into())
-            .spawn(move || {
-                let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-                rt.block_on(async move {
-                    use zeromq::{Socket as _, SocketSend as _};
-                    let mut socket = zeromq::PubSocket::new();
-                    // The port may still be held for a moment after the last server closed.
-                    let mut tries = 0;
-                    while let Err(e) = socket.bind(&format!("tcp://127.0.0.1:{port}")).await {
-                        tries += 1;
-                        assert!(tries < 100, "binding the image server to {port}: {e}");
-                        tokio::time::sleep(Duration::from_millis(50)).await;
-                    }
-                    tx.send(()).unwrap();
-                    while !flag.load(Ordering::Relaxed) {
-                        let _ = socket.send(zeromq::ZmqMessage::from(jpeg.clone())).await;
-                        tokio::time::sleep(Duration::from_millis(33)).await;
-                    }
-                    let _ = socket.close().await;
-                });
-            })
-            .unwrap();
-        rx.recv().unwrap();
-        ImageServer { stop, thread: Some(thread) }
-    }
-}
-
-impl Drop for ImageServer {
-    fn drop(&mut self) {
-        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
-
 #[test]
 fn the_image_server_stopped_mid_run_faults_the_run_and_the_console_recovers_when_it_restarts() {
     let _serial = one_at_a_time();
@@ -268,9 +205,12 @@ fn the_image_server_stopped_mid_run_faults_the_run_and_the_console_recovers_when
     let (zenoh_port, camera_port) = (free(), free());
     let endpoint = format!("tcp/127.0.0.1:{zenoh_port}");
     let _sim = robot(&endpoint, &["--no-camera"]);
-    let camera = ImageServer::start(camera_port);
+    let img = image::RgbImage::from_fn(640, 480, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, 64]));
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80).encode_image(&img).unwrap();
+    let camera = ImageServer::start(camera_port, jpeg.clone());
     let (_serve, addr) =
-        console(&endpoint, &format!("zmq://127.0.0.1:{camera_port}"), &dir.join("data"), &dir.join("serve.log"));
+        console(&endpoint, &camera.endpoint.replacen("tcp://", "zmq://", 1), &dir.join("data"), &dir.join("serve.log"));
     let first = start_run(addr, Duration::from_secs(60));
     let armed = Instant::now() + Duration::from_secs(10);
     while run_state(addr)["state"] != "running" {
@@ -297,7 +237,7 @@ fn the_image_server_stopped_mid_run_faults_the_run_and_the_console_recovers_when
 
     // The image server comes back on the same port: the console's subscriber reconnects.
     let restarted = Instant::now();
-    let _camera = ImageServer::start(camera_port);
+    let _camera = ImageServer::start(camera_port, jpeg);
     let second = start_run(addr, Duration::from_secs(30));
     println!("a new run started {:?} after the image server restarted", restarted.elapsed());
     assert!(second > first);

@@ -3,8 +3,8 @@
 
 #![allow(clippy::unwrap_used)]
 
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::{SocketAddr, TcpStream};
+use std::io::{BufRead, BufReader, Read};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -12,7 +12,10 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 use stageact_server::record::read;
 
-const TOKEN: &str = "crash-test-token-0123456789";
+#[path = "common/rest.rs"]
+mod rest;
+
+use rest::{TOKEN, request};
 
 /// The tests of this file run one at a time: each serves a console with a simulator that renders
 /// its camera, and two of them at once on two cores starve the camera past its watchdog.
@@ -77,23 +80,6 @@ fn serve_logging_to(data: &Path, stderr: Stdio, extra: &[&str]) -> Server {
         })
         .unwrap();
     Server { child, addr: addr.unwrap(), lines }
-}
-
-fn request(addr: SocketAddr, method: &str, path: &str, body: &str) -> (u16, Value) {
-    let mut s = TcpStream::connect(addr).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    write!(
-        s,
-        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {TOKEN}\r\nConnection: close\r\n\
-         Content-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
-        body.len()
-    )
-    .unwrap();
-    let mut raw = String::new();
-    let _ = s.read_to_string(&mut raw);
-    let code = raw.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
-    let body = raw.split_once("\r\n\r\n").map_or("", |(_, b)| b);
-    (code, serde_json::from_str(body).unwrap_or(Value::Null))
 }
 
 /// Takes control, starts an oracle run (retrying while the simulator's streams arrive), keeps it
