@@ -14,7 +14,7 @@
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
@@ -37,6 +37,10 @@ type ResetRequest = Arc<Mutex<Option<(u64, Option<super::DoorVariant>)>>>;
 
 /// Status code for an API the simulator does not implement.
 pub const CODE_UNSUPPORTED: i32 = 3104;
+
+/// How often the simulated locomotion service publishes `rt/sportmodestate` (wall time; the
+/// robot's is about 10 Hz).
+const SPORT_STATE_PERIOD: Duration = Duration::from_millis(100);
 
 #[derive(Debug, Default)]
 struct Inbox {
@@ -136,7 +140,7 @@ impl SimPeer {
         let sport_state_pub = pub_(&keys.sport_state)?;
         let response_pub = pub_(&keys.sport_response)?;
         let mut camera = match options.camera {
-            true => Some(CameraPublisher::start(pub_(&keys.camera)?, std::time::Duration::from_secs(20))?),
+            true => Some(CameraPublisher::start(pub_(&keys.camera)?, Duration::from_secs(20))?),
             false => None,
         };
         let camera_stats = camera.as_ref().map(CameraPublisher::stats);
@@ -226,6 +230,7 @@ impl SimPeer {
                     let period = PHYSICS_PERIOD;
                     let mut next = Instant::now();
                     let mut step: u64 = 0;
+                    let mut next_sport_state = Instant::now();
                     while !stop.load(Ordering::Acquire) {
                         if let Some((seed, door)) = lock(&reset).take() {
                             sim = Sim::new(super::EpisodeParams::from_seed(seed, door.unwrap_or(variant)));
@@ -263,9 +268,17 @@ impl SimPeer {
                                 let _ = hand_pubs[side.index()].put(sim.hand_state(side).to_bytes()).wait();
                             }
                         }
-                        if step.is_multiple_of(20) {
+                        // rt/sportmodestate comes from the robot's locomotion service, a process of
+                        // its own at about 10 Hz of wall time whatever the physics does: paced by the
+                        // clock, not by steps, so a simulator running behind real time on loaded
+                        // cores (late_steps counts that) does not look like released locomotion.
+                        let now = Instant::now();
+                        if now >= next_sport_state && !down {
                             let s = SportModeState { fsm_id, ..SportModeState::default() };
                             let _ = sport_state_pub.put(s.to_bytes()).wait();
+                            next_sport_state = now + SPORT_STATE_PERIOD;
+                        }
+                        if step.is_multiple_of(20) {
                             let door = sim.door();
                             *lock(&snapshot) = Some(SimSnapshot {
                                 time: sim.time(),
