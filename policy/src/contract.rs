@@ -43,11 +43,44 @@ pub enum ResizeFilter {
     Nearest,
 }
 
+/// One camera view the model takes, cut from the head image the console receives.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum View {
+    /// The head image as delivered (a monocular head, or the eye `--eye` keeps).
+    Head,
+    /// The left half of a binocular head image (the left eye).
+    HeadLeft,
+    /// The right half of a binocular head image (the right eye).
+    HeadRight,
+}
+
+impl View {
+    /// The name in `stageact.image.views`.
+    pub fn name(self) -> &'static str {
+        match self {
+            View::Head => "head",
+            View::HeadLeft => "head_left",
+            View::HeadRight => "head_right",
+        }
+    }
+
+    /// Whether this view is one eye of a binocular head image (so the whole image is needed).
+    pub fn is_eye(self) -> bool {
+        self != View::Head
+    }
+}
+
 /// The `stageact.image` description of the `image` input.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct ImageSpec {
     /// Camera the model was trained on (informational).
     pub camera: Option<String>,
+    /// The views the `image` input stacks, in tensor order (`stageact.image.views`; default
+    /// `["head"]`). Two or more make the input `[1, V, 3, H, W]` (`[1, k, V, 3, H, W]` with
+    /// history): Unitree's ACT deployment feeds the two eyes of the binocular head camera as two
+    /// cameras, `["head_left", "head_right"]`. Each view is resized to `height`×`width` on its own.
+    pub views: Vec<View>,
     /// Input height in pixels.
     pub height: usize,
     /// Input width in pixels.
@@ -333,7 +366,29 @@ impl Reader<'_> {
             }
         };
         let camera = obj.get("camera").and_then(|c| c.as_str()).map(str::to_owned);
-        Ok(ImageSpec { camera, height, width, color, scale, mean, std, resize })
+        let views = match obj.get("views") {
+            None => vec![View::Head],
+            Some(v) => {
+                let expected = "a non-empty list of distinct views: [\"head\"], or one or both of \"head_left\" and \"head_right\"";
+                let names =
+                    v.as_array().filter(|l| !l.is_empty()).ok_or_else(|| field_err("views", expected, Some(v)))?;
+                let mut views = Vec::with_capacity(names.len());
+                for n in names {
+                    let view = match n.as_str() {
+                        Some("head") => View::Head,
+                        Some("head_left") => View::HeadLeft,
+                        Some("head_right") => View::HeadRight,
+                        _ => return Err(field_err("views", expected, Some(v))),
+                    };
+                    if views.contains(&view) || (views.iter().any(|w: &View| w.is_eye() != view.is_eye())) {
+                        return Err(field_err("views", expected, Some(v)));
+                    }
+                    views.push(view);
+                }
+                views
+            }
+        };
+        Ok(ImageSpec { camera, views, height, width, color, scale, mean, std, resize })
     }
 }
 
@@ -391,10 +446,18 @@ impl Contract {
     /// The input tensor shapes this contract requires, by name, in the order image, qpos, stage.
     pub fn input_shapes(&self) -> Vec<(&'static str, Vec<usize>)> {
         let (h, w) = (self.image.height, self.image.width);
+        let mut image = vec![1];
+        if self.history > 1 {
+            image.push(self.history);
+        }
+        if self.image.views.len() > 1 {
+            image.push(self.image.views.len());
+        }
+        image.extend([3, h, w]);
         let mut out = if self.history > 1 {
-            vec![("image", vec![1, self.history, 3, h, w]), ("qpos", vec![1, self.history, self.state_dim])]
+            vec![("image", image), ("qpos", vec![1, self.history, self.state_dim])]
         } else {
-            vec![("image", vec![1, 3, h, w]), ("qpos", vec![1, self.state_dim])]
+            vec![("image", image), ("qpos", vec![1, self.state_dim])]
         };
         if self.num_stages > 0 {
             out.push(("stage", vec![1, self.num_stages]));

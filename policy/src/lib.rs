@@ -41,7 +41,7 @@ pub mod scheduler;
 pub mod tiled_conv;
 pub mod tune;
 
-pub use contract::{ColorOrder, Contract, ImageSpec, ResizeFilter};
+pub use contract::{ColorOrder, Contract, ImageSpec, ResizeFilter, View};
 pub use error::{PolicyError, Result};
 pub use norm::Norm;
 pub use preprocess::{Frame, ImagePreprocessor};

@@ -9,7 +9,7 @@
 
 use fast_image_resize as fir;
 
-use crate::contract::{ColorOrder, ImageSpec, ResizeFilter};
+use crate::contract::{ColorOrder, ImageSpec, ResizeFilter, View};
 use crate::error::{PolicyError, Result};
 
 /// A borrowed camera frame: packed rows of `width` pixels, 3 bytes each, no padding.
@@ -30,6 +30,41 @@ impl<'a> Frame<'a> {
     pub fn rgb(data: &'a [u8], width: usize, height: usize) -> Self {
         Frame { data, width, height, order: ColorOrder::Rgb }
     }
+}
+
+/// Cuts one eye out of a binocular head image (wider than 2:1, as the Unitree image server's
+/// client decides; left eye in the left half) into `scratch`, or says why the frame has no such
+/// eye. [`View::Head`] is the frame itself.
+pub fn cut_view<'s>(frame: &Frame<'s>, view: View, scratch: &'s mut Vec<u8>) -> Result<Frame<'s>> {
+    if view == View::Head {
+        return Ok(*frame);
+    }
+    let (w, h) = (frame.width, frame.height);
+    if frame.data.len() != w * h * 3 || h == 0 {
+        return Err(PolicyError::Observation {
+            field: "frame",
+            expected: format!("{h}×{w}×3 = {} bytes", w * h * 3),
+            found: format!("{} bytes", frame.data.len()),
+        });
+    }
+    if w <= 2 * h {
+        return Err(PolicyError::Observation {
+            field: "frame",
+            expected: format!(
+                "a binocular head image (wider than 2:1) to cut the view `{}` from: the model takes the eyes \
+                 of a binocular head camera",
+                view.name()
+            ),
+            found: format!("{w}×{h}"),
+        });
+    }
+    let half = w / 2;
+    let x0 = if view == View::HeadLeft { 0 } else { half };
+    scratch.clear();
+    for row in frame.data.chunks_exact(w * 3) {
+        scratch.extend_from_slice(&row[x0 * 3..(x0 + half) * 3]);
+    }
+    Ok(Frame { data: scratch, width: half, height: h, order: frame.order })
 }
 
 /// Converts frames into the model's image tensor layout, reusing its buffers.
@@ -156,6 +191,7 @@ mod tests {
     fn spec(h: usize, w: usize) -> ImageSpec {
         ImageSpec {
             camera: None,
+            views: vec![View::Head],
             height: h,
             width: w,
             color: ColorOrder::Rgb,
@@ -185,6 +221,25 @@ mod tests {
         let mut pre = ImagePreprocessor::new(&spec(2, 2));
         let err = pre.process(&Frame::rgb(&[0; 11], 2, 2), &mut [0.0; 12]).unwrap_err();
         assert_eq!(err.to_string(), "observation `frame`: expected 2×2×3 = 12 bytes, found 11 bytes");
+    }
+
+    #[test]
+    fn cuts_each_eye_from_a_binocular_frame_and_refuses_a_monocular_one() {
+        // 6×2: the left eye red, the right eye blue.
+        let px = |x: usize| if x < 3 { [255u8, 0, 0] } else { [0, 0, 255] };
+        let data: Vec<u8> = (0..2).flat_map(|_| (0..6).flat_map(px)).collect();
+        let frame = Frame::rgb(&data, 6, 2);
+        let mut scratch = Vec::new();
+        let left = cut_view(&frame, View::HeadLeft, &mut scratch).unwrap();
+        assert_eq!((left.width, left.height), (3, 2));
+        assert!(left.data.chunks(3).all(|p| p == [255, 0, 0]), "{:?}", left.data);
+        let mut scratch = Vec::new();
+        let right = cut_view(&frame, View::HeadRight, &mut scratch).unwrap();
+        assert!(right.data.chunks(3).all(|p| p == [0, 0, 255]), "{:?}", right.data);
+        assert_eq!(cut_view(&frame, View::Head, &mut scratch).unwrap().width, 6);
+        let mono = vec![0u8; 4 * 3 * 3];
+        let err = cut_view(&Frame::rgb(&mono, 4, 3), View::HeadLeft, &mut scratch).unwrap_err().to_string();
+        assert!(err.contains("binocular") && err.contains("head_left") && err.contains("found 4×3"), "{err}");
     }
 
     #[test]

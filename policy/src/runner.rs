@@ -177,8 +177,11 @@ pub struct Policy {
     slots: Vec<Slot>,
     tensors: Vec<Arc<Tensor>>,
     pre: ImagePreprocessor,
-    /// k observations of normalised image / qpos, oldest first.
+    /// k observations of normalised image / qpos, oldest first (each image is its views in
+    /// contract order).
     hist_image: Vec<f32>,
+    /// One eye cut out of a binocular frame, for a model with eye views.
+    eye: Vec<u8>,
     hist_qpos: Vec<f32>,
     hist_filled: bool,
     stage_norm: Vec<f32>,
@@ -266,7 +269,9 @@ impl Policy {
         let pre = ImagePreprocessor::new(&contract.image);
         let k = contract.history;
         Ok(Policy {
-            hist_image: vec![0.0; k * pre.tensor_len()],
+            hist_image: vec![0.0; k * contract.image.views.len() * pre.tensor_len()],
+            // One eye of the usual 2×640×480 binocular head; a larger one grows it once.
+            eye: Vec::with_capacity(if contract.image.views.iter().any(|v| v.is_eye()) { 640 * 480 * 3 } else { 0 }),
             hist_qpos: vec![0.0; k * contract.state_dim],
             hist_filled: false,
             stage_norm: vec![0.0; contract.num_stages],
@@ -338,14 +343,19 @@ impl Policy {
             c.norm_stage.normalize(obs.stage, &mut self.stage_norm);
         }
         let k = c.history;
-        let img_len = self.pre.tensor_len();
+        let view_len = self.pre.tensor_len();
+        let img_len = view_len * c.image.views.len();
         let s = c.state_dim;
         // Newest observation goes into the last slot; older ones shift towards the front.
         if self.hist_filled && k > 1 {
             self.hist_image.copy_within(img_len.., 0);
             self.hist_qpos.copy_within(s.., 0);
         }
-        self.pre.process(&obs.frame, &mut self.hist_image[(k - 1) * img_len..])?;
+        let newest = &mut self.hist_image[(k - 1) * img_len..];
+        for (view, out) in c.image.views.iter().zip(newest.chunks_exact_mut(view_len)) {
+            let frame = crate::preprocess::cut_view(&obs.frame, *view, &mut self.eye)?;
+            self.pre.process(&frame, out)?;
+        }
         c.norm_qpos.normalize(obs.qpos, &mut self.qpos_norm);
         self.hist_qpos[(k - 1) * s..].copy_from_slice(&self.qpos_norm);
         if !self.hist_filled && k > 1 {

@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 
 use stageact_policy::{
-    ColorOrder, Frame, ImagePreprocessor, LoadOptions, ModelFile, Observation, Policy, PolicyError, Sidecar,
+    ColorOrder, Frame, ImagePreprocessor, LoadOptions, ModelFile, Observation, Policy, PolicyError, Sidecar, View,
     fixtures_dir, models_dir,
 };
 
@@ -87,6 +87,62 @@ fn baseline_model_without_stage_input_matches_pytorch() {
 #[test]
 fn history_model_matches_pytorch() {
     check_golden("stageact_hist2", 1);
+}
+
+#[test]
+fn two_eye_model_matches_pytorch_on_whole_binocular_frames() {
+    // The golden frames are 320×120 binocular images; the runtime cuts the eyes itself.
+    check_golden("stageact_stereo", 1);
+    let file = ModelFile::open(&model("stageact_stereo.onnx"), &Sidecar::Ignore).unwrap();
+    assert_eq!(file.contract.image.views, [View::HeadLeft, View::HeadRight]);
+    assert_eq!(file.contract.input_shapes()[0], ("image", vec![1, 2, 3, 120, 160]));
+}
+
+#[test]
+fn eye_views_are_fed_in_contract_order_and_a_monocular_frame_is_refused() {
+    let dir = temp_dir("stereo");
+    let onnx = dir.join("s.onnx");
+    std::fs::copy(model("stageact_stereo.onnx"), &onnx).unwrap();
+    let (rgb, w, h) = read_png(&model("stageact_stereo.golden.0.png"));
+    let qpos = vec![0.1; 29];
+    let stage = [0.0, 0.0, 1.0, 0.0, 0.0];
+    let run = |sidecar: Sidecar, frame: Frame<'_>| {
+        let mut p = Policy::load(&onnx, &LoadOptions { threads: 1, sidecar, ..LoadOptions::default() }).unwrap();
+        p.run(&Observation { frame, qpos: &qpos, stage: &stage }).map(<[f32]>::to_vec)
+    };
+    let own = run(Sidecar::Ignore, Frame::rgb(&rgb, w, h)).unwrap();
+    // The same frame with its halves swapped, or the views named the other way round: either
+    // swaps what each view slot sees, and the chunk changes (so the order is not lost on the way).
+    let swapped: Vec<u8> =
+        rgb.chunks_exact(w * 3).flat_map(|row| [&row[w / 2 * 3..], &row[..w / 2 * 3]].concat()).collect();
+    let a = run(Sidecar::Ignore, Frame::rgb(&swapped, w, h)).unwrap();
+    std::fs::write(dir.join("s.json"), views_sidecar(&onnx, &["head_right", "head_left"])).unwrap();
+    let b = run(Sidecar::Auto, Frame::rgb(&rgb, w, h)).unwrap();
+    assert_eq!(a, b, "swapping the halves and swapping the view names are the same input");
+    let diff = own.iter().zip(&a).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+    assert!(diff > 1e-3, "the eyes' order changed nothing: {diff:e}");
+
+    // A monocular 160×120 frame has no eyes to cut.
+    let mono = vec![128u8; 160 * 120 * 3];
+    let err = run(Sidecar::Ignore, Frame::rgb(&mono, 160, 120)).unwrap_err().to_string();
+    assert!(err.contains("binocular head image") && err.contains("found 160×120"), "{err}");
+
+    // Views that do not fit the graph, or do not make sense together, are named.
+    std::fs::write(dir.join("s.json"), views_sidecar(&onnx, &["head"])).unwrap();
+    let msg = ModelFile::open(&onnx, &Sidecar::Auto).unwrap_err().to_string();
+    assert!(msg.starts_with("input `image`: expected f32 [1, 3, 120, 160], found [1, 2, 3, 120, 160]"), "{msg}");
+    std::fs::write(dir.join("s.json"), views_sidecar(&onnx, &["head", "head_left"])).unwrap();
+    let msg = ModelFile::open(&onnx, &Sidecar::Auto).unwrap_err().to_string();
+    assert!(msg.contains("stageact.image.views") && msg.contains("head_left"), "{msg}");
+}
+
+/// A sidecar that keeps the model's `stageact.image` but names other views.
+fn views_sidecar(onnx: &Path, views: &[&str]) -> String {
+    let file = ModelFile::open(onnx, &Sidecar::Ignore).unwrap();
+    let mut image = serde_json::to_value(&file.contract.image).unwrap();
+    image["views"] = serde_json::json!(views);
+    image["color"] = serde_json::json!("RGB");
+    serde_json::json!({ "stageact.image": image }).to_string()
 }
 
 #[test]

@@ -6,6 +6,9 @@ Writes into ``policy/models/fixtures/`` (the runtime's test fixtures):
 * ``act_tiny.onnx``            the plain ACT baseline shape (no ``stage`` input, num_stages 0)
 * ``stageact_nan.onnx``        emits NaN for every action while stage S5 is given (fault tests)
 * ``stageact_hist2.onnx``      sees the last 2 observations (the paper's "ACT with history" shape)
+* ``stageact_stereo.onnx``     takes both eyes of the binocular head camera, views head_left and
+                               head_right (image [1, 2, 3, H, W]); its golden frames are whole
+                               binocular images, 2W x H, that the runtime cuts in two
 * ``broken_qpos28.onnx``       qpos input is [1, 28] while its metadata says state_dim 29
 * ``<model>.golden.json`` + ``<model>.golden.<i>.png``   raw inputs and the raw expected chunk
 * ``resize.golden.*``          a 480x640 frame and PIL's bilinear resize of it to 120x160
@@ -15,6 +18,7 @@ The weights are random (seeded): these models test the runtime, they are not tra
 Run (from the repository root, in a venv with ``pip install -r policy/train/requirements.txt``)::
 
     python policy/train/export_reference.py
+    python policy/train/export_reference.py --only stageact_stereo   # one fixture, the others left as they are
 """
 
 from __future__ import annotations
@@ -78,11 +82,12 @@ def export(model: torch.nn.Module, cfg: Config, path: Path, props: dict[str, str
     model.eval()
     k = cfg.history
     s = qpos_dim or cfg.state_dim
+    views = [len(cfg.views)] if len(cfg.views) > 1 else []
     if k == 1:
-        image = torch.zeros(1, 3, cfg.height, cfg.width)
+        image = torch.zeros(1, *views, 3, cfg.height, cfg.width)
         qpos = torch.zeros(1, s)
     else:
-        image = torch.zeros(1, k, 3, cfg.height, cfg.width)
+        image = torch.zeros(1, k, *views, 3, cfg.height, cfg.width)
         qpos = torch.zeros(1, k, s)
     args: tuple = (image, qpos)
     names = ["image", "qpos"]
@@ -106,15 +111,18 @@ def export(model: torch.nn.Module, cfg: Config, path: Path, props: dict[str, str
     print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
 
 
-def golden(pipe: Pipeline, cfg: Config, out_dir: Path, stem: str, rng: np.random.Generator, stages: list[int]) -> None:
+def golden(pipe: Pipeline, cfg: Config, out_dir: Path | None, stem: str, rng: np.random.Generator, stages: list[int]) -> None:
+    """Writes ``<stem>.golden.*`` into ``out_dir`` (``None``: draws the same numbers, writes nothing)."""
     cases = []
     png_index = 0
     for stage_ix in stages:
         images, qposes = [], []
+        # Eye views are cut from a whole binocular image, twice the model's width.
+        width = cfg.width * (2 if any(v != "head" for v in cfg.views) else 1)
         for _ in range(cfg.history):
             # A smooth gradient plus noise: exercises every channel and keeps PNG files small-ish.
-            yy, xx = np.mgrid[0 : cfg.height, 0 : cfg.width]
-            base = np.stack([xx * 255 / cfg.width, yy * 255 / cfg.height, (xx + yy) * 127 / (cfg.width + cfg.height)], -1)
+            yy, xx = np.mgrid[0 : cfg.height, 0:width]
+            base = np.stack([xx * 255 / width, yy * 255 / cfg.height, (xx + yy) * 127 / (width + cfg.height)], -1)
             img = np.clip(base + rng.normal(0, 25, base.shape), 0, 255).astype(np.uint8)
             images.append(img)
             qposes.append(rng.uniform(-1.0, 1.0, cfg.state_dim).astype(np.float32))
@@ -123,6 +131,8 @@ def golden(pipe: Pipeline, cfg: Config, out_dir: Path, stem: str, rng: np.random
             stage = np.zeros(cfg.num_stages, np.float32)
             stage[stage_ix] = 1.0
         actions = pipe(images, qposes, stage)
+        if out_dir is None:
+            continue
         png_names = []
         for img in images:
             name = f"{stem}.golden.{png_index}.png"
@@ -138,6 +148,8 @@ def golden(pipe: Pipeline, cfg: Config, out_dir: Path, stem: str, rng: np.random
                 "actions": actions.tolist(),
             }
         )
+    if out_dir is None:
+        return
     doc = {
         "model": f"{stem}.onnx",
         "what": "raw inputs and the raw action chunk of the PyTorch pipeline (normalise, model, de-normalise)",
@@ -164,6 +176,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "models" / "fixtures")
     parser.add_argument("--seed", type=int, default=20261213)
+    parser.add_argument("--only", action="append", default=None, metavar="STEM",
+                        help="write only this fixture (repeatable); the others are computed, not written, so every "
+                             "fixture comes out as a full run would make it")
     args = parser.parse_args()
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -171,21 +186,32 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     source = f"stageact-console reference exporter (random weights), torch {torch.__version__}, opset {OPSET}"
 
+    def want(path: Path) -> bool:
+        return args.only is None or path.name.split(".")[0] in args.only
+
+    def export_(model: torch.nn.Module, cfg: Config, path: Path, props: dict[str, str], qpos_dim: int | None = None) -> None:
+        if want(path):
+            export(model, cfg, path, props, qpos_dim)
+
+    def golden_(pipe: Pipeline, cfg: Config, out_dir: Path, stem: str, rng: np.random.Generator, stages: list[int]) -> None:
+        # Always run: it draws from the shared generator the later fixtures also draw from.
+        golden(pipe, cfg, out_dir if want(out_dir / stem) else None, stem, rng, stages)
+
     # The bundled default.
     cfg = Config()
     stats = make_stats(cfg, rng)
     model = StageACT(cfg)
     randomize(model, args.seed)
-    export(model, cfg, out / "stageact_tiny.onnx", metadata(cfg, stats, source))
-    golden(Pipeline(model, cfg, stats), cfg, out, "stageact_tiny", rng, stages=[0, 3])
+    export_(model, cfg, out / "stageact_tiny.onnx", metadata(cfg, stats, source))
+    golden_(Pipeline(model, cfg, stats), cfg, out, "stageact_tiny", rng, stages=[0, 3])
 
     # The non-stage ACT baseline.
     cfg_b = Config(num_stages=0)
     stats_b = make_stats(cfg_b, rng)
     base = StageACT(cfg_b)
     randomize(base, args.seed + 1)
-    export(base, cfg_b, out / "act_tiny.onnx", metadata(cfg_b, stats_b, source))
-    golden(Pipeline(base, cfg_b, stats_b), cfg_b, out, "act_tiny", rng, stages=[0])
+    export_(base, cfg_b, out / "act_tiny.onnx", metadata(cfg_b, stats_b, source))
+    golden_(Pipeline(base, cfg_b, stats_b), cfg_b, out, "act_tiny", rng, stages=[0])
 
     # NaN while S5 is given; the small width keeps the file small.
     cfg_n = Config(d_model=32, dim_feedforward=64, backbone_channels=[8, 16, 32, 32], n_encoder_layers=1)
@@ -193,15 +219,15 @@ def main() -> None:
     inner = StageACT(cfg_n)
     randomize(inner, args.seed + 2)
     nan_props = metadata(cfg_n, stats_n, source, {"stageact.test.nan_on_stage": "S5"})
-    export(NanOnStage(inner, trigger_stage=4), cfg_n, out / "stageact_nan.onnx", nan_props)
+    export_(NanOnStage(inner, trigger_stage=4), cfg_n, out / "stageact_nan.onnx", nan_props)
 
     # Two observations of history.
     cfg_h = Config(d_model=32, dim_feedforward=64, backbone_channels=[8, 16, 32, 32], n_encoder_layers=1, history=2)
     stats_h = make_stats(cfg_h, rng)
     hist = StageACT(cfg_h)
     randomize(hist, args.seed + 3)
-    export(hist, cfg_h, out / "stageact_hist2.onnx", metadata(cfg_h, stats_h, source))
-    golden(Pipeline(hist, cfg_h, stats_h), cfg_h, out, "stageact_hist2", rng, stages=[1])
+    export_(hist, cfg_h, out / "stageact_hist2.onnx", metadata(cfg_h, stats_h, source))
+    golden_(Pipeline(hist, cfg_h, stats_h), cfg_h, out, "stageact_hist2", rng, stages=[1])
 
     # A mislabelled model: its graph takes 28 joints, its metadata claims 29.
     cfg_x = Config(state_dim=28, d_model=16, dim_feedforward=32, backbone_channels=[4, 8, 8, 16], n_encoder_layers=1, chunk_size=10)
@@ -209,9 +235,21 @@ def main() -> None:
     broken = StageACT(cfg_x)
     randomize(broken, args.seed + 4)
     props_x = metadata(Config(chunk_size=10), stats_x, source)
-    export(broken, cfg_x, out / "broken_qpos28.onnx", props_x)
+    export_(broken, cfg_x, out / "broken_qpos28.onnx", props_x)
 
-    resize_golden(out, rng)
+    # Both eyes of the binocular head camera as two views (Unitree's ACT deployment feeds them
+    # so); its own generator, so that the fixtures above stay as they were made before it.
+    rng_s = np.random.default_rng(args.seed + 5)
+    cfg_s = Config(d_model=32, dim_feedforward=64, backbone_channels=[8, 16, 32, 32], n_encoder_layers=1,
+                   views=["head_left", "head_right"])
+    stats_s = make_stats(cfg_s, rng_s)
+    stereo = StageACT(cfg_s)
+    randomize(stereo, args.seed + 5)
+    export_(stereo, cfg_s, out / "stageact_stereo.onnx", metadata(cfg_s, stats_s, source))
+    golden_(Pipeline(stereo, cfg_s, stats_s), cfg_s, out, "stageact_stereo", rng_s, stages=[2, 4])
+
+    if want(out / "resize"):
+        resize_golden(out, rng)
 
 
 if __name__ == "__main__":

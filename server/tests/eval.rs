@@ -161,6 +161,12 @@ fn a_constant_stage_stays_put_the_ablation_is_three_rows_and_bad_input_is_named(
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // The simulator renders one monocular head camera: a model that takes both eyes is refused.
+    let stereo = concat!(env!("CARGO_MANIFEST_DIR"), "/../policy/models/fixtures/stageact_stereo.onnx");
+    let out = Command::new(env!("CARGO_BIN_EXE_stageact")).args(["eval", "--models", stereo]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("stageact_stereo.onnx") && err.contains("monocular head camera"), "{err}");
     let out = Command::new(env!("CARGO_BIN_EXE_stageact")).args(["eval", "--shard", "2/2"]).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("0 ≤ K < N"), "{}", String::from_utf8_lossy(&out.stderr));

@@ -2,7 +2,9 @@
 //! process talking over Zenoh to `stageact sim`, a second child process playing the robot (state,
 //! FSM, camera on `rt/camera/head`). The robot process is killed mid-run and started again; the
 //! image server (a ZeroMQ PUB in this test, as Unitree's) is stopped mid-run and started again.
-//! Each time the console faults the run and is usable again without a restart.
+//! Each time the console faults the run and is usable again without a restart. The same pair of
+//! processes checks a model that takes both eyes of the binocular head camera against Unitree's
+//! composite frame (head eyes + wrist cameras) and against a camera it cannot use.
 
 #![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
 
@@ -53,9 +55,14 @@ fn robot(endpoint: &str, extra: &[&str]) -> Proc {
 }
 
 fn console(endpoint: &str, camera: &str, data: &Path, log: &Path) -> (Proc, SocketAddr) {
+    console_with(endpoint, camera, data, log, &[])
+}
+
+fn console_with(endpoint: &str, camera: &str, data: &Path, log: &Path, extra: &[&str]) -> (Proc, SocketAddr) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_stageact"))
         .args(["--log-format", "json", "serve", "--robot", "zenoh", "--connect", endpoint])
         .args(["--camera", camera, "--bind", "127.0.0.1:0", "--token", TOKEN, "--duration", "120"])
+        .args(extra)
         .arg("--data-dir")
         .arg(data)
         .stdout(Stdio::piped())
@@ -241,5 +248,86 @@ fn the_image_server_stopped_mid_run_faults_the_run_and_the_console_recovers_when
     let second = start_run(addr, Duration::from_secs(30));
     println!("a new run started {:?} after the image server restarted", restarted.elapsed());
     assert!(second > first);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn jpeg_of(img: &image::RgbImage) -> Vec<u8> {
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80).encode_image(img).unwrap();
+    jpeg
+}
+
+#[test]
+fn a_two_eye_model_gets_both_eyes_of_unitree_s_composite_frame_and_a_camera_without_them_is_refused() {
+    let _serial = one_at_a_time();
+    let dir = std::env::temp_dir().join(format!("stageact-faults-eyes-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let _sim = robot(&endpoint, &["--no-camera"]);
+    // Unitree's image server with a binocular head and two wrist cameras: 2560×480, the head's
+    // left eye, its right eye, then the wrists.
+    let composite = image::RgbImage::from_fn(2560, 480, |x, y| match x {
+        0..640 => image::Rgb([200, (y % 256) as u8, 40]),
+        640..1280 => image::Rgb([40, (y % 256) as u8, 200]),
+        _ => image::Rgb([40, 220, 40]),
+    });
+    let camera = ImageServer::start(0, jpeg_of(&composite));
+    let zmq = camera.endpoint.replacen("tcp://", "zmq://", 1);
+    let stereo = concat!(env!("CARGO_MANIFEST_DIR"), "/../policy/models/fixtures/stageact_stereo.onnx");
+    let layout = ["--model", stereo, "--head-columns", "1280"];
+
+    // One eye for a model that takes two is refused at start-up, with the reason.
+    let out = Command::new(env!("CARGO_BIN_EXE_stageact"))
+        .args(["serve", "--robot", "zenoh", "--connect", &endpoint, "--camera", &zmq, "--bind", "127.0.0.1:0"])
+        .args(["--token", TOKEN, "--duration", "20", "--eye", "left"])
+        .args(layout)
+        .arg("--data-dir")
+        .arg(dir.join("refused"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "serve ran with --eye left: {stderr}");
+    assert!(stderr.contains("--eye left would give it one"), "{stderr}");
+
+    // Without --eye the console keeps the whole head (columns 0..1280) and the model cuts both
+    // eyes from it: a run starts and runs.
+    {
+        let (_serve, addr) = console_with(&endpoint, &zmq, &dir.join("data"), &dir.join("serve.log"), &layout);
+        let id = start_run(addr, Duration::from_secs(60));
+        let until = Instant::now() + Duration::from_secs(2);
+        while Instant::now() < until {
+            request(addr, "POST", "/api/commands", r#"{"type": "heartbeat"}"#);
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let run = run_state(addr);
+        assert_eq!((run["id"].as_u64(), run["state"].as_str()), (Some(id), Some("running")), "{run}");
+        let streams = request(addr, "GET", "/api/status", "").1["streams"].clone();
+        assert_eq!(streams["camera_size"], serde_json::json!([1280, 480]), "the whole head, both eyes: {streams}");
+        assert_eq!(streams["camera_source_size"], serde_json::json!([2560, 480]), "{streams}");
+    }
+    drop(camera);
+
+    // A monocular camera: start is refused, naming the frame, instead of a run that faults.
+    let mono = ImageServer::start(0, jpeg_of(&image::RgbImage::from_pixel(640, 480, image::Rgb([90, 90, 90]))));
+    let zmq = mono.endpoint.replacen("tcp://", "zmq://", 1);
+    let (_serve, addr) =
+        console_with(&endpoint, &zmq, &dir.join("data"), &dir.join("serve-mono.log"), &["--model", stereo]);
+    let (code, v) = request(addr, "POST", "/api/commands", r#"{"type": "acquire_control"}"#);
+    assert_eq!(code, 200, "{v}");
+    let end = Instant::now() + Duration::from_secs(60);
+    let refusal = loop {
+        let (code, v) =
+            request(addr, "POST", "/api/commands", r#"{"type": "start", "stage_source": "constant", "stage": "S1"}"#);
+        assert_ne!(code, 200, "a two-eye model started on a 640x480 camera: {v}");
+        let why = v["error"].as_str().unwrap_or_default().to_owned();
+        if why.contains("binocular") {
+            break why;
+        }
+        assert!(Instant::now() < end, "never refused for the camera: {v}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(refusal.contains("640x480"), "{refusal}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -6,7 +6,7 @@
 import uPlot from "uplot";
 import { Connection, LinkState } from "./conn";
 import { RateMeter, SeriesRing } from "./ring";
-import { CameraFrame, ClientMessage, STAGES, ServerEvent, ServerMessage, Stage, Tick, describeLocomotion, episodeChoice, parseSequence } from "./protocol";
+import { CameraFrame, ClientMessage, STAGES, ServerEvent, ServerMessage, Stage, Tick, describeCameraImage, describeLocomotion, episodeChoice, parseSequence } from "./protocol";
 import { el } from "./dom";
 import { fillWidth, yRange } from "./plot";
 
@@ -429,6 +429,7 @@ export class LivePage {
     const rows: [string, string][] = [
       ["robot state age", fmt(s.streams.lowstate_age_ms, "ms")],
       ["camera age (server)", fmt(s.streams.camera_age_ms, "ms")],
+      ["camera image", describeCameraImage(s.streams)],
       ["ticks here", `${this.tickRate.rate(performance.now()).toFixed(1)} Hz (loop ${s.loop.hz} Hz)`],
       ["tick work p99", fmt(s.loop.tick_p99_ms, "ms")],
       ["overruns / starved", `${s.loop.overruns} / ${s.loop.starved}`],

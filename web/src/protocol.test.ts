@@ -1,5 +1,5 @@
 import { describe, expect, it } from "vitest";
-import { ProtocolError, decodeCamera, describeLocomotion, episodeChoice, parseSequence, parseServerMessage } from "./protocol";
+import { ProtocolError, decodeCamera, describeCameraImage, describeLocomotion, episodeChoice, parseSequence, parseServerMessage } from "./protocol";
 
 function cameraFrame(kind: number, id: number, t: number, jpeg: number[]): ArrayBuffer {
   const buf = new ArrayBuffer(16 + jpeg.length);
@@ -80,6 +80,15 @@ describe("describeLocomotion", () => {
       "no rt/sportmodestate: NOT READY — none received",
     );
     expect(describeLocomotion(base)).toBe("—");
+  });
+});
+
+describe("describeCameraImage", () => {
+  const base = { lowstate_age_ms: 2, camera_age_ms: 30, arm_phase: "off", arm_weight: 0 };
+  it("shows the head image the policy gets, and the whole frame when wrist cameras widen it", () => {
+    expect(describeCameraImage({ ...base, camera_size: [640, 480], camera_source_size: [640, 480] })).toBe("640×480");
+    expect(describeCameraImage({ ...base, camera_size: [1280, 480], camera_source_size: [2560, 480] })).toBe("1280×480 of 2560×480");
+    expect(describeCameraImage({ ...base, camera_size: null })).toBe("—");
   });
 });
 

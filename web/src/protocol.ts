@@ -60,6 +60,9 @@ export interface Status {
   streams: {
     lowstate_age_ms: number | null;
     camera_age_ms: number | null;
+    /** The head image the policy gets, [width, height], and the whole received frame. */
+    camera_size?: [number, number] | null;
+    camera_source_size?: [number, number] | null;
     arm_phase: string;
     arm_weight: number;
     /** The locomotion FSM (`rt/sportmodestate`); null before the first. */
@@ -209,6 +212,15 @@ export function describeLocomotion(st: Status["streams"]): string {
   if (st.fsm_id === undefined) return "—";
   const fsm = st.fsm_id === null ? "no rt/sportmodestate" : `FSM ${st.fsm_id} (mode ${st.fsm_mode ?? "?"})`;
   return st.locomotion_refusal ? `${fsm}: NOT READY — ${st.locomotion_refusal}` : `${fsm}: walking, arms accepted`;
+}
+
+/** The head image the policy gets, and the received frame when that is wider (wrist cameras). */
+export function describeCameraImage(st: Status["streams"]): string {
+  const size = st.camera_size;
+  if (!size) return "—";
+  const source = st.camera_source_size;
+  const head = `${size[0]}×${size[1]}`;
+  return source && (source[0] !== size[0] || source[1] !== size[1]) ? `${head} of ${source[0]}×${source[1]}` : head;
 }
 
 /** The episode part of a `start` from the page's door and seed fields (simulator only). */

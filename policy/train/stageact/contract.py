@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from PIL import Image
 
 from .model import Config
 
@@ -122,6 +123,10 @@ def metadata(cfg: Config, stats: Stats, source: str, extra: dict[str, str] | Non
     }
     if cfg.history > 1:
         props["stageact.history"] = str(cfg.history)
+    if list(cfg.views) != ["head"]:
+        image = json.loads(props["stageact.image"])
+        image["views"] = list(cfg.views)
+        props["stageact.image"] = json.dumps(image)
     props.update(extra or {})
     return props
 
@@ -140,11 +145,30 @@ class Pipeline:
         x = (x - np.float32(self.stats.image_mean)) / np.float32(self.stats.image_std)
         return np.ascontiguousarray(x.transpose(2, 0, 1))
 
+    def views_to_model(self, rgb_u8: np.ndarray) -> np.ndarray:
+        """The head image as received -> [3, H, W], or [V, 3, H, W] for several views: an eye
+        view is a half of a binocular image (wider than 2:1), each resized on its own with PIL's
+        bilinear filter where its size differs from the model's."""
+        views = list(self.cfg.views)
+        out = []
+        for view in views:
+            img = rgb_u8
+            if view != "head":
+                h, w = img.shape[:2]
+                assert w > 2 * h, f"view {view} needs a binocular image, got {w}x{h}"
+                half = w // 2
+                img = img[:, :half] if view == "head_left" else img[:, half : 2 * half]
+            if img.shape[:2] != (self.cfg.height, self.cfg.width):
+                img = np.asarray(Image.fromarray(np.ascontiguousarray(img), "RGB").resize(
+                    (self.cfg.width, self.cfg.height), Image.Resampling.BILINEAR))
+            out.append(self.image_to_model(img))
+        return out[0] if views == ["head"] else np.stack(out)
+
     @torch.no_grad()
     def __call__(self, images_u8: list[np.ndarray], qpos: list[np.ndarray], stage: np.ndarray | None) -> np.ndarray:
         """``images_u8``/``qpos`` hold ``history`` observations, oldest first."""
         k = self.cfg.history
-        imgs = np.stack([self.image_to_model(im) for im in images_u8])  # [k, 3, H, W]
+        imgs = np.stack([self.views_to_model(im) for im in images_u8])  # [k, (V,) 3, H, W]
         qs = np.stack([self.stats.qpos.normalize(q) for q in qpos])  # [k, S]
         if k == 1:
             image_t = torch.from_numpy(imgs)  # [1, 3, H, W]

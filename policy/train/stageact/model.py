@@ -45,6 +45,11 @@ class Config:
     latent_dim: int = 32
     n_cvae_layers: int = 2  # the training-only CVAE encoder (ACT uses 4 at d_model 512)
     history: int = 1  # k > 1: image [1, k, 3, H, W] and qpos [1, k, state_dim], oldest first
+    # The camera views the image input stacks (the contract's ``stageact.image.views``): two or
+    # more make it [1, V, 3, H, W] ([1, k, V, 3, H, W] with history), e.g. the two eyes of the
+    # G1's binocular head camera, ["head_left", "head_right"], as Unitree's ACT deployment feeds
+    # them. Each view gets the shared backbone and its own learned embedding.
+    views: list[str] = field(default_factory=lambda: ["head"])
     # An extra image token of spatial-softmax keypoints (each backbone channel's expected x, y):
     # where things are in the image as explicit numbers. Without it, a backbone trained from
     # scratch (no pretrained weights here) on a few hundred demonstrations left the policy blind to
@@ -239,6 +244,7 @@ class StageACT(nn.Module):
             self.stage_proj = nn.Linear(cfg.num_stages, d)
         self.pos_1d = nn.Embedding(n_1d, d)
         self.history_mix = nn.Linear(d * k, d) if k > 1 else None
+        self.view_embed = nn.Parameter(torch.zeros(len(cfg.views), 1, d)) if len(cfg.views) > 1 else None
         self.encoder = nn.Sequential(
             *[EncoderLayer(d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout) for _ in range(cfg.n_encoder_layers)]
         )
@@ -258,14 +264,21 @@ class StageACT(nn.Module):
             tokens = torch.cat([kp, tokens], dim=1)
         return tokens
 
+    def observation_tokens(self, image: torch.Tensor) -> torch.Tensor:
+        """One observation's image tokens: [B, 3, H, W], or [B, V, 3, H, W] for several views
+        (each view's tokens plus its embedding, concatenated in view order)."""
+        if self.view_embed is None:
+            return self.image_tokens(image)
+        return torch.cat([self.image_tokens(image[:, v]) + self.view_embed[v] for v in range(image.shape[1])], dim=1)
+
     def forward(self, image: torch.Tensor, qpos: torch.Tensor, stage: torch.Tensor | None = None) -> torch.Tensor:
         """Inference (and the exported graph): the zero latent."""
         cfg = self.cfg
         if cfg.history > 1:
-            # image [B, k, 3, H, W]: per-frame tokens, mixed across time into one set of tokens.
-            frames = [self.image_tokens(image[:, i]) for i in range(cfg.history)]
+            # image [B, k, (V,) 3, H, W]: per-frame tokens, mixed across time into one set of tokens.
+            frames = [self.observation_tokens(image[:, i]) for i in range(cfg.history)]
         else:
-            frames = [self.image_tokens(image)]
+            frames = [self.observation_tokens(image)]
         return self.decode(frames, qpos, stage, None)
 
     def decode(

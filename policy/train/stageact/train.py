@@ -53,6 +53,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--kind", choices=KINDS, default="stageact", help="which model (default stageact)")
     p.add_argument("--history", type=int, default=5, help="observations seen by act-history (default 5)")
     p.add_argument("--steps", type=int, default=20000, help="optimiser steps (default 20000)")
+    p.add_argument("--stop-at", type=int, default=None,
+                   help="stop (checkpoint written) after this many steps while the learning-rate schedule is "
+                        "for --steps: a budget cut short the way Ctrl-C would, reproducibly")
     p.add_argument("--batch", type=int, default=32, help="samples per step (default 32)")
     p.add_argument("--lr", type=float, default=3e-4, help="peak learning rate, AdamW (default 3e-4)")
     p.add_argument("--weight-decay", type=float, default=1e-4)
@@ -383,7 +386,8 @@ def main(argv: list[str] | None = None) -> int:
     started = time.time()
     seconds_before = meta["seconds"]
     samples = 0
-    while step < args.steps and not stop["now"]:
+    last = args.steps if args.stop_at is None else min(args.steps, args.stop_at)
+    while step < last and not stop["now"]:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, args)
         b = batches.draw(args.seed, step, args.batch)
@@ -413,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     meta["samples_per_s"] = samples / max(1e-9, time.time() - started)
     save_checkpoint(ckpt_path, trainer, opt, step, meta)
     (args.out / "train.json").write_text(json.dumps({"step": step, **{k: v for k, v in meta.items() if k != "stats"}}, indent=1))
-    state_word = "stopped" if stop["now"] else "done"
+    state_word = "stopped" if stop["now"] or step < args.steps else "done"
     print(f"{state_word} at step {step}/{args.steps}: {ckpt_path} ({meta['seconds'] / 60:.1f} min of training)", file=sys.stderr)
     return 0
 

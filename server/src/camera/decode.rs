@@ -7,6 +7,7 @@
 //! halves (`shared/reference/g1-interface.md` §5.1). [`CameraLayout`] says the same: how many
 //! columns belong to the head (all by default) and which eye to keep.
 
+use stageact_policy::View;
 use zune_jpeg::JpegDecoder;
 use zune_jpeg::zune_core::bytestream::ZCursor;
 use zune_jpeg::zune_core::colorspace::ColorSpace;
@@ -103,6 +104,41 @@ impl CameraLayout {
         };
         Ok(Crop { x0, width, head_width, binocular })
     }
+}
+
+/// The eye to keep for a model whose `stageact.image.views` are `views`, given what the operator
+/// asked for (`--eye`, if given): a model that takes the eyes of a binocular head (`head_left`,
+/// `head_right`) needs the whole head image, [`Eye::Both`], and cuts it itself; any other model
+/// gets `--eye` (default the left eye). Asking a two-eye model for one eye is refused.
+pub fn eye_for_model(views: &[View], asked: Option<Eye>) -> Result<Eye, String> {
+    if !views.iter().any(|v| v.is_eye()) {
+        return Ok(asked.unwrap_or_default());
+    }
+    match asked {
+        None | Some(Eye::Both) => Ok(Eye::Both),
+        Some(e) => Err(format!(
+            "the model takes the eyes of the binocular head camera (stageact.image.views {}): --eye {} would give it \
+             one; leave --eye out (the console then keeps the whole head image and the model cuts its views)",
+            view_list(views),
+            if e == Eye::Left { "left" } else { "right" }
+        )),
+    }
+}
+
+/// Why the simulator's camera cannot serve a model with these views (`None`: it can). The
+/// simulator renders one monocular head camera.
+pub fn simulator_refusal(views: &[View]) -> Option<String> {
+    views.iter().any(|v| v.is_eye()).then(|| {
+        format!(
+            "the model takes the eyes of a binocular head camera (stageact.image.views {}), and the simulator renders \
+             one monocular head camera: serve it on a robot with a binocular head (--robot zenoh --camera zmq://…)",
+            view_list(views)
+        )
+    })
+}
+
+fn view_list(views: &[View]) -> String {
+    format!("[{}]", views.iter().map(|v| format!("\"{}\"", v.name())).collect::<Vec<_>>().join(", "))
 }
 
 impl Crop {
@@ -305,5 +341,24 @@ mod tests {
         let layout = CameraLayout { head_columns: Some(100), ..CameraLayout::default() };
         let e = FrameDecoder::new(layout).decode(&j, &mut out).unwrap_err();
         assert!(e.contains("head_columns 100"), "{e}");
+    }
+
+    #[test]
+    fn a_two_eye_model_gets_the_whole_head_and_refuses_one_eye_or_the_simulator() {
+        let eyes = [View::HeadLeft, View::HeadRight];
+        assert_eq!(eye_for_model(&eyes, None), Ok(Eye::Both));
+        assert_eq!(eye_for_model(&eyes, Some(Eye::Both)), Ok(Eye::Both));
+        let err = eye_for_model(&eyes, Some(Eye::Right)).unwrap_err();
+        assert!(
+            err.contains("--eye right would give it one") && err.contains("\"head_left\", \"head_right\""),
+            "{err}"
+        );
+        assert_eq!(eye_for_model(&[View::Head], None), Ok(Eye::Left));
+        assert_eq!(eye_for_model(&[View::Head], Some(Eye::Right)), Ok(Eye::Right));
+        assert!(simulator_refusal(&eyes).is_some_and(|m| m.contains("monocular")));
+        assert_eq!(simulator_refusal(&[View::Head]), None);
+        // The composite Unitree's image server sends: the whole binocular head, wrists dropped.
+        let layout = CameraLayout { head_columns: Some(1280), eye: Eye::Both };
+        assert_eq!(layout.crop(2560, 480).unwrap(), Crop { x0: 0, width: 1280, head_width: 1280, binocular: true });
     }
 }

@@ -28,7 +28,7 @@ pub mod decode;
 pub mod zenoh_source;
 pub mod zmq_source;
 
-pub use decode::{CameraLayout, Eye, FrameDecoder, split_header};
+pub use decode::{CameraLayout, Eye, FrameDecoder, eye_for_model, simulator_refusal, split_header};
 
 /// One decoded camera frame.
 #[derive(Debug, Clone)]

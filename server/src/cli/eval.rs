@@ -367,6 +367,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let mut state_names = Vec::new();
     for m in &models {
         let (policy, name, _) = super::serve::load_model(m.as_deref())?;
+        if let Some(why) = crate::camera::simulator_refusal(&policy.contract().image.views) {
+            anyhow::bail!("{name}: {why}");
+        }
         state_names.push(policy.contract().state_names.clone());
         model_names.push(name);
     }

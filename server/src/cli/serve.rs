@@ -80,9 +80,10 @@ pub struct ServeArgs {
     /// its head camera.
     #[arg(long, value_name = "SPEC")]
     pub camera: Option<CameraSpec>,
-    /// Which eye to keep from a binocular head camera.
-    #[arg(long, value_enum, default_value_t = crate::camera::Eye::Left)]
-    pub eye: crate::camera::Eye,
+    /// Which eye to keep from a binocular head camera (default: left; a model that takes both
+    /// eyes, `stageact.image.views` ["head_left", "head_right"], gets the whole head image).
+    #[arg(long, value_enum)]
+    pub eye: Option<crate::camera::Eye>,
     /// Columns of the camera frame, from the left, that are the head camera — when the image
     /// server appends wrist cameras (Unitree's binocular head + two wrists: 1280 of 2560). Without
     /// it, a frame wider than a binocular head is refused.
@@ -301,6 +302,11 @@ impl Console {
         let (opts, camera_spec, robot_desc) = match args.robot {
             #[cfg(feature = "sim")]
             RobotKind::Sim => {
+                if let Some(why) =
+                    crate::camera::simulator_refusal(&contract.image.views).filter(|_| args.camera.is_none())
+                {
+                    anyhow::bail!("{model_path}: {why}");
+                }
                 // The simulator is "the robot" on its own session; the console connects to it.
                 let port = std::net::TcpListener::bind("127.0.0.1:0")
                     .and_then(|l| l.local_addr())
@@ -337,11 +343,9 @@ impl Console {
         };
         let session = opts.open()?;
         let robot: Arc<dyn Robot> = Arc::new(ZenohRobot::start(&session, &keys, bridge_config)?);
-        let camera = Camera::start(
-            &camera_spec,
-            CameraLayout { eye: args.eye, head_columns: args.head_columns },
-            Some(&session),
-        )?;
+        let eye = crate::camera::eye_for_model(&contract.image.views, args.eye).map_err(anyhow::Error::msg)?;
+        let camera =
+            Camera::start(&camera_spec, CameraLayout { eye, head_columns: args.head_columns }, Some(&session))?;
         sessions.push(session);
         #[cfg(feature = "sim")]
         let hooks: Option<BoxedSimHooks> =

@@ -287,6 +287,11 @@ pub struct StreamHealth {
     pub lowstate_age_ms: Option<f64>,
     /// Camera frame age, ms.
     pub camera_age_ms: Option<f64>,
+    /// The latest camera frame's head image, width and height (what the policy gets: one eye, or
+    /// the whole binocular head for a model that cuts both eyes itself).
+    pub camera_size: Option<[usize; 2]>,
+    /// The whole received frame, width and height (wider when wrist cameras are appended).
+    pub camera_source_size: Option<[usize; 2]>,
     /// arm_sdk phase.
     pub arm_phase: ArmPhase,
     /// arm_sdk weight.
@@ -931,9 +936,12 @@ impl Loop {
             episode_seed: r.episode_seed,
             truth: r.truth.clone(),
         });
+        let frame = self.camera.as_ref().and_then(|c| c.latest());
         let streams = StreamHealth {
             lowstate_age_ms: self.obs.lowstate_age.map(ms),
             camera_age_ms: camera_age.map(ms),
+            camera_size: frame.as_ref().map(|f| [f.width, f.height]),
+            camera_source_size: frame.as_ref().map(|f| [f.source_size.0, f.source_size.1]),
             arm_phase: self.obs.arm_phase,
             arm_weight: self.obs.arm_weight,
             fsm_id: self.obs.fsm.map(|f| f.0),
@@ -1015,6 +1023,27 @@ impl Loop {
             )),
             _ => None,
         }
+    }
+
+    /// Why the camera's frames cannot feed this model, if they cannot: a model that takes the
+    /// eyes of a binocular head (`stageact.image.views`) needs frames wider than 2:1.
+    fn camera_mismatch(&self) -> Option<String> {
+        let views = &self.contract.image.views;
+        if !views.iter().any(|v| v.is_eye()) {
+            return None;
+        }
+        let frame = self.camera.as_ref()?.latest()?;
+        (frame.width <= 2 * frame.height).then(|| {
+            format!(
+                "the model takes the eyes of a binocular head camera (stageact.image.views {:?}), but the camera's head \
+                 image is {}x{} (of a {}x{} frame), not wider than 2:1: check --camera and --head-columns",
+                views.iter().map(|v| v.name()).collect::<Vec<_>>(),
+                frame.width,
+                frame.height,
+                frame.source_size.0,
+                frame.source_size.1
+            )
+        })
     }
 
     fn watchdogs(&mut self, now: Instant, camera_age: Option<Duration>) {
@@ -1262,6 +1291,9 @@ impl Loop {
                 // Refuse rather than start and fault at once.
                 if let Some(reason) = self.stale_stream(self.camera_age(now)) {
                     return Err(format!("start: {reason}; is the robot connected?"));
+                }
+                if let Some(reason) = self.camera_mismatch() {
+                    return Err(format!("start: {reason}"));
                 }
                 let id = self.next_run_id;
                 // In the simulator every run is a fresh episode (the k-th run of this loop gets seed
