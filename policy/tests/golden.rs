@@ -195,14 +195,39 @@ fn resize_matches_pil_bilinear() {
     assert!(mean < 0.2, "mean |diff| {mean}");
 }
 
+/// A 640×480 frame through the runtime's resize gives the chunk that PIL's resize of it gives
+/// (the model run on `resize.golden.120x160.png`, PIL's bilinear output), within what the one-level
+/// rounding differences of the resize move it; a nearest-neighbour resize moves it much further.
 #[test]
-fn a_full_size_frame_runs_through_the_resize_path() {
-    let mut policy = Policy::load(&model("stageact_tiny.onnx"), &LoadOptions::default()).unwrap();
+fn a_full_size_frame_gives_the_chunk_of_its_pil_resized_frame() {
     let (big, w, h) = read_png(&model("resize.golden.480x640.png"));
-    let chunk = policy
-        .run(&Observation { frame: Frame::rgb(&big, w, h), qpos: &[0.0; 29], stage: &[1.0, 0.0, 0.0, 0.0, 0.0] })
-        .unwrap();
-    assert_eq!(chunk.len(), 100 * 32);
+    let (pil, sw, sh) = read_png(&model("resize.golden.120x160.png"));
+    let (qpos, stage) = ([0.0f32; 29], [1.0f32, 0.0, 0.0, 0.0, 0.0]);
+    let run = |sidecar: Sidecar, frame: Frame<'_>| {
+        let onnx = model("stageact_tiny.onnx");
+        let mut p = Policy::load(&onnx, &LoadOptions { threads: 1, sidecar, ..LoadOptions::default() }).unwrap();
+        p.run(&Observation { frame, qpos: &qpos, stage: &stage }).unwrap().to_vec()
+    };
+    let want = run(Sidecar::Ignore, Frame::rgb(&pil, sw, sh));
+    let ours = run(Sidecar::Ignore, Frame::rgb(&big, w, h));
+    let dir = temp_dir("nearest");
+    let image = serde_json::to_value(
+        &ModelFile::open(&model("stageact_tiny.onnx"), &Sidecar::Ignore).unwrap().contract.image,
+    )
+    .unwrap();
+    let mut nearest = image.clone();
+    nearest["resize"] = serde_json::json!("nearest");
+    nearest["color"] = serde_json::json!("RGB");
+    let sidecar = dir.join("nearest.json");
+    std::fs::write(&sidecar, serde_json::json!({ "stageact.image": nearest }).to_string()).unwrap();
+    let crude = run(Sidecar::Path(sidecar), Frame::rgb(&big, w, h));
+    let diff = |x: &[f32]| x.iter().zip(&want).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+    let (d_ours, d_crude) = (diff(&ours), diff(&crude));
+    eprintln!("full-size frame vs its PIL resize: max |Δ| {d_ours:e} (pil_bilinear), {d_crude:e} (nearest)");
+    assert_eq!(ours.len(), 100 * 32);
+    // Measured: 1.2e-4 (bilinear) against 8.0e-3 (nearest).
+    assert!(d_ours < 1e-3, "the resize path moved the chunk by {d_ours}");
+    assert!(d_crude > 10.0 * d_ours, "nearest ({d_crude}) is not told apart from bilinear ({d_ours})");
 }
 
 #[test]
