@@ -199,9 +199,20 @@ test("live supervision, prompting, lease, abort, then review", { timeout: 240000
     const long = [];
     const obs = new PerformanceObserver((l) => long.push(...l.getEntries().map((e) => e.duration)));
     obs.observe({ type: "longtask", buffered: false });
+    // Long animation frames name the scripts that ran in them: ours are the page's bundle.
+    const ours = [];
+    const loaf = new PerformanceObserver((l) => {
+      for (const frame of l.getEntries()) {
+        for (const script of frame.scripts ?? []) {
+          if ((script.sourceURL ?? "").startsWith(location.origin)) ours.push(script.duration);
+        }
+      }
+    });
+    loaf.observe({ type: "long-animation-frame", buffered: false });
     const h0 = s.conn.handlerMs, m0 = s.conn.messages, d0 = s.live.drawMs, fr0 = s.live.framesDrawn, t0 = performance.now();
     await new Promise((r) => setTimeout(r, 5000));
     obs.disconnect();
+    loaf.disconnect();
     const secs = (performance.now() - t0) / 1000;
     return {
       seconds: secs,
@@ -211,6 +222,9 @@ test("live supervision, prompting, lease, abort, then review", { timeout: 240000
       framesDrawnPerS: (s.live.framesDrawn - fr0) / secs,
       longTasks: long.length,
       longTaskMs: long.reduce((x, y) => x + y, 0),
+      loafSupported: PerformanceObserver.supportedEntryTypes.includes("long-animation-frame"),
+      ourScriptsInLongFrames: ours.length,
+      ourLongestScriptMs: ours.reduce((x, y) => Math.max(x, y), 0),
     };
   });
   console.log(`main-thread work: ${JSON.stringify(perf)}`);
@@ -222,10 +236,14 @@ test("live supervision, prompting, lease, abort, then review", { timeout: 240000
   // the test asserts 150 ms/s (15 %), so a page that redraws every plot per message fails.
   const mainThread = perf.handlerMsPerS + perf.drawMsPerS;
   assert.ok(mainThread < 150, `main-thread ms per second: ${mainThread} (bound 150 on loaded cores; the budget is 100)`);
-  // Long tasks are reported, not asserted: they are wall-clock spans of Chromium's whole main
-  // thread (style, layout, software paint and raster included) and grow with what else runs on
-  // the two cores. One CI run saw 23 of them, 2288 ms in 5 s, while the page's own handlers and
-  // drawing took 46 ms/s; the figure says more about the machine than about the page.
+  // Long tasks as a whole are reported, not asserted: they are wall-clock spans of Chromium's
+  // whole main thread (style, layout, software paint and raster included) and grow with what else
+  // runs on the two cores. One CI run saw 23 of them, 2288 ms in 5 s, while the page's own
+  // handlers and drawing took 46 ms/s. What is ours in them is asserted: the long animation
+  // frames name their scripts, and no script of the page may run 200 ms at a stretch (a handler
+  // that blocks the thread — a synchronous decode, a redraw of all history — does).
+  assert.ok(perf.loafSupported, "this Chromium reports long animation frames");
+  assert.ok(perf.ourLongestScriptMs < 200, `the page's longest script in a long frame: ${perf.ourLongestScriptMs} ms (bound 200)`);
 
   await page.screenshot({ path: join(artifacts, "live.png") });
 
