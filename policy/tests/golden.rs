@@ -211,11 +211,10 @@ fn a_full_size_frame_gives_the_chunk_of_its_pil_resized_frame() {
     let want = run(Sidecar::Ignore, Frame::rgb(&pil, sw, sh));
     let ours = run(Sidecar::Ignore, Frame::rgb(&big, w, h));
     let dir = temp_dir("nearest");
-    let image = serde_json::to_value(
-        &ModelFile::open(&model("stageact_tiny.onnx"), &Sidecar::Ignore).unwrap().contract.image,
-    )
-    .unwrap();
-    let mut nearest = image.clone();
+    let image =
+        serde_json::to_value(&ModelFile::open(&model("stageact_tiny.onnx"), &Sidecar::Ignore).unwrap().contract.image)
+            .unwrap();
+    let mut nearest = image;
     nearest["resize"] = serde_json::json!("nearest");
     nearest["color"] = serde_json::json!("RGB");
     let sidecar = dir.join("nearest.json");

@@ -4,6 +4,7 @@
 //! | module | owns |
 //! | --- | --- |
 //! | [`bridge`] | the G1 bridge at run time: the [`bridge::Robot`] trait, the Zenoh session and keys, arm_sdk / Dex-3 / LocoClient command streams |
+//! | [`catalog`] | the models a console offers for `select_model`: the shipped ones (compiled in), `--model`, `--model-dir` |
 //! | [`camera`] | camera input: the Unitree image server (ZeroMQ) or a Zenoh key, JPEG decoding off the control thread, the latest frame |
 //! | [`cli`] | the `stageact` command line (clap derive) and its subcommands |
 //! | [`control`] | the control loop thread: run controller, stage sources, inference thread, safety filter, watchdogs |
@@ -17,6 +18,7 @@
 
 pub mod bridge;
 pub mod camera;
+pub mod catalog;
 pub mod cli;
 pub mod control;
 pub mod http;

@@ -70,6 +70,12 @@ pub enum ClientMessage {
     /// After a run has finished: ramp the arm_sdk weight down and give the arms back to Unitree's
     /// controller.
     Release,
+    /// Switch to another of the models the server offers (`hello.models`), while no run is in
+    /// progress; the lease holder only. Every client then gets a new `hello` for the new model.
+    SelectModel {
+        /// The model's name in `hello.models`.
+        name: String,
+    },
 }
 
 impl ClientMessage {
@@ -88,6 +94,7 @@ impl ClientMessage {
             ClientMessage::Abort => "abort",
             ClientMessage::MarkOutcome { .. } => "mark_outcome",
             ClientMessage::Release => "release",
+            ClientMessage::SelectModel { .. } => "select_model",
         }
     }
 
@@ -209,6 +216,8 @@ pub enum EventKind {
     Released,
     /// A write error stopped the run's recording (the run goes on).
     RecordingFault,
+    /// The operator switched the model (`select_model`).
+    ModelChanged,
 }
 
 /// A simulated door, as a `start` may ask for it.

@@ -675,3 +675,83 @@ fn start_is_refused_unless_the_locomotion_fsm_walks() {
     let (_, status) = api(&c, "GET", "/api/status", "");
     assert!(status["run"].is_null(), "{status}");
 }
+
+#[test]
+fn the_operator_switches_models_while_idle_and_every_client_gets_the_new_model() {
+    let dir = stageact_tests::scratch_dir("model-dir");
+    let fixture = stageact_policy::fixtures_dir().join("stageact_hist2.onnx");
+    std::fs::copy(&fixture, dir.join("hist2.onnx")).unwrap();
+    std::fs::write(dir.join("junk.onnx"), b"not a model").unwrap();
+    let dir_arg = dir.display().to_string();
+    let c = console::start(&["--model-dir", &dir_arg]);
+    let mut op = ws(&c, "alice");
+    let mut viewer = ws(&c, "bob");
+    let hello = op.next(Duration::from_secs(5)).expect("hello");
+    assert_eq!(hello["model"]["name"], "stageact_door", "{hello}");
+    let names: Vec<&str> = hello["models"].as_array().unwrap().iter().map(|m| m["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["stageact_door", "act_door", "hist2", "junk"], "{}", hello["models"]);
+    assert_eq!(hello["models"][0]["current"], true);
+    assert_eq!(hello["models"][1]["num_stages"], 0);
+    assert_eq!(hello["models"][2]["history"], 2);
+    assert!(hello["models"][3]["error"].as_str().unwrap().contains("junk.onnx"), "{}", hello["models"][3]);
+
+    // Only the lease holder switches, and only to a model that is on offer and loads.
+    viewer.next(Duration::from_secs(5)).expect("bob's hello");
+    viewer.send(&json!({"type": "select_model", "name": "act_door"}));
+    let e = viewer.until("refused switch", Duration::from_secs(2), |v| is(v, "error"));
+    assert!(e["message"].as_str().unwrap().contains("select_model: acquire control first"), "{e}");
+    op.send(&json!({"type": "acquire_control"}));
+    op.until("the lease", Duration::from_secs(5), |v| event(v, "control"));
+    op.send(&json!({"type": "select_model", "name": "nope"}));
+    let e = op.until("unknown model", Duration::from_secs(2), |v| is(v, "error"));
+    assert!(
+        e["message"].as_str().unwrap().contains("no model named \"nope\" (there are: stageact_door, act_door"),
+        "{e}"
+    );
+    op.send(&json!({"type": "select_model", "name": "junk"}));
+    let e = op.until("broken model", Duration::from_secs(10), |v| is(v, "error"));
+    assert!(e["message"].as_str().unwrap().contains("junk.onnx"), "{e}");
+
+    // The switch: an event, then a new hello for everyone, with the baseline's contract.
+    op.send(&json!({"type": "select_model", "name": "act_door"}));
+    let e = op.until("model_changed", Duration::from_secs(10), |v| event(v, "model_changed"));
+    assert_eq!(e["source"], "operator:alice");
+    assert!(e["detail"].as_str().unwrap().contains("act_door: a baseline without a stage input"), "{e}");
+    for client in [&mut op, &mut viewer] {
+        let h = client.until("a new hello", Duration::from_secs(2), |v| is(v, "hello"));
+        assert_eq!((h["model"]["name"].as_str(), h["model"]["num_stages"].as_u64()), (Some("act_door"), Some(0)));
+        assert!(h["models"].as_array().unwrap().iter().any(|m| m["name"] == "act_door" && m["current"] == true));
+    }
+    assert_eq!(api(&c, "GET", "/api/model", "").1["name"], "act_door");
+
+    // A run with it is recorded as the baseline's; no switch while it runs.
+    op.send(&json!({"type": "start", "stage_source": "oracle"}));
+    let started = op.until("run_started", Duration::from_secs(5), |v| event(v, "run_started"));
+    let id = started["run"].as_u64().unwrap();
+    op.until("running", Duration::from_secs(10), running);
+    op.send(&json!({"type": "select_model", "name": "stageact_door"}));
+    let e = op.until("refused mid-run", Duration::from_secs(2), |v| is(v, "error"));
+    assert!(e["message"].as_str().unwrap().contains("switch models when it has finished"), "{e}");
+    op.until("ticks with the baseline's actions", Duration::from_secs(5), |v| {
+        running(v) && v["action"].as_array().is_some_and(|a| a.len() == 32)
+    });
+    op.send(&json!({"type": "abort"}));
+    op.until("run_finished", Duration::from_secs(3), |v| event(v, "run_finished"));
+    let end = Instant::now() + Duration::from_secs(10);
+    let summary = loop {
+        let (code, s) = api(&c, "GET", &format!("/api/runs/{id}"), "");
+        if code == 200 && s["status"] != "recording" {
+            break s;
+        }
+        assert!(Instant::now() < end, "run {id} not closed: {s}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(summary["model"]["name"], "act_door", "{}", summary["model"]);
+    assert!(summary["model"]["stage_names"].as_array().unwrap().is_empty(), "{}", summary["model"]);
+
+    // And back, once the run has finished.
+    op.send(&json!({"type": "select_model", "name": "stageact_door"}));
+    op.until("model_changed back", Duration::from_secs(10), |v| event(v, "model_changed"));
+    let h = op.until("the hello", Duration::from_secs(2), |v| is(v, "hello"));
+    assert_eq!(h["model"]["num_stages"], 5);
+}

@@ -420,11 +420,21 @@ test("every page looks right at 1280, 1440 and 1920 px, and a finished run's clo
   await context.close();
 });
 
-test("an operator starts the latch-free S1→S4→S5 episode from the page: door, seed and sequence", { timeout: 60000 }, async () => {
+test("an operator chooses the policy and starts the latch-free S1→S4→S5 episode from the page: model, door, seed and sequence", { timeout: 60000 }, async () => {
   const { context, page, errors } = await open("carol");
   await page.waitForSelector("#episode:not([hidden])", { timeout: 5000 });
+  // The shipped models are on offer; viewers cannot switch.
+  const options = await page.$$eval("#model option", (os) => os.map((o) => o.value));
+  assert.deepEqual(options.slice(0, 2), ["stageact_door", "act_door"], `models: ${options}`);
+  assert.equal(await page.$eval("#model", (s) => s.disabled), true, "a viewer cannot switch the model");
   await page.click("#take");
   await page.waitForFunction(() => document.querySelector("#control")?.textContent?.includes("you (carol) hold control"));
+  // Switch to the ACT baseline: the page gets the new model and says it ignores the stage.
+  await page.waitForFunction(() => !document.querySelector("#model")?.disabled, null, { timeout: 3000 });
+  await page.selectOption("#model", "act_door");
+  await page.waitForFunction(() => document.querySelector("#model-line")?.textContent?.includes("act_door.onnx · a baseline"), null, { timeout: 15000 });
+  assert.match(await page.textContent("#model-contract"), /^no stage input \(a baseline\) · chunk 100 · image 60x80/);
+  assert.equal((await (await fetch(`${base}/api/model`, { headers: { authorization: `Bearer ${TOKEN}` } })).json()).name, "act_door");
   await page.selectOption("#preset", "skip");
   await page.selectOption("#advance", "oracle");
   await page.selectOption("#door", "no_latch");
@@ -445,6 +455,11 @@ test("an operator starts the latch-free S1→S4→S5 episode from the page: door
     return r?.truth ? r : null;
   });
   assert.equal(ended.truth.variant, "no_latch", `the simulated door: ${JSON.stringify(ended.truth)}`);
+  const summary = await (await fetch(`${base}/api/runs/${ended.id}`, { headers: { authorization: `Bearer ${TOKEN}` } })).json();
+  assert.equal(summary.model.name, "act_door", `the run's model: ${JSON.stringify(summary.model)}`);
+  // Back to StageACT for whatever runs next.
+  await page.selectOption("#model", "stageact_door");
+  await page.waitForFunction(() => document.querySelector("#model-line")?.textContent?.includes("takes the stage"), null, { timeout: 15000 });
   assert.deepEqual(errors, []);
   await context.close();
 });

@@ -6,7 +6,7 @@
 import uPlot from "uplot";
 import { Connection, LinkState } from "./conn";
 import { RateMeter, SeriesRing } from "./ring";
-import { CameraFrame, ClientMessage, STAGES, ServerEvent, ServerMessage, Stage, Tick, describeCameraImage, describeLocomotion, episodeChoice, parseSequence } from "./protocol";
+import { CameraFrame, ClientMessage, ModelEntry, STAGES, ServerEvent, ServerMessage, Stage, Tick, describeCameraImage, describeLocomotion, describeModel, episodeChoice, parseSequence } from "./protocol";
 import { el } from "./dom";
 import { fillWidth, yRange } from "./plot";
 
@@ -30,6 +30,9 @@ export class LivePage {
   private readonly stageButtons = new Map<Stage, HTMLButtonElement>();
   private readonly stageNote: HTMLElement;
   private readonly modelLine: HTMLElement;
+  private readonly modelSelect: HTMLSelectElement;
+  private readonly modelContract: HTMLElement;
+  private models: ModelEntry[] = [];
   private readonly episodeRow: HTMLElement;
   private readonly runLine: HTMLElement;
   private readonly errorLine: HTMLElement;
@@ -144,6 +147,12 @@ export class LivePage {
     const give = el("button", { id: "give" }, "Release control");
     give.addEventListener("click", () => this.conn.send({ type: "release_control" }));
     this.errorLine = el("div", { class: "error", id: "live-error", role: "alert" });
+    // The policy, from the models the server offers; switched only while no run is in progress.
+    this.modelSelect = el("select", { id: "model", title: "The policy (switch while no run is in progress)" });
+    this.modelSelect.addEventListener("change", () => this.command({ type: "select_model", name: this.modelSelect.value }));
+    this.modelContract = el("div", { class: "model-contract muted", id: "model-contract" });
+    const row0 = el("div", { class: "row model-row" });
+    row0.append(el("label", { for: "model", class: "muted" }, "policy"), this.modelSelect);
     const row1 = el("div", { class: "row" });
     row1.append(preset, custom, advance, start);
     const row2 = el("div", { class: "row" });
@@ -163,7 +172,7 @@ export class LivePage {
     this.outcome.append(el("span", {}, "Outcome: "), ok, failedAt, bad, note);
     const keys = el("div", { class: "keys muted" });
     keys.innerHTML = "Keys: <kbd>1</kbd>–<kbd>5</kbd> prompt stage · <kbd>N</kbd> next · <kbd>Space</kbd> pause/resume · <kbd>Esc</kbd> abort (any page)";
-    this.controls.append(this.runLine, row1, this.episodeRow, row2, this.outcome, this.errorLine, keys);
+    this.controls.append(this.runLine, row0, this.modelContract, row1, this.episodeRow, row2, this.outcome, this.errorLine, keys);
 
     // Plots.
     const plotBox = el("div", { class: "panel plots" });
@@ -285,6 +294,16 @@ export class LivePage {
             ? `model: ${file} · takes the stage (${stages} stages) · chunk ${m.model.chunk_size}`
             : `model: ${file} · a baseline without a stage input: prompts change the run's stage label, not what the policy does`;
         this.modelLine.classList.toggle("no-stage", stages === 0);
+        this.models = m.models ?? [];
+        this.modelSelect.innerHTML = "";
+        for (const e of this.models) {
+          const o = el("option", { value: e.name }, e.error ? `${e.name} (cannot be used)` : e.name);
+          if (e.error) o.disabled = true;
+          this.modelSelect.append(o);
+        }
+        const current = this.models.find((e) => e.current);
+        if (current) this.modelSelect.value = current.name;
+        this.modelContract.textContent = current ? describeModel(current) : "";
         this.episodeRow.hidden = m.simulator !== true;
         this.jointSelect.innerHTML = "";
         const joints = m.action_names.filter((a) => !a.startsWith("base_"));
@@ -303,9 +322,13 @@ export class LivePage {
       case "event":
         this.event(m);
         break;
-      case "error":
+      case "error": {
         this.error(m.message);
+        // A refused switch leaves the running model selected.
+        const current = this.models.find((e) => e.current);
+        if (current) this.modelSelect.value = current.name;
         break;
+      }
     }
   }
 
@@ -413,6 +436,7 @@ export class LivePage {
     }
     for (const b of this.controls.querySelectorAll<HTMLButtonElement>("#next, #pause")) b.disabled = !you || !active;
     (this.controls.querySelector("#start") as HTMLButtonElement).disabled = !you || !!active;
+    this.modelSelect.disabled = !you || !!active || this.models.length < 2;
     (this.controls.querySelector("#release") as HTMLButtonElement).disabled = !you || run?.state !== "finished";
     for (const b of this.stageButtons.values()) {
       b.disabled = !you || !active;

@@ -1,5 +1,5 @@
 import { describe, expect, it } from "vitest";
-import { ProtocolError, decodeCamera, describeCameraImage, describeLocomotion, episodeChoice, parseSequence, parseServerMessage } from "./protocol";
+import { ProtocolError, decodeCamera, describeCameraImage, describeLocomotion, describeModel, episodeChoice, parseSequence, parseServerMessage } from "./protocol";
 
 function cameraFrame(kind: number, id: number, t: number, jpeg: number[]): ArrayBuffer {
   const buf = new ArrayBuffer(16 + jpeg.length);
@@ -89,6 +89,21 @@ describe("describeCameraImage", () => {
     expect(describeCameraImage({ ...base, camera_size: [640, 480], camera_source_size: [640, 480] })).toBe("640×480");
     expect(describeCameraImage({ ...base, camera_size: [1280, 480], camera_source_size: [2560, 480] })).toBe("1280×480 of 2560×480");
     expect(describeCameraImage({ ...base, camera_size: null })).toBe("—");
+  });
+});
+
+describe("describeModel", () => {
+  it("says whether a model takes the stage, its chunk, image and source, or why it cannot be used", () => {
+    const base = { name: "m", path: "m.onnx", current: false, chunk_size: 100, image: "60x80", history: 1, views: ["head"] };
+    expect(describeModel({ ...base, num_stages: 5, stage_names: ["S1", "S2", "S3", "S4", "S5"], source: "stageact-console" })).toBe(
+      "takes the stage (5: S1 S2 S3 S4 S5) · chunk 100 · image 60x80 · stageact-console",
+    );
+    expect(describeModel({ ...base, num_stages: 0, views: ["head_left", "head_right"], history: 2 })).toBe(
+      "no stage input (a baseline) · chunk 100 · image 60x80 × 2 views (head_left, head_right) · history 2",
+    );
+    expect(describeModel({ ...base, error: "input `qpos`: expected f32 [1, 29], found [1, 28]" })).toBe(
+      "cannot be used: input `qpos`: expected f32 [1, 29], found [1, 28]",
+    );
   });
 });
 

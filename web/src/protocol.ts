@@ -21,7 +21,34 @@ export interface Hello {
   stage_names: string[];
   /** The names of `tick.q` (body joints in slot order). */
   joint_names: string[];
+  /** The models the operator may switch to (`select_model`), the running one `current`. */
+  models?: ModelEntry[];
   [k: string]: unknown;
+}
+
+/** One model on offer: its contract's summary, or why it cannot be used. */
+export interface ModelEntry {
+  name: string;
+  path: string;
+  current: boolean;
+  error?: string;
+  num_stages?: number;
+  stage_names?: string[];
+  chunk_size?: number;
+  history?: number;
+  image?: string;
+  views?: string[];
+  control_hz?: number;
+  source?: string | null;
+}
+
+/** One line about a model for the start form: stages, chunk, image, source (or its error). */
+export function describeModel(m: ModelEntry): string {
+  if (m.error) return `cannot be used: ${m.error}`;
+  const stages = m.num_stages ? `takes the stage (${m.num_stages}: ${(m.stage_names ?? []).join(" ")})` : "no stage input (a baseline)";
+  const views = m.views && m.views.length > 1 ? ` × ${m.views.length} views (${m.views.join(", ")})` : "";
+  const history = m.history && m.history > 1 ? ` · history ${m.history}` : "";
+  return `${stages} · chunk ${m.chunk_size} · image ${m.image}${views}${history}${m.source ? ` · ${m.source}` : ""}`;
 }
 
 export interface RunEnd {
@@ -194,7 +221,8 @@ export type ClientMessage =
       /** Simulator only: the door (default: the one the server was started with). */
       door?: "latched" | "no_latch";
     }
-  | { type: "mark_outcome"; success: boolean; failed_stage: Stage | null; note: string };
+  | { type: "mark_outcome"; success: boolean; failed_stage: Stage | null; note: string }
+  | { type: "select_model"; name: string };
 
 /** Parses "S1, S4 S5" into stages; throws naming the bad entry. */
 export function parseSequence(text: string): Stage[] {

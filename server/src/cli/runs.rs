@@ -283,6 +283,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
             epoch,
             epoch_unix,
             t: epoch.elapsed().as_secs_f64(),
+            model: None,
         }))
     };
     let record = |run: u64, n: u64| {

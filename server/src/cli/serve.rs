@@ -23,13 +23,13 @@ use crate::control::{self, BoxedSimHooks, LoopConfig};
 use crate::http::{self, AppState, ServerStats, auth};
 use crate::record::metrics::Reference;
 use crate::record::recorder::{Recorder, RecorderConfig};
-use crate::record::store::{ModelInfo, RunStore};
+use crate::record::store::RunStore;
 
 /// The bundled model, compiled into the binary so `stageact serve` works from anywhere: the
 /// StageACT trained on the simulator's expert (`policy/models/stageact_door.onnx`). The
 /// simulator's default; a real robot gets its own `--model` (this one has only seen the
 /// simulator's door).
-pub const BUNDLED_MODEL: &[u8] = include_bytes!("../../../policy/models/stageact_door.onnx");
+pub const BUNDLED_MODEL: &[u8] = crate::catalog::STAGEACT_DOOR;
 /// The name it goes by.
 pub const BUNDLED_MODEL_NAME: &str = "bundled:stageact_door.onnx";
 
@@ -89,9 +89,13 @@ pub struct ServeArgs {
     /// it, a frame wider than a binocular head is refused.
     #[arg(long, value_name = "N")]
     pub head_columns: Option<usize>,
-    /// The StageACT ONNX model (default: the bundled reference model).
+    /// The StageACT ONNX model to start with (default: the shipped stageact_door).
     #[arg(long, value_name = "FILE")]
     pub model: Option<PathBuf>,
+    /// More models the operator may switch to from the page while no run is in progress (every
+    /// `*.onnx` file here), besides the shipped stageact_door and act_door.
+    #[arg(long, value_name = "DIR")]
+    pub model_dir: Option<PathBuf>,
     /// Address for the web console. A non-loopback address requires --token.
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8080")]
     pub bind: SocketAddr,
@@ -258,7 +262,18 @@ impl Console {
             None => auth::generate_token().map_err(anyhow::Error::msg)?,
         };
 
-        let (policy, model_path, model_hash) = load_model(args.model.as_deref())?;
+        let catalog = crate::catalog::Catalog::new(args.model.as_deref(), args.model_dir.as_deref())?;
+        let first = match &args.model {
+            Some(m) => catalog.entries().iter().find(|e| e.path == m.display().to_string()).map(|e| e.name.clone()),
+            None => None,
+        };
+        let crate::catalog::Loaded { policy, info: model_info, name: model_name } = catalog
+            .load(first.as_deref().unwrap_or(crate::catalog::SHIPPED[0].0))
+            .with_context(|| match &args.model {
+                Some(m) => format!("--model {}", m.display()),
+                None => "the shipped model".to_owned(),
+            })?;
+        let model_path = model_info.path.clone();
         let contract = policy.contract().clone();
 
         // Recording: open the store first, so runs a crash left behind are recovered before any
@@ -280,18 +295,6 @@ impl Console {
                 contract.state_names.len()
             );
         }
-        let model_info = ModelInfo {
-            name: std::path::Path::new(&model_path)
-                .file_stem()
-                .map_or_else(|| model_path.clone(), |s| s.to_string_lossy().trim_start_matches("bundled:").to_owned()),
-            path: model_path.clone(),
-            sha256: model_hash,
-            control_hz: contract.control_hz,
-            chunk_size: contract.chunk_size,
-            stage_names: contract.stage_names.clone(),
-            state_names: contract.state_names.clone(),
-            action_names: contract.action_names.clone(),
-        };
 
         let keys = Keys::new(args.zenoh.scope.as_deref())?;
         let mut sessions = Vec::new();
@@ -361,6 +364,7 @@ impl Console {
             safety,
             recorder: recorder.sender(),
             first_run_id: store.next_id()?,
+            model_name: Some(model_name),
             ..LoopConfig::for_contract(&contract)
         };
         let handle = control::start(cfg, policy, Arc::clone(&robot), Some(Arc::clone(camera.feed())), hooks)
@@ -379,8 +383,8 @@ impl Console {
         let addr = listener.local_addr()?;
         let state = Arc::new(AppState {
             control: handle,
-            contract,
-            model_path,
+            catalog: Arc::new(catalog),
+            model_loading: std::sync::atomic::AtomicBool::new(false),
             token: token.clone(),
             camera: runtime.block_on(async { http::forward_camera(feed) }),
             stats: ServerStats::default(),
@@ -584,7 +588,7 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
         );
     }
     println!("  robot:  {}", console.state().robot);
-    println!("  model:  {}", console.state().model_path);
+    println!("  model:  {}", console.state().control.outputs().model().path);
     println!("  runs:   {}", console.runs().dir().display());
     for line in console.recovered() {
         println!("  recovered {line}");

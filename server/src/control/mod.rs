@@ -110,6 +110,8 @@ pub struct LoopConfig {
     pub recorder: Option<RecorderTx>,
     /// The first run's id (the recorder continues after the runs on disk).
     pub first_run_id: u64,
+    /// The model's name as the server lists it (default: its file's stem).
+    pub model_name: Option<String>,
 }
 
 impl LoopConfig {
@@ -127,6 +129,7 @@ impl LoopConfig {
             queue: 256,
             recorder: None,
             first_run_id: 1,
+            model_name: None,
         }
     }
 }
@@ -147,6 +150,31 @@ pub enum Input {
     },
     /// A client went away (its lease, if any, is released).
     Disconnected(ClientId),
+    /// `select_model` with the model already loaded (loading takes longer than a tick, so the
+    /// server does it first): swapped in if `client` holds the lease and no run is in progress.
+    SwapModel {
+        /// Who asked.
+        client: ClientId,
+        /// Their display name.
+        name: String,
+        /// The model, loaded.
+        model: Box<crate::catalog::Loaded>,
+        /// Where to say whether it was swapped in.
+        reply: Option<oneshot::Sender<Result<(), String>>>,
+    },
+}
+
+/// The model the loop runs now, as the server describes it (`hello`, `/api/model`).
+#[derive(Debug, Clone)]
+pub struct CurrentModel {
+    /// Its catalogue name.
+    pub name: String,
+    /// Where it came from (`bundled:…` or a path).
+    pub path: String,
+    /// Its contract.
+    pub contract: Contract,
+    /// Counts the switches (0: the model the console started with).
+    pub version: u64,
 }
 
 /// Per-tick telemetry (`type: "tick"`). `Copy`, so broadcasting it never allocates.
@@ -368,6 +396,15 @@ pub struct Outputs {
     pub epoch: Instant,
     /// The same moment on the wall clock, seconds since the Unix epoch.
     pub epoch_unix: f64,
+    /// The model the loop runs (replaced on `select_model`).
+    pub model: Mutex<Arc<CurrentModel>>,
+}
+
+impl Outputs {
+    /// The model the loop runs now.
+    pub fn model(&self) -> Arc<CurrentModel> {
+        Arc::clone(&lock(&self.model))
+    }
 }
 
 /// The handle the server holds.
@@ -489,6 +526,9 @@ struct Loop {
     /// Run starts, ends and marks the recorder's full queue refused, retried in order each tick
     /// (empty, and never allocating, unless the queue was full).
     pending: std::collections::VecDeque<Record>,
+    /// After a `select_model`: what the recorder writes about the model (until then, the one in
+    /// its configuration).
+    model_info: Option<crate::record::store::ModelInfo>,
 }
 
 /// The oldest `rt/sportmodestate` (published at about 10 Hz) a run starts or goes on with.
@@ -625,6 +665,17 @@ fn build(
     let map = ActionMap::new(&contract).map_err(|e| format!("model {}: {e}", policy.path().display()))?;
     let scheduler =
         ActionScheduler::new(cfg.scheduler, contract.chunk_size, contract.action_dim).map_err(|e| e.to_string())?;
+    let current = CurrentModel {
+        name: cfg.model_name.clone().unwrap_or_else(|| {
+            policy
+                .path()
+                .file_stem()
+                .map_or_else(String::new, |s| s.to_string_lossy().trim_start_matches("bundled:").to_owned())
+        }),
+        path: policy.path().display().to_string(),
+        contract: contract.clone(),
+        version: 0,
+    };
     let inference = Inference::start(policy).map_err(|e| format!("starting the inference thread: {e}"))?;
     let (tx, rx) = std::sync::mpsc::sync_channel(cfg.queue);
     let outputs = Arc::new(Outputs {
@@ -641,6 +692,7 @@ fn build(
         inputs_dropped: AtomicU64::new(0),
         epoch: Instant::now(),
         epoch_unix: crate::record::store::unix_now(),
+        model: Mutex::new(Arc::new(current)),
     });
     let first_run_id = cfg.first_run_id.max(1);
     let l = Loop {
@@ -674,6 +726,7 @@ fn build(
         work_sorted: Box::new([0.0; WORK_WINDOW]),
         work_cpu: Box::new([0.0; WORK_WINDOW]),
         pending: std::collections::VecDeque::new(),
+        model_info: None,
     };
     Ok((l, tx, outputs))
 }
@@ -1213,7 +1266,82 @@ impl Loop {
                     let _ = reply.send(result);
                 }
             }
+            Input::SwapModel { client, name, model, reply } => {
+                let result = self.swap_model(now, client, &name, *model);
+                if let Some(reply) = reply {
+                    let _ = reply.send(result);
+                }
+            }
         }
+    }
+
+    /// Switches to `model` (already loaded) if `client` holds the lease, no run is in progress and
+    /// the model fits this loop (its rate, its action layout, the simulator's camera). The old
+    /// inference thread is stopped and a new one started; the buffers sized by the contract are
+    /// made again (once, here, never in a tick).
+    fn swap_model(
+        &mut self,
+        now: Instant,
+        client: ClientId,
+        who: &str,
+        model: crate::catalog::Loaded,
+    ) -> Result<(), String> {
+        let holds = self.holder.as_ref().is_some_and(|h| h.0 == client);
+        if !holds {
+            return Err(match &self.holder {
+                Some((_, h)) => format!("select_model: {h} holds control; send take_control first"),
+                None => "select_model: acquire control first (acquire_control)".into(),
+            });
+        }
+        if let Some(r) = self.run.as_ref().filter(|r| r.state.in_progress()) {
+            return Err(format!("select_model: run {} is {:?}; switch models when it has finished", r.id, r.state));
+        }
+        let crate::catalog::Loaded { name, policy, info } = model;
+        let contract = policy.contract().clone();
+        if (contract.control_hz - self.cfg.hz).abs() > 1e-6 {
+            return Err(format!(
+                "select_model {name}: trained at {} Hz, and this loop runs at {} Hz",
+                contract.control_hz, self.cfg.hz
+            ));
+        }
+        if contract.action_dim > MAX_ACTION {
+            return Err(format!(
+                "select_model {name}: action_dim {}: at most {MAX_ACTION} supported",
+                contract.action_dim
+            ));
+        }
+        if self.sim.is_some()
+            && let Some(why) = crate::camera::simulator_refusal(&contract.image.views)
+        {
+            return Err(format!("select_model {name}: {why}"));
+        }
+        let map = ActionMap::new(&contract).map_err(|e| format!("select_model {name}: {e}"))?;
+        let scheduler = ActionScheduler::new(
+            LoopConfig::for_contract(&contract).scheduler,
+            contract.chunk_size,
+            contract.action_dim,
+        )
+        .map_err(|e| format!("select_model {name}: {e}"))?;
+        let path = policy.path().display().to_string();
+        let inference = Inference::start(policy).map_err(|e| format!("select_model {name}: {e}"))?;
+        // The old thread finishes what it is computing (if anything) and stops.
+        self.inference = inference;
+        self.map = map;
+        self.scheduler = scheduler;
+        self.qpos = vec![0.0; contract.state_dim];
+        self.stage_vec = vec![0.0; contract.num_stages];
+        let version = self.outputs.model().version + 1;
+        *lock(&self.outputs.model) =
+            Arc::new(CurrentModel { name: name.clone(), path, contract: contract.clone(), version });
+        self.contract = contract;
+        self.model_info = Some(info);
+        let stages = if self.contract.num_stages > 0 {
+            format!("takes the stage ({} stages)", self.contract.num_stages)
+        } else {
+            "a baseline without a stage input".to_owned()
+        };
+        self.event(now, EventKind::ModelChanged, None, &format!("operator:{who}"), format!("model {name}: {stages}"));
+        Ok(())
     }
 
     fn message(&mut self, now: Instant, client: ClientId, name: &str, msg: ClientMessage) -> Result<(), String> {
@@ -1351,6 +1479,7 @@ impl Loop {
                         epoch: self.outputs.epoch,
                         epoch_unix: self.outputs.epoch_unix,
                         t,
+                        model: self.model_info.clone(),
                     })));
                 }
                 self.event(now, EventKind::RunStarted, None, &by, detail);
@@ -1413,6 +1542,14 @@ impl Loop {
                 }
                 Ok(())
             }
+            // The server asks first whether a switch is allowed now (the lease was checked
+            // above), then loads the model and hands it over as `Input::SwapModel`.
+            ClientMessage::SelectModel { .. } => match self.run.as_ref().filter(|r| r.state.in_progress()) {
+                Some(r) => {
+                    Err(format!("select_model: run {} is {:?}; switch models when it has finished", r.id, r.state))
+                }
+                None => Ok(()),
+            },
             ClientMessage::Release => {
                 let Some(run) = self.run.as_mut() else { return Err("release: no run".into()) };
                 if run.state != RunState::Finished {

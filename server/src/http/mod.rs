@@ -34,7 +34,6 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, patch, post};
 use bytes::Bytes;
 use serde_json::json;
-use stageact_policy::Contract;
 use tokio::sync::{oneshot, watch};
 
 use crate::camera::CameraFeed;
@@ -65,10 +64,11 @@ pub struct ServerStats {
 pub struct AppState {
     /// The control loop.
     pub control: ControlHandle,
-    /// The model's contract (for `hello` and `/api/model`).
-    pub contract: Contract,
-    /// Where the model came from.
-    pub model_path: String,
+    /// Whether a `select_model` is loading a model now (one at a time).
+    pub model_loading: std::sync::atomic::AtomicBool,
+    /// The models an operator may switch to (`hello.models`, `select_model`); the one running is
+    /// the control loop's ([`crate::control::Outputs::model`]).
+    pub catalog: Arc<crate::catalog::Catalog>,
     /// The access token.
     pub token: String,
     /// The newest camera frame as a ready binary message.
@@ -92,7 +92,7 @@ pub struct AppState {
 
 impl std::fmt::Debug for AppState {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("AppState").field("model", &self.model_path).finish_non_exhaustive()
+        f.debug_struct("AppState").field("model", &self.control.outputs().model().path).finish_non_exhaustive()
     }
 }
 
@@ -134,6 +134,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/ws", get(ws::upgrade))
         .route("/api/status", get(api_status))
         .route("/api/model", get(api_model))
+        .route("/api/models", get(api_models))
         .route("/api/commands", post(api_commands))
         .route("/metrics", get(metrics))
         .route("/api/runs", get(runs::list))
@@ -197,7 +198,30 @@ async fn api_status(State(state): State<Arc<AppState>>) -> Json<serde_json::Valu
 }
 
 async fn api_model(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
-    Json(json!({"path": state.model_path, "contract": state.contract}))
+    let m = state.control.outputs().model();
+    Json(json!({"name": m.name, "path": m.path, "contract": m.contract}))
+}
+
+/// The models on offer, each with its contract (or why it cannot be used) and whether it runs now.
+pub fn models_json(state: &AppState) -> serde_json::Value {
+    let current = state.control.outputs().model();
+    let list: Vec<serde_json::Value> = state
+        .catalog
+        .entries()
+        .iter()
+        .map(|e| {
+            let mut v = e.to_json();
+            if let Some(o) = v.as_object_mut() {
+                o.insert("current".into(), json!(e.name == current.name));
+            }
+            v
+        })
+        .collect();
+    json!(list)
+}
+
+async fn api_models(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
+    Json(models_json(&state))
 }
 
 fn error(code: StatusCode, message: &str) -> Response {
@@ -214,28 +238,92 @@ pub fn client_name(headers: &HeaderMap) -> String {
         .to_owned()
 }
 
-/// Hands a message to the loop and waits (up to 1 s) for its answer.
-pub async fn submit(state: &AppState, client: u64, name: &str, msg: ClientMessage) -> Result<(), CommandError> {
+/// Hands a message to the loop and waits (up to 1 s; 30 s for `select_model`, which loads a model
+/// first) for its answer.
+pub async fn submit(state: &Arc<AppState>, client: u64, name: &str, msg: ClientMessage) -> Result<(), CommandError> {
     if msg == ClientMessage::Abort {
         return state.control.abort(client, name);
     }
-    answer(enqueue(state, client, name, msg)?).await
+    let slow = matches!(msg, ClientMessage::SelectModel { .. });
+    let rx = enqueue(state, client, name, msg)?;
+    if slow { answer_within(rx, SELECT_MODEL_TIMEOUT).await } else { answer(rx).await }
 }
+
+/// How long a `select_model` may take: reading, checking and optimising the model, then the loop's
+/// answer.
+pub const SELECT_MODEL_TIMEOUT: Duration = Duration::from_secs(30);
 
 /// The control loop's answer to a message, once it has one.
 pub type Answer = oneshot::Receiver<Result<(), String>>;
 
 /// Hands `msg` to the control loop without waiting for its answer (an error only when the loop's
 /// queue is full or the loop has stopped): what a reader that must keep reading uses.
-pub fn enqueue(state: &AppState, client: u64, name: &str, msg: ClientMessage) -> Result<Answer, CommandError> {
+pub fn enqueue(state: &Arc<AppState>, client: u64, name: &str, msg: ClientMessage) -> Result<Answer, CommandError> {
     let (tx, rx) = oneshot::channel();
+    if let ClientMessage::SelectModel { name: model } = msg {
+        select_model(state, client, name, model, tx)?;
+        return Ok(rx);
+    }
     state.control.send(Input::Message { client, name: name.to_owned(), msg, reply: Some(tx) })?;
     Ok(rx)
 }
 
+/// `select_model`: a model not on offer is refused at once; otherwise the loop is asked first
+/// whether a switch is allowed now (the lease holder, no run in progress), then the model is
+/// loaded on a blocking thread (hundreds of milliseconds: more than a tick; one load at a time)
+/// and handed to the loop, which swaps it in or says why not on `reply`.
+fn select_model(
+    state: &Arc<AppState>,
+    client: u64,
+    who: &str,
+    model: String,
+    reply: oneshot::Sender<Result<(), String>>,
+) -> Result<(), CommandError> {
+    state.catalog.entry(&model).map_err(|e| CommandError::Refused(format!("select_model: {e}")))?;
+    let (check, allowed) = oneshot::channel();
+    let msg = ClientMessage::SelectModel { name: model.clone() };
+    state.control.send(Input::Message { client, name: who.to_owned(), msg, reply: Some(check) })?;
+    let state = Arc::clone(state);
+    let who = who.to_owned();
+    tokio::spawn(async move {
+        if let Err(e) = answer(allowed).await {
+            let _ = reply.send(Err(e.to_string()));
+            return;
+        }
+        if state.model_loading.swap(true, Ordering::AcqRel) {
+            let _ = reply.send(Err("select_model: another model is being loaded; try again when it is in".into()));
+            return;
+        }
+        let catalog = Arc::clone(&state.catalog);
+        let loaded = tokio::task::spawn_blocking(move || catalog.load(&model)).await;
+        state.model_loading.store(false, Ordering::Release);
+        match loaded {
+            Ok(Ok(m)) => {
+                // A refused send drops the input and its `reply`: the client hears the loop stopped.
+                let input = Input::SwapModel { client, name: who, model: Box::new(m), reply: Some(reply) };
+                if let Err(e) = state.control.send(input) {
+                    tracing::warn!("select_model: the loop did not take the model: {e}");
+                }
+            }
+            Ok(Err(e)) => {
+                let _ = reply.send(Err(format!("select_model: {e:#}")));
+            }
+            Err(e) => {
+                let _ = reply.send(Err(format!("select_model: loading failed: {e}")));
+            }
+        }
+    });
+    Ok(())
+}
+
 /// Waits (1 s at most) for the answer of an [`enqueue`]d message.
 pub async fn answer(rx: Answer) -> Result<(), CommandError> {
-    match tokio::time::timeout(Duration::from_secs(1), rx).await {
+    answer_within(rx, Duration::from_secs(1)).await
+}
+
+/// Waits up to `limit` for the answer of an [`enqueue`]d message.
+pub async fn answer_within(rx: Answer, limit: Duration) -> Result<(), CommandError> {
+    match tokio::time::timeout(limit, rx).await {
         Ok(Ok(r)) => r.map_err(CommandError::Refused),
         Ok(Err(_)) => Err(CommandError::Stopped),
         Err(_) => Err(CommandError::Timeout),

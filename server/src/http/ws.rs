@@ -1,6 +1,6 @@
 //! Two tasks per WebSocket client, one reading and one writing, so that a client whose downlink is
 //! full (the server's sends to it wait) is still heard at once. The writer sends `hello`, then
-//! `status` at 5 Hz, every `tick` and `event`, and camera frames as binary messages (latest wins:
+//! `status` at 5 Hz (a new `hello` in its place after the model changed), every `tick` and `event`, and camera frames as binary messages (latest wins:
 //! a frame replaced before this client could take it is skipped and counted). The reader takes
 //! client messages, refusing malformed, oversized or too frequent ones with an `error` reply
 //! (queued for the writer) while the connection stays up. Abort is never
@@ -127,7 +127,7 @@ async fn forward_answers(
 /// answer forwarder in order.
 async fn read_messages(
     mut rx: futures_util::stream::SplitStream<WebSocket>,
-    state: &AppState,
+    state: &Arc<AppState>,
     id: u64,
     name: &str,
     pending: tokio::sync::mpsc::Sender<Pending>,
@@ -188,32 +188,9 @@ async fn write_messages(
     camera.mark_unchanged();
     let mut status_every = tokio::time::interval(Duration::from_millis(200));
     status_every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let c = &state.contract;
-    let holder = status(&outputs).holder;
-    let hello = json!({
-        "type": "hello",
-        "server": {"name": "stageact", "version": env!("CARGO_PKG_VERSION")},
-        "client_id": id,
-        "name": name,
-        "role": if holder.as_ref().is_some_and(|h| h.0 == id) { "controller" } else { "viewer" },
-        "robot": state.robot,
-        "simulator": state.simulator,
-        "model": {
-            "path": state.model_path,
-            "chunk_size": c.chunk_size,
-            "state_dim": c.state_dim,
-            "action_dim": c.action_dim,
-            "num_stages": c.num_stages,
-            "control_hz": c.control_hz,
-            "image": {"height": c.image.height, "width": c.image.width},
-        },
-        "state_names": c.state_names,
-        // The names of `tick.q` (the 29 body joints in slot order).
-        "joint_names": crate::robot::joints::BODY.iter().map(|j| j.name).collect::<Vec<_>>(),
-        "action_names": c.action_names,
-        "stage_names": if c.stage_names.is_empty() { Stage::ALL.iter().map(|s| s.name().to_owned()).collect() } else { c.stage_names.clone() },
-    });
-    if tx.send(text(&hello)).await.is_err() {
+    let hello_for = |model: &crate::control::CurrentModel| hello(&state, &outputs, model, id, &name);
+    let mut model = outputs.model();
+    if tx.send(text(&hello_for(&model))).await.is_err() {
         return;
     }
     let mut last_frame_version = 0u64;
@@ -256,10 +233,56 @@ async fn write_messages(
                 last_frame_version = version;
                 Message::Binary(bytes)
             }
-            _ = status_every.tick() => text(&status_json(&state, &status(&outputs), Some(id))),
+            _ = status_every.tick() => {
+                // After a `select_model`, a new `hello` (the model, its names) before the status.
+                let now = outputs.model();
+                if now.version == model.version {
+                    text(&status_json(&state, &status(&outputs), Some(id)))
+                } else {
+                    model = now;
+                    text(&hello_for(&model))
+                }
+            }
         };
         if tx.send(msg).await.is_err() {
             return;
         }
     }
+}
+
+/// The `hello` a client gets on connecting, and again whenever the model changes.
+fn hello(
+    state: &AppState,
+    outputs: &crate::control::Outputs,
+    model: &crate::control::CurrentModel,
+    id: u64,
+    name: &str,
+) -> serde_json::Value {
+    let c = &model.contract;
+    let holder = status(outputs).holder;
+    json!({
+        "type": "hello",
+        "server": {"name": "stageact", "version": env!("CARGO_PKG_VERSION")},
+        "client_id": id,
+        "name": name,
+        "role": if holder.as_ref().is_some_and(|h| h.0 == id) { "controller" } else { "viewer" },
+        "robot": state.robot,
+        "simulator": state.simulator,
+        "model": {
+            "name": model.name,
+            "path": model.path,
+            "chunk_size": c.chunk_size,
+            "state_dim": c.state_dim,
+            "action_dim": c.action_dim,
+            "num_stages": c.num_stages,
+            "control_hz": c.control_hz,
+            "image": {"height": c.image.height, "width": c.image.width},
+        },
+        "state_names": c.state_names,
+        // The names of `tick.q` (the 29 body joints in slot order).
+        "joint_names": crate::robot::joints::BODY.iter().map(|j| j.name).collect::<Vec<_>>(),
+        "action_names": c.action_names,
+        "stage_names": if c.stage_names.is_empty() { Stage::ALL.iter().map(|s| s.name().to_owned()).collect() } else { c.stage_names.clone() },
+        "models": super::models_json(state),
+    })
 }

@@ -85,6 +85,9 @@ pub struct RunStart {
     pub epoch_unix: f64,
     /// When the run started, seconds since `epoch` (the loop's clock, virtual in lockstep).
     pub t: f64,
+    /// The model, when the operator has switched from the one in the recorder's configuration
+    /// (kept for the runs after).
+    pub model: Option<ModelInfo>,
 }
 
 /// One tick as recorded: the telemetry tick plus what only the recording keeps.
@@ -642,6 +645,9 @@ impl Worker {
     fn begin(&mut self, s: RunStart) {
         if self.open.is_some() {
             self.close(None, None, None, Some("a new run started before this one closed"));
+        }
+        if let Some(m) = s.model {
+            self.cfg.model = m;
         }
         let started_unix = s.epoch_unix + s.t;
         let dir = self.cfg.store.run_dir(s.id);
