@@ -71,6 +71,8 @@ fn seeded_episodes_replay_identically_and_report_the_paper_s_counts() {
     assert_eq!(a["success_rate"].as_f64().unwrap(), successes as f64 / 2.0);
     assert_eq!(a["table_one"]["rows"][0]["successes"].as_u64().unwrap(), successes as u64);
     assert_eq!(a["table_one"]["rows"][0]["runs"], 2);
+    assert_eq!(a["cells"][0]["successes"].as_u64().unwrap(), successes as u64, "the cell's count: {}", a["cells"]);
+    assert_eq!(a["cells"][0]["episodes"], 2);
     for (i, (ok, entered)) in counts_from_results(&a).into_iter().enumerate() {
         let cell = &a["table_two"]["rows"][0]["stages"][i];
         assert_eq!(

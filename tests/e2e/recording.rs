@@ -128,7 +128,19 @@ fn a_simulator_run_is_recorded_to_mcap_and_reads_back_in_rust_python_and_the_rev
     let counts = s["recording"]["messages"].as_object().unwrap();
     let ours: std::collections::BTreeSet<&String> = counts.keys().collect();
     let theirs: std::collections::BTreeSet<&String> = py["channels"].as_object().unwrap().keys().collect();
-    assert!(ours.len() >= 6, "the summary names every topic: {ours:?}");
+    // Every topic the README documents, spelt out here (not taken from the recorder's constants):
+    // a topic the recorder drops or renames fails this.
+    let documented = [
+        "/camera/head",
+        "/command/velocity",
+        "/loop/timing",
+        "/policy/action",
+        "/policy/chunk",
+        "/robot/joint_state",
+        "/run/events",
+        "/run/stage",
+    ];
+    assert_eq!(ours.iter().map(|t| t.as_str()).collect::<Vec<_>>(), documented, "the topics the summary counts");
     assert_eq!(ours, theirs, "the topics the summary counts and the ones the Python reader finds");
     for (topic, n) in counts {
         assert_eq!(&py["channels"][topic]["count"], n, "{topic}: python {py}");
