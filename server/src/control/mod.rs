@@ -209,8 +209,8 @@ pub struct Tick {
 impl Serialize for Tick {
     fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
         use serde::ser::SerializeStruct;
-        let mut m = s.serialize_struct("Tick", 11)?;
-        m.serialize_field("type", "tick")?;
+        // The `"type": "tick"` tag is added by `http::messages::ServerMessage`.
+        let mut m = s.serialize_struct("Tick", 10)?;
         m.serialize_field("tick", &self.tick)?;
         m.serialize_field("t", &self.t)?;
         m.serialize_field("run", &self.run)?;

@@ -5,6 +5,7 @@
 //! | module | owns |
 //! | --- | --- |
 //! | [`auth`] | the access token (header, `?token=`, or the cookie the page gets), constant-time comparison, the cross-site and Origin checks |
+//! | [`messages`] | [`messages::ServerMessage`]: every text message the server sends, typed (and the page's fixture of them) |
 //! | [`guard`] | the `Host` check against DNS rebinding, the Content-Security-Policy and the other security headers |
 //! | [`runs`] | run review: list with filters, one run, series, the frame at a time, MCAP download, edits, Tables I/II |
 //! | [`tls`] | the certificate and key for HTTPS (PEM files), loaded into a rustls server configuration |
@@ -17,6 +18,7 @@
 
 pub mod auth;
 pub mod guard;
+pub mod messages;
 pub mod runs;
 pub mod tls;
 pub mod ui;
@@ -176,25 +178,24 @@ pub async fn serve_on(
 }
 
 /// The status as JSON, with `you` for `client`.
-pub fn status_json(state: &AppState, status: &Status, client: Option<u64>) -> serde_json::Value {
-    json!({
-        "type": "status",
-        "run": status.run,
-        "control": {
-            "holder": status.holder.as_ref().map(|(id, name)| json!({"id": id, "name": name})),
-            "you": client.is_some() && status.holder.as_ref().map(|h| h.0) == client,
+pub fn status_message<'a>(state: &AppState, status: &'a Status, client: Option<u64>) -> messages::ServerMessage<'a> {
+    messages::ServerMessage::Status(messages::StatusMessage {
+        run: &status.run,
+        control: messages::ControlView {
+            holder: status.holder.as_ref().map(|(id, name)| messages::Holder { id: *id, name: name.clone() }),
+            you: client.is_some() && status.holder.as_ref().map(|h| h.0) == client,
         },
-        "viewers": state.stats.clients.load(Ordering::Relaxed),
-        "loop": status.control_loop,
-        "streams": status.streams,
-        "bridge": status.bridge,
-        "recorder": status.recorder,
+        viewers: state.stats.clients.load(Ordering::Relaxed),
+        control_loop: &status.control_loop,
+        streams: &status.streams,
+        bridge: &status.bridge,
+        recorder: &status.recorder,
     })
 }
 
-async fn api_status(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {
+async fn api_status(State(state): State<Arc<AppState>>) -> Response {
     let s = status(state.control.outputs());
-    Json(status_json(&state, &s, None))
+    ([(header::CONTENT_TYPE, "application/json")], status_message(&state, &s, None).to_text()).into_response()
 }
 
 async fn api_model(State(state): State<Arc<AppState>>) -> Json<serde_json::Value> {

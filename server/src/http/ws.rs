@@ -18,11 +18,11 @@ use axum::extract::{Query, State};
 use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use futures_util::{SinkExt, StreamExt};
-use serde_json::json;
 use tokio::sync::broadcast::error::RecvError;
 
 use super::auth::origin_allowed;
-use super::{Answer, AppState, answer, enqueue, status_json};
+use super::messages::{self, ServerMessage};
+use super::{Answer, AppState, answer, enqueue, status_message};
 use crate::control::{Input, status};
 use crate::protocol::ClientMessage;
 use crate::stage::Stage;
@@ -61,8 +61,8 @@ pub async fn upgrade(
         .on_upgrade(move |socket| client(socket, state, id, name))
 }
 
-fn text(v: &serde_json::Value) -> Message {
-    Message::Text(Utf8Bytes::from(v.to_string()))
+fn text(s: String) -> Message {
+    Message::Text(Utf8Bytes::from(s))
 }
 
 async fn client(socket: WebSocket, state: Arc<AppState>, id: u64, name: String) {
@@ -115,7 +115,7 @@ async fn forward_answers(
         };
         if let Some(message) = refused {
             state.stats.refused_inputs.fetch_add(1, Ordering::Relaxed);
-            if replies.try_send(text(&json!({"type": "error", "message": message}))).is_err() {
+            if replies.try_send(text(ServerMessage::Error { message: &message }.to_text())).is_err() {
                 state.stats.lagged_messages.fetch_add(1, Ordering::Relaxed);
             }
         }
@@ -190,7 +190,7 @@ async fn write_messages(
     status_every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let hello_for = |model: &crate::control::CurrentModel| hello(&state, &outputs, model, id, &name);
     let mut model = outputs.model();
-    if tx.send(text(&hello_for(&model))).await.is_err() {
+    if tx.send(text(hello_for(&model))).await.is_err() {
         return;
     }
     let mut last_frame_version = 0u64;
@@ -201,10 +201,7 @@ async fn write_messages(
                 None => return,
             },
             t = ticks.recv() => match t {
-                Ok(t) => match serde_json::to_string(&t) {
-                    Ok(s) => Message::Text(Utf8Bytes::from(s)),
-                    Err(_) => continue,
-                },
+                Ok(t) => text(ServerMessage::Tick(&t).to_text()),
                 Err(RecvError::Lagged(n)) => {
                     state.stats.lagged_messages.fetch_add(n, Ordering::Relaxed);
                     continue;
@@ -212,11 +209,7 @@ async fn write_messages(
                 Err(RecvError::Closed) => return,
             },
             e = events.recv() => match e {
-                Ok(e) => {
-                    let mut v = serde_json::to_value(&e).unwrap_or_default();
-                    if let Some(o) = v.as_object_mut() { o.insert("type".into(), "event".into()); }
-                    text(&v)
-                }
+                Ok(e) => text(ServerMessage::Event(&e).to_text()),
                 Err(RecvError::Lagged(n)) => {
                     state.stats.lagged_messages.fetch_add(n, Ordering::Relaxed);
                     continue;
@@ -237,10 +230,10 @@ async fn write_messages(
                 // After a `select_model`, a new `hello` (the model, its names) before the status.
                 let now = outputs.model();
                 if now.version == model.version {
-                    text(&status_json(&state, &status(&outputs), Some(id)))
+                    text(status_message(&state, &status(&outputs), Some(id)).to_text())
                 } else {
                     model = now;
-                    text(&hello_for(&model))
+                    text(hello_for(&model))
                 }
             }
         };
@@ -257,32 +250,40 @@ fn hello(
     model: &crate::control::CurrentModel,
     id: u64,
     name: &str,
-) -> serde_json::Value {
+) -> String {
     let c = &model.contract;
     let holder = status(outputs).holder;
-    json!({
-        "type": "hello",
-        "server": {"name": "stageact", "version": env!("CARGO_PKG_VERSION")},
-        "client_id": id,
-        "name": name,
-        "role": if holder.as_ref().is_some_and(|h| h.0 == id) { "controller" } else { "viewer" },
-        "robot": state.robot,
-        "simulator": state.simulator,
-        "model": {
-            "name": model.name,
-            "path": model.path,
-            "chunk_size": c.chunk_size,
-            "state_dim": c.state_dim,
-            "action_dim": c.action_dim,
-            "num_stages": c.num_stages,
-            "control_hz": c.control_hz,
-            "image": {"height": c.image.height, "width": c.image.width},
+    let stage_names = if c.stage_names.is_empty() {
+        Stage::ALL.iter().map(|s| s.name().to_owned()).collect()
+    } else {
+        c.stage_names.clone()
+    };
+    let models = match super::models_json(state) {
+        serde_json::Value::Array(list) => list,
+        _ => Vec::new(),
+    };
+    ServerMessage::Hello(Box::new(messages::Hello {
+        server: messages::ServerInfo { name: "stageact", version: env!("CARGO_PKG_VERSION") },
+        client_id: id,
+        name: name.to_owned(),
+        role: if holder.as_ref().is_some_and(|h| h.0 == id) { "controller" } else { "viewer" },
+        robot: state.robot.clone(),
+        simulator: state.simulator,
+        model: messages::HelloModel {
+            name: model.name.clone(),
+            path: model.path.clone(),
+            chunk_size: c.chunk_size,
+            state_dim: c.state_dim,
+            action_dim: c.action_dim,
+            num_stages: c.num_stages,
+            control_hz: c.control_hz,
+            image: messages::ImageSize { height: c.image.height, width: c.image.width },
         },
-        "state_names": c.state_names,
-        // The names of `tick.q` (the 29 body joints in slot order).
-        "joint_names": crate::robot::joints::BODY.iter().map(|j| j.name).collect::<Vec<_>>(),
-        "action_names": c.action_names,
-        "stage_names": if c.stage_names.is_empty() { Stage::ALL.iter().map(|s| s.name().to_owned()).collect() } else { c.stage_names.clone() },
-        "models": super::models_json(state),
-    })
+        state_names: c.state_names.clone(),
+        joint_names: crate::robot::joints::BODY.iter().map(|j| j.name).collect(),
+        action_names: c.action_names.clone(),
+        stage_names,
+        models,
+    }))
+    .to_text()
 }
