@@ -200,13 +200,19 @@ pub fn model_info(contract: &Contract, path: &str, sha256: String) -> ModelInfo 
 fn read(source: &Source, path: &str) -> anyhow::Result<(ModelFile, String)> {
     match source {
         Source::Shipped(bytes) => {
-            Ok((ModelFile::from_bytes(bytes, Path::new(path), &Sidecar::Ignore)?, crate::cli::serve::sha256_hex(bytes)))
+            Ok((ModelFile::from_bytes(bytes, Path::new(path), &Sidecar::Ignore)?, sha256_hex(bytes)))
         }
         Source::File(p) => {
             let bytes = std::fs::read(p).with_context(|| format!("reading model {}", p.display()))?;
-            Ok((ModelFile::from_bytes(&bytes, p, &Sidecar::Auto)?, crate::cli::serve::sha256_hex(&bytes)))
+            Ok((ModelFile::from_bytes(&bytes, p, &Sidecar::Auto)?, sha256_hex(&bytes)))
         }
     }
+}
+
+/// SHA-256 of `bytes`, lowercase hex (what a run summary identifies its model by).
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 
 fn stem(p: &Path) -> String {

@@ -189,11 +189,7 @@ pub fn load_model(model: Option<&std::path::Path>) -> anyhow::Result<(Policy, St
     }
 }
 
-/// SHA-256 of `bytes`, lowercase hex.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    use sha2::Digest;
-    sha2::Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
-}
+pub use crate::catalog::sha256_hex;
 
 fn load_config(path: &std::path::Path) -> anyhow::Result<FileConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading --config {}", path.display()))?;

@@ -41,16 +41,13 @@ use self::safety::{SafetyConfig, SafetyFilter};
 use crate::bridge::{ArmPhase, BridgeStats, Command, Observation, Robot};
 use crate::camera::CameraFeed;
 use crate::protocol::{ClientMessage, Event, EventKind, RunEnd, RunState, StageSourceKind};
+pub use crate::protocol::{MAX_ACTION, Outcome, Tick};
 use crate::record::recorder::{Record, RecorderStatus, RecorderTx, RunStart, TickRecord};
-use crate::robot::joints::BODY_JOINTS;
 use crate::stage::Stage;
 use crate::sync::lock;
 
 /// Client identity, assigned by the server.
 pub type ClientId = u64;
-
-/// The most action dimensions telemetry carries.
-pub const MAX_ACTION: usize = 64;
 
 /// What only the simulator can offer the loop: the stage oracle, the ground truth, and a fresh
 /// episode per run.
@@ -177,54 +174,6 @@ pub struct CurrentModel {
     pub version: u64,
 }
 
-/// Per-tick telemetry (`type: "tick"`). `Copy`, so broadcasting it never allocates.
-#[derive(Debug, Clone, Copy)]
-pub struct Tick {
-    /// Control tick.
-    pub tick: u64,
-    /// Seconds since the server started.
-    pub t: f64,
-    /// The run, if any.
-    pub run: Option<u64>,
-    /// Run state.
-    pub state: RunState,
-    /// Current stage, while a run is active.
-    pub stage: Option<Stage>,
-    /// Measured body joints (slot order).
-    pub q: [f32; BODY_JOINTS],
-    /// The scheduler's action this tick (the model's order), `action_len` values.
-    pub action: [f32; MAX_ACTION],
-    /// How many of `action` are used (0: no action this tick).
-    pub action_len: usize,
-    /// The camera frame (its id) the loop had at this tick: what a policy saw.
-    pub frame: Option<u64>,
-    /// Velocity sent after the safety filter.
-    pub velocity: [f32; 3],
-    /// The last inference's duration, ms.
-    pub inference_ms: f64,
-    /// How late this tick started, ms.
-    pub lateness_ms: f64,
-}
-
-impl Serialize for Tick {
-    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        use serde::ser::SerializeStruct;
-        // The `"type": "tick"` tag is added by `http::messages::ServerMessage`.
-        let mut m = s.serialize_struct("Tick", 10)?;
-        m.serialize_field("tick", &self.tick)?;
-        m.serialize_field("t", &self.t)?;
-        m.serialize_field("run", &self.run)?;
-        m.serialize_field("state", &self.state)?;
-        m.serialize_field("stage", &self.stage)?;
-        m.serialize_field("q", &self.q[..])?;
-        m.serialize_field("action", &self.action[..self.action_len])?;
-        m.serialize_field("velocity", &self.velocity)?;
-        m.serialize_field("inference_ms", &self.inference_ms)?;
-        m.serialize_field("lateness_ms", &self.lateness_ms)?;
-        m.end()
-    }
-}
-
 /// The run part of the status.
 #[derive(Debug, Clone, Serialize)]
 pub struct RunStatus {
@@ -246,19 +195,6 @@ pub struct RunStatus {
     pub episode_seed: Option<u64>,
     /// Simulator only: the ground truth when the run finished (beside the operator's mark).
     pub truth: Option<serde_json::Value>,
-}
-
-/// The operator's mark.
-#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
-pub struct Outcome {
-    /// Success as marked.
-    pub success: bool,
-    /// Failed stage as marked.
-    pub failed_stage: Option<Stage>,
-    /// Note.
-    pub note: String,
-    /// Who marked it.
-    pub by: String,
 }
 
 impl Outcome {

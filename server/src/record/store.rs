@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use super::metrics::RunMetrics;
 use super::read::{self, RunData};
-use crate::control::Outcome;
+use crate::protocol::Outcome;
 use crate::protocol::{Event, RunEnd, StageSourceKind};
 use crate::stage::Stage;
 

@@ -181,6 +181,34 @@ pub fn low_state_crc(state: &LowState) -> u32 {
     crc32_words(&low_state_words(state)[..LOW_STATE_WORDS - 1])
 }
 
+// The CRC methods live here, beside the layout they are computed over, so that the message
+// types (`hg`) do not depend on this module and it alone depends on them.
+impl LowCmd {
+    /// The CRC this command must carry (over the C layout of every other field).
+    pub fn compute_crc(&self) -> u32 {
+        low_cmd_crc(self)
+    }
+
+    /// Sets `crc` from the other fields and returns it.
+    pub fn fill_crc(&mut self) -> u32 {
+        self.crc = self.compute_crc();
+        self.crc
+    }
+}
+
+impl LowState {
+    /// The CRC this state must carry (over the C layout of every other field).
+    pub fn compute_crc(&self) -> u32 {
+        low_state_crc(self)
+    }
+
+    /// Sets `crc` from the other fields and returns it.
+    pub fn fill_crc(&mut self) -> u32 {
+        self.crc = self.compute_crc();
+        self.crc
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

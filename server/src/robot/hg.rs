@@ -9,7 +9,6 @@
 use serde::{Deserialize, Serialize};
 
 use super::cdr::{CdrStruct, DecodeError, Message, Reader, Writer};
-use super::crc;
 
 /// Motor slots in `LowCmd_` / `LowState_`: the 29 body joints and 6 unused slots (slot 29
 /// carries the `rt/arm_sdk` weight in `q`).
@@ -218,17 +217,6 @@ impl Default for LowState {
 }
 
 impl LowCmd {
-    /// The CRC this command must carry (over the C layout of every other field).
-    pub fn compute_crc(&self) -> u32 {
-        crc::low_cmd_crc(self)
-    }
-
-    /// Sets `crc` from the other fields and returns it.
-    pub fn fill_crc(&mut self) -> u32 {
-        self.crc = self.compute_crc();
-        self.crc
-    }
-
     fn write_with_crc(&self, w: &mut Writer<'_>, crc: u32) {
         w.u8(self.mode_pr);
         w.u8(self.mode_machine);
@@ -241,17 +229,6 @@ impl LowCmd {
 }
 
 impl LowState {
-    /// The CRC this state must carry (over the C layout of every other field).
-    pub fn compute_crc(&self) -> u32 {
-        crc::low_state_crc(self)
-    }
-
-    /// Sets `crc` from the other fields and returns it.
-    pub fn fill_crc(&mut self) -> u32 {
-        self.crc = self.compute_crc();
-        self.crc
-    }
-
     fn write_with_crc(&self, w: &mut Writer<'_>, crc: u32) {
         w.u32_array(&self.version);
         w.u8(self.mode_pr);
