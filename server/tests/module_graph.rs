@@ -1,0 +1,83 @@
+//! The server crate's top-level modules depend on one another one way: no module reaches, through
+//! `crate::…` paths, a module that reaches back to it. The layering is the README's module map;
+//! this test reads the sources (test modules left out) and fails on the first cycle, naming it.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+
+fn sources(path: &Path, out: &mut Vec<String>) {
+    if path.is_dir() {
+        for e in std::fs::read_dir(path).unwrap() {
+            sources(&e.unwrap().path(), out);
+        }
+    } else if path.extension().is_some_and(|x| x == "rs") {
+        let text = std::fs::read_to_string(path).unwrap();
+        // Unit tests may use anything; only the shipped code counts.
+        out.push(text.split("#[cfg(test)]\nmod tests").next().unwrap_or_default().to_owned());
+    }
+}
+
+fn graph() -> BTreeMap<String, BTreeSet<String>> {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut graph = BTreeMap::new();
+    for e in std::fs::read_dir(&src).unwrap() {
+        let path = e.unwrap().path();
+        let name = path.file_stem().unwrap().to_string_lossy().into_owned();
+        if name == "lib" || name == "main" {
+            continue;
+        }
+        let mut texts = Vec::new();
+        sources(&path, &mut texts);
+        let mut deps = BTreeSet::new();
+        for t in &texts {
+            for (i, _) in t.match_indices("crate::") {
+                let rest = &t[i + "crate::".len()..];
+                let m: String = rest.chars().take_while(|c| c.is_ascii_lowercase() || *c == '_').collect();
+                if !m.is_empty() && m != name {
+                    deps.insert(m);
+                }
+            }
+        }
+        graph.insert(name, deps);
+    }
+    graph
+}
+
+/// A path from `from` back to `to`, if there is one.
+fn path_to(
+    graph: &BTreeMap<String, BTreeSet<String>>,
+    from: &str,
+    to: &str,
+    seen: &mut BTreeSet<String>,
+) -> Option<Vec<String>> {
+    for d in graph.get(from).into_iter().flatten() {
+        if d == to {
+            return Some(vec![d.clone()]);
+        }
+        if seen.insert(d.clone())
+            && let Some(mut p) = path_to(graph, d, to, seen)
+        {
+            p.insert(0, d.clone());
+            return Some(p);
+        }
+    }
+    None
+}
+
+#[test]
+fn no_top_level_module_imports_in_a_cycle() {
+    let g = graph();
+    assert!(g.len() >= 10 && g.contains_key("control") && g.contains_key("record"), "modules found: {g:?}");
+    assert!(g["record"].contains("protocol"), "the scan sees imports: {:?}", g["record"]);
+    for (m, deps) in &g {
+        for d in deps {
+            if let Some(back) = path_to(&g, d, m, &mut BTreeSet::new()) {
+                panic!("{m} → {d} → {} is a cycle", back.join(" → "));
+            }
+        }
+    }
+    // The layers at the bottom depend on nothing of the crate's.
+    for leaf in ["robot", "stage", "sync"] {
+        assert!(g[leaf].is_empty(), "{leaf} depends on {:?}", g[leaf]);
+    }
+}
