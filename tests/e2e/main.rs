@@ -4,5 +4,4 @@
 #![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
 
 mod console;
-mod policy_loop;
 mod recording;

@@ -10,11 +10,6 @@ pub fn scratch_dir(name: &str) -> PathBuf {
     dir
 }
 
-/// A deterministic textured RGB frame of `h`×`w`.
-pub fn textured_frame(h: usize, w: usize, seed: usize) -> Vec<u8> {
-    (0..h * w * 3).map(|i| (((i + seed * 7919) * 2_654_435_761usize) >> 13) as u8).collect()
-}
-
 /// The console as the end-to-end tests run it: in-process, on `127.0.0.1:<free port>`, with the
 /// built-in simulator over Zenoh, and clients that speak to it as a browser or a script would.
 #[allow(clippy::unwrap_used)] // A test harness: a panic is how it reports a failure.

@@ -1,5 +1,8 @@
-//! The bundled model driven the way the control loop drives it: inference that takes several
-//! ticks, chunks aligned to the tick of their observation, a stage prompt mid-run.
+//! The runtime and the action scheduler together, the way the control loop uses them: inference
+//! that takes several ticks, chunks aligned to the tick of their observation, a stage prompt
+//! mid-run (the loop itself is tested in `tests/e2e/console.rs` and through `stageact eval`).
+
+#![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
 
 use std::collections::VecDeque;
 
@@ -7,7 +10,11 @@ use stageact_policy::{
     ActionScheduler, Frame, Inserted, LoadOptions, Mode, Observation, Policy, SchedulerConfig, StageChange, Ticket,
     fixtures_dir,
 };
-use stageact_tests::textured_frame;
+
+/// A deterministic high-entropy frame (`h`×`w` RGB).
+fn textured_frame(h: usize, w: usize, seed: usize) -> Vec<u8> {
+    (0..h * w * 3).map(|i| (((i + seed * 7919) * 2_654_435_761usize) >> 13) as u8).collect()
+}
 
 /// Lockstep: a chunk requested at tick t is delivered at tick t + `latency`.
 struct Run {
