@@ -2,6 +2,8 @@
 //! `crate::…` paths, a module that reaches back to it. The layering is the README's module map;
 //! this test reads the sources (test modules left out) and fails on the first cycle, naming it.
 
+#![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
+
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
