@@ -14,7 +14,7 @@
 //! | [`sim`] | the built-in simulated G1 and spring-latched door (feature `sim`, on by default): rapier3d world, robot model, episodes, oracle, scripted expert |
 //! | [`sync`] | the poison-tolerant `lock` helper the threads share |
 //! | [`stage`] | the task's stages S1–S5 |
-//! | [`robot`] | the Unitree G1 wire formats: CDR codec for the hg / api messages, the LowCmd_/LowState_ CRC |
+//! | [`robot`] | re-export of the `stageact-robot` crate: the Unitree G1 wire formats (CDR codec for the hg / api messages, the LowCmd_/LowState_ CRC) |
 
 pub mod bridge;
 pub mod camera;
@@ -23,8 +23,10 @@ pub mod cli;
 pub mod control;
 pub mod http;
 pub mod protocol;
+/// The Unitree G1 wire formats, from their own crate (`stageact-robot`, no async or network
+/// dependency), under the name the server's modules use.
+pub use stageact_robot as robot;
 pub mod record;
-pub mod robot;
 #[cfg(feature = "sim")]
 pub mod sim;
 pub mod stage;

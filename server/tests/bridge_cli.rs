@@ -16,7 +16,7 @@ fn stageact(args: &[&str]) -> Output {
 }
 
 fn vector(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/vectors").join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../robot/tests/vectors").join(name)
 }
 
 fn temp_dir(name: &str) -> PathBuf {

@@ -2,7 +2,7 @@
 //! one parser), camera payloads (the image server's header and the JPEG), and recorded MCAP files
 //! truncated or corrupted (a disk filled mid-write, a copy cut short). Thousands of cases in all,
 //! bounded: nothing panics, and every refusal says what it refused. The CDR decoders have theirs
-//! in `cdr_vectors.rs`; `server/fuzz` keeps the cargo-fuzz target.
+//! in `robot/tests/cdr_vectors.rs`; `robot/fuzz` keeps the cargo-fuzz target.
 
 #![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
 

@@ -59,7 +59,35 @@ fn console(endpoint: &str, camera: &str, data: &Path, log: &Path) -> (Proc, Sock
 }
 
 fn console_with(endpoint: &str, camera: &str, data: &Path, log: &Path, extra: &[&str]) -> (Proc, SocketAddr) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_stageact"))
+    serve(Command::new(env!("CARGO_BIN_EXE_stageact")), endpoint, camera, data, log, extra)
+}
+
+/// `stageact serve` in a process whose files may not grow past `kib` KiB: a write past it fails
+/// with EFBIG ("File too large") from the kernel, as a write to a full disk fails with ENOSPC
+/// (SIGXFSZ, which would kill the process instead, is ignored; `exec` keeps the process id, so
+/// dropping the [`Proc`] kills the console itself).
+fn console_with_file_limit(
+    endpoint: &str,
+    camera: &str,
+    data: &Path,
+    log: &Path,
+    kib: u64,
+    extra: &[&str],
+) -> (Proc, SocketAddr) {
+    let mut cmd = Command::new("bash");
+    cmd.args(["-c", &format!("ulimit -f {kib} && trap '' XFSZ && exec \"$0\" \"$@\""), env!("CARGO_BIN_EXE_stageact")]);
+    serve(cmd, endpoint, camera, data, log, extra)
+}
+
+fn serve(
+    mut cmd: Command,
+    endpoint: &str,
+    camera: &str,
+    data: &Path,
+    log: &Path,
+    extra: &[&str],
+) -> (Proc, SocketAddr) {
+    let mut child = cmd
         .args(["--log-format", "json", "serve", "--robot", "zenoh", "--connect", endpoint])
         .args(["--camera", camera, "--bind", "127.0.0.1:0", "--token", TOKEN, "--duration", "120"])
         .args(extra)
@@ -329,5 +357,239 @@ fn a_two_eye_model_gets_both_eyes_of_unitree_s_composite_frame_and_a_camera_with
         std::thread::sleep(Duration::from_millis(100));
     };
     assert!(refusal.contains("640x480"), "{refusal}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A fresh scratch folder for one test.
+fn scratch(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("stageact-faults-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A Zenoh endpoint on a free loopback port.
+fn free_endpoint() -> String {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    format!("tcp/127.0.0.1:{port}")
+}
+
+fn heartbeat(addr: SocketAddr) {
+    request(addr, "POST", "/api/commands", r#"{"type": "heartbeat"}"#);
+}
+
+/// Heartbeats until the status shows run `id` in `state` (the status is refreshed at 5 Hz);
+/// returns the run.
+fn until_state(addr: SocketAddr, id: u64, state: &str, within: Duration) -> Value {
+    let end = Instant::now() + within;
+    loop {
+        let run = run_state(addr);
+        if run["id"] == id && run["state"] == state {
+            return run;
+        }
+        assert!(Instant::now() < end, "run {id} not {state} within {within:?}: {run}");
+        heartbeat(addr);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// The JSON log's lines for `event` about run `run`.
+fn logged(log: &Path, event: &str, run: u64) -> Vec<Value> {
+    std::fs::read_to_string(log)
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|l| l["event"] == event && l["run"] == run)
+        .collect()
+}
+
+/// The run's summary (`GET /api/runs/{id}`) once the recorder has closed it.
+fn closed_summary(addr: SocketAddr, id: u64) -> Value {
+    let end = Instant::now() + Duration::from_secs(10);
+    loop {
+        let (code, v) = request(addr, "GET", &format!("/api/runs/{id}"), "");
+        if code == 200 && v["status"] != "recording" && !v["status"].is_null() {
+            return v;
+        }
+        assert!(Instant::now() < end, "run {id}'s summary not closed within 10 s: {code} {v}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn has_event(summary: &Value, kind: &str) -> Option<Value> {
+    summary["events"].as_array().unwrap().iter().find(|e| e["kind"] == kind).cloned()
+}
+
+#[test]
+fn a_full_disk_stops_the_recording_with_one_logged_fault_and_the_run_goes_on() {
+    let _serial = one_at_a_time();
+    let dir = scratch("disk");
+    let endpoint = free_endpoint();
+    let _sim = robot(&endpoint, &[]);
+    let log = dir.join("serve.log");
+    // The kernel refuses every write that would take a file of the console's past 256 KiB: the
+    // run's MCAP reaches it within a second or two of camera frames (the JSON log stays far
+    // below). The stream limits are relaxed so that a loaded machine's late frame does not fault
+    // the run first (what is tested here is the disk).
+    let config = dir.join("console.toml");
+    std::fs::write(&config, "[safety]\ncamera_timeout = 1500\nstate_timeout = 1000\n").unwrap();
+    let (_serve, addr) = console_with_file_limit(
+        &endpoint,
+        "zenoh:rt/camera/head",
+        &dir.join("data"),
+        &log,
+        256,
+        &["--config", config.to_str().unwrap()],
+    );
+    let id = start_run(addr, Duration::from_secs(60));
+    until_state(addr, id, "running", Duration::from_secs(10));
+
+    let end = Instant::now() + Duration::from_secs(40);
+    let status = loop {
+        heartbeat(addr);
+        let (_, s) = request(addr, "GET", "/api/status", "");
+        if s["recorder"]["error"].is_string() {
+            break s;
+        }
+        assert!(Instant::now() < end, "no recording fault 40 s into a run with a 256 KiB file limit: {s}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let error = status["recorder"]["error"].as_str().unwrap().to_owned();
+    println!("the recorder's error: {error}");
+    assert!(error.contains("too large"), "the kernel's EFBIG named: {error}");
+    // The robot side never depends on the disk: the run goes on.
+    assert_eq!(status["run"]["state"], "running", "{status}");
+    for _ in 0..10 {
+        heartbeat(addr);
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert_eq!(run_state(addr)["state"], "running", "still running a second after the fault");
+
+    let (code, v) = request(addr, "POST", "/api/commands", r#"{"type": "abort"}"#);
+    assert_eq!(code, 200, "{v}");
+    until_state(addr, id, "finished", Duration::from_secs(3));
+    let summary = closed_summary(addr, id);
+    assert_eq!(summary["status"], "failed", "{summary}");
+    assert!(summary["recording"]["error"].as_str().unwrap_or_default().contains("too large"), "{summary}");
+    let fault = has_event(&summary, "recording_fault").unwrap_or_else(|| panic!("no recording_fault event: {summary}"));
+    assert!(fault["detail"].as_str().unwrap().contains("too large"), "{fault}");
+    let lines = logged(&log, "recording_fault", id);
+    assert_eq!(lines.len(), 1, "one recording_fault line for run {id}: {lines:?}");
+    assert_eq!(lines[0]["level"], "WARN", "{}", lines[0]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_model_that_emits_nan_aborts_the_run_nothing_non_finite_is_sent_and_the_abort_is_logged_once() {
+    let _serial = one_at_a_time();
+    let dir = scratch("nan");
+    let endpoint = free_endpoint();
+    let _sim = robot(&endpoint, &[]);
+    let log = dir.join("serve.log");
+    // This fixture emits NaN for every action while S5 is given, finite actions otherwise.
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../policy/models/fixtures/stageact_nan.onnx");
+    let (_serve, addr) =
+        console_with(&endpoint, "zenoh:rt/camera/head", &dir.join("data"), &log, &["--model", model.to_str().unwrap()]);
+    let id = start_run(addr, Duration::from_secs(60));
+    until_state(addr, id, "running", Duration::from_secs(10));
+    let (code, v) = request(addr, "POST", "/api/commands", r#"{"type": "prompt_stage", "stage": "S5"}"#);
+    assert_eq!(code, 200, "{v}");
+    let run = until_state(addr, id, "finished", Duration::from_secs(3));
+    assert_eq!(run["end"]["result"], "aborted", "{run}");
+    let reason = run["end"]["reason"].as_str().unwrap_or_default();
+    assert!(reason.contains("not finite"), "the reason names the model's output: {reason}");
+    println!("run {id}: {reason}");
+
+    let summary = closed_summary(addr, id);
+    let abort = has_event(&summary, "abort").unwrap_or_else(|| panic!("no abort event: {summary}"));
+    assert_eq!(abort["source"], "safety", "{abort}");
+    let lines = logged(&log, "abort", id);
+    assert_eq!(lines.len(), 1, "one abort line for run {id}: {lines:?}");
+    assert_eq!(lines[0]["level"], "WARN", "{}", lines[0]);
+    // The console is usable again at once: a new run (S1, finite actions) starts and runs.
+    let second = start_run(addr, Duration::from_secs(10));
+    assert!(second > id);
+    until_state(addr, second, "running", Duration::from_secs(10));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn an_operator_whose_connection_vanishes_pauses_the_run_and_another_operator_resumes_it() {
+    let _serial = one_at_a_time();
+    let dir = scratch("vanish");
+    let endpoint = free_endpoint();
+    let _sim = robot(&endpoint, &[]);
+    let log = dir.join("serve.log");
+    let (_serve, addr) = console(&endpoint, "zenoh:rt/camera/head", &dir.join("data"), &log);
+
+    // The operator holds the lease over a WebSocket, as the live page does, and starts a run.
+    let url = format!("ws://{addr}/ws?token={TOKEN}&name=vanishing");
+    let (mut ws, _) = tungstenite::connect(url).unwrap();
+    if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_ref() {
+        s.set_read_timeout(Some(Duration::from_millis(20))).unwrap();
+    }
+    let send = |ws: &mut tungstenite::WebSocket<_>, text: &str| ws.send(tungstenite::Message::text(text)).unwrap();
+    send(&mut ws, r#"{"type": "acquire_control"}"#);
+    let end = Instant::now() + Duration::from_secs(60);
+    let id = loop {
+        send(&mut ws, r#"{"type": "start", "stage_source": "constant", "stage": "S1"}"#);
+        // Read what came (heartbeating as the page does), then look at the status.
+        let until = Instant::now() + Duration::from_millis(300);
+        while Instant::now() < until {
+            let _ = ws.read();
+            send(&mut ws, r#"{"type": "heartbeat"}"#);
+        }
+        let run = run_state(addr);
+        if run["state"] == "running" {
+            break run["id"].as_u64().unwrap();
+        }
+        assert!(Instant::now() < end, "the WebSocket operator's start never ran: {run}");
+    };
+    let (_, s) = request(addr, "GET", "/api/status", "");
+    assert_eq!(s["control"]["holder"]["name"], "vanishing", "{s}");
+
+    // The connection is cut: no close frame, no goodbye (a laptop lid shut, a cable pulled).
+    if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_ref() {
+        s.shutdown(std::net::Shutdown::Both).unwrap();
+    }
+    drop(ws);
+    let cut = Instant::now();
+    let run = loop {
+        let run = run_state(addr);
+        if run["state"] != "running" {
+            break run;
+        }
+        assert!(cut.elapsed() < Duration::from_secs(5), "still running 5 s after the operator vanished: {run}");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    println!("run {id} {} {:?} after the operator's connection was cut", run["state"], cut.elapsed());
+    assert_eq!(run["state"], "paused", "{run}");
+    // The default heartbeat timeout is 1 s; the status is refreshed at 5 Hz.
+    assert!(cut.elapsed() < Duration::from_millis(1800), "paused only after {:?}", cut.elapsed());
+    let (_, s) = request(addr, "GET", "/api/status", "");
+    assert!(s["control"]["holder"].is_null(), "the vanished operator's lease is released: {s}");
+    let lines = logged(&log, "pause", id);
+    assert_eq!(lines.len(), 1, "one pause line for run {id}: {lines:?}");
+
+    // Another operator takes the lease and resumes the same run; nothing was restarted.
+    let (code, v) = request(addr, "POST", "/api/commands", r#"{"type": "acquire_control"}"#);
+    assert_eq!(code, 200, "{v}");
+    heartbeat(addr);
+    let (code, v) = request(addr, "POST", "/api/commands", r#"{"type": "resume"}"#);
+    assert_eq!(code, 200, "{v}");
+    until_state(addr, id, "running", Duration::from_secs(2));
+    let (code, v) = request(addr, "POST", "/api/commands", r#"{"type": "abort"}"#);
+    assert_eq!(code, 200, "{v}");
+    until_state(addr, id, "finished", Duration::from_secs(3));
+    let summary = closed_summary(addr, id);
+    let pause = has_event(&summary, "pause").unwrap_or_else(|| panic!("no pause event: {summary}"));
+    assert_eq!(pause["source"], "watchdog", "{pause}");
+    assert!(pause["detail"].as_str().unwrap().contains("heartbeat"), "{pause}");
+    let released = summary["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|e| e["kind"] == "control" && e["detail"].as_str().unwrap_or_default().contains("disconnected"));
+    assert!(released, "the release is an event of the run: {summary}");
     let _ = std::fs::remove_dir_all(&dir);
 }

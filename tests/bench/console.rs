@@ -4,14 +4,20 @@
 //!
 //! ```sh
 //! cargo run -p stageact-tests --bin console-bench -- [--viewers 50] [--seconds 300] [--aborts 20]
+//! cargo run -p stageact-tests --bin console-bench -- --chatty SECONDS [--addr HOST:PORT --token T] [--check]
 //! cargo run -p stageact-tests --bin console-bench -- --soak MINUTES [--viewers 20] [--run-seconds 20] [--warmup-runs 1] [--prompt-ticks 2] [--check]
 //! ```
+//!
+//! `--chatty`: one run with only the chatty operator (below), against this build's console or,
+//! with `--addr`/`--token`, a `stageact serve` of another build; each prompt's latency as sent
+//! (`--check`: p99 within `--prompt-ticks`, default 2).
 //!
 //! `--soak`: runs back to back for MINUTES (operator-prompted, aborted after `--run-seconds`),
 //! with the viewers connected throughout and a chatty operator (a heartbeat for every message it
 //! receives, a prompt each second). Reports resident memory and open file descriptors after the
 //! first run (`--warmup-runs N`: after the N-th) and at the end, overruns, prompt → tick-with-that-stage latency (p50 / p99 / max, in
-//! ticks), and whether every recorded run reads back. `--check` exits 1 when memory grew more
+//! ticks), and whether every recorded run reads back (through our reader, and through the Python
+//! `mcap` reader `tests/tools/read_mcap.py` where `STAGEACT_PYTHON` names a Python with it). `--check` exits 1 when memory grew more
 //! than 5 % after that, descriptors grew, a run does not read back, or a prompt took
 //! more than 2 ticks at p99 (`--prompt-ticks`) (overruns are reported; a debug build on two cores has some).
 //!
@@ -116,6 +122,95 @@ fn spawn_viewers(c: &console::Running, n: usize, stop: &Arc<AtomicBool>) -> Vec<
     threads
 }
 
+/// What a chatty operator saw.
+#[derive(Default)]
+struct Chat {
+    /// Per prompt: seconds into the run when it was sent, ticks until a tick showed its stage.
+    prompts: Vec<(f64, f64)>,
+    /// Messages received (text), heartbeats sent.
+    received: u64,
+    heartbeats: u64,
+    /// Error replies.
+    refused: u64,
+}
+
+/// The chatty operator of issue 15 for `length` of a running run: a heartbeat for every (text)
+/// message received — about 35/s, inside the 50/s limit — and a stage prompt each second (the next
+/// once the last showed in a tick); `last_tick` is the run's current tick.
+fn chatty(op: &mut console::Ws, mut last_tick: u64, length: Duration) -> Chat {
+    let stages = ["S2", "S3", "S4", "S5", "S1"];
+    let mut chat = Chat::default();
+    let (start, mut next_prompt, mut k) = (Instant::now(), Instant::now() + Duration::from_secs(1), 0usize);
+    let mut pending: Option<(&str, u64, f64)> = None;
+    while start.elapsed() < length {
+        // The operator's client keeps the frames it receives; this one does not need them
+        // (kept, they grew the process by ~0.6 MiB/s — the harness, not the console).
+        op.frames.clear();
+        let Some(m) = op.next(Duration::from_millis(20)) else { continue };
+        chat.received += 1;
+        op.send(&json!({"type": "heartbeat"}));
+        chat.heartbeats += 1;
+        match m["type"].as_str() {
+            Some("tick") => {
+                last_tick = m["tick"].as_u64().unwrap_or(last_tick);
+                if let Some((stage, sent, at)) = pending
+                    && m["stage"] == stage
+                {
+                    chat.prompts.push((at, (last_tick - sent) as f64));
+                    pending = None;
+                }
+            }
+            Some("error") => chat.refused += 1,
+            _ => {}
+        }
+        if Instant::now() >= next_prompt && pending.is_none() {
+            let stage = stages[k % stages.len()];
+            k += 1;
+            op.send(&json!({"type": "prompt_stage", "stage": stage}));
+            pending = Some((stage, last_tick, start.elapsed().as_secs_f64()));
+            next_prompt = Instant::now() + Duration::from_secs(1);
+        }
+    }
+    chat
+}
+
+/// `--chatty SECONDS [--addr HOST:PORT --token T]`: one operator-prompted run with the chatty
+/// operator, against the in-process console or a `stageact serve` of any build (to measure a
+/// build before and after a change); prints each prompt's latency as it went.
+fn chatty_run(seconds: u64) -> bool {
+    let args: Vec<String> = std::env::args().collect();
+    let value = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned();
+    let local;
+    let mut op = match (value("--addr"), value("--token")) {
+        (Some(addr), Some(token)) => {
+            eprintln!("chatty: the console at {addr}");
+            console::ws_at(&addr, &token, "chatty")
+        }
+        _ => {
+            local = console::start(&[]);
+            eprintln!("chatty: an in-process console on {}", local.addr());
+            ws(&local, "chatty")
+        }
+    };
+    op.send(&json!({"type": "acquire_control"}));
+    op.send(&json!({"type": "start", "stage_source": "operator"}));
+    let t = op.until("running", Duration::from_secs(30), |v| v["type"] == "tick" && v["state"] == "running");
+    let chat = chatty(&mut op, t["tick"].as_u64().unwrap(), Duration::from_secs(seconds));
+    op.send(&json!({"type": "abort"}));
+    let mut lat: Vec<f64> = chat.prompts.iter().map(|p| p.1).collect();
+    println!(
+        "chatty operator, {seconds} s: {:.1} messages/s received, {:.1} heartbeats/s sent, {} prompts, {} error replies",
+        chat.received as f64 / seconds as f64,
+        chat.heartbeats as f64 / seconds as f64,
+        chat.prompts.len(),
+        chat.refused
+    );
+    let each: Vec<String> = chat.prompts.iter().map(|(at, ticks)| format!("{at:.0} s: {ticks:.0}")).collect();
+    println!("  prompt → tick with that stage, in ticks, as sent: {}", each.join(", "));
+    println!("  p50 {:.0}, p99 {:.0}, max {:.0} ticks", pct(&mut lat, 0.5), pct(&mut lat, 0.99), pct(&mut lat, 1.0));
+    !lat.is_empty() && pct(&mut lat, 0.99) <= arg("--prompt-ticks", 2) as f64
+}
+
 /// `--soak MINUTES`.
 fn soak(minutes: f64) -> bool {
     let viewers = arg("--viewers", 20) as usize;
@@ -128,7 +223,6 @@ fn soak(minutes: f64) -> bool {
     let threads = spawn_viewers(&c, viewers, &stop);
     let mut op = ws(&c, "operator");
     op.send(&json!({"type": "acquire_control"}));
-    let stages = ["S2", "S3", "S4", "S5", "S1"];
     let deadline = Instant::now() + Duration::try_from_secs_f64(minutes * 60.0).unwrap_or(Duration::from_secs(1800));
     let (mut runs, mut latencies, mut refused) = (Vec::new(), Vec::new(), 0u64);
     let mut baseline = None;
@@ -136,37 +230,9 @@ fn soak(minutes: f64) -> bool {
     while Instant::now() < deadline {
         op.send(&json!({"type": "start", "stage_source": "operator"}));
         let t = op.until("running", Duration::from_secs(20), |v| v["type"] == "tick" && v["state"] == "running");
-        let mut last_tick = t["tick"].as_u64().unwrap();
-        let (run_start, mut next_prompt, mut k) = (Instant::now(), Instant::now() + Duration::from_secs(1), 0usize);
-        let mut pending: Option<(&str, u64)> = None;
-        while run_start.elapsed() < Duration::from_secs(run_seconds) {
-            // The operator's client keeps the frames it receives; this one does not need them
-            // (kept, they grew the process by ~0.6 MiB/s — the harness, not the console).
-            op.frames.clear();
-            let Some(m) = op.next(Duration::from_millis(20)) else { continue };
-            // Chatty: a heartbeat for every message received (within the 50/s limit).
-            op.send(&json!({"type": "heartbeat"}));
-            match m["type"].as_str() {
-                Some("tick") => {
-                    last_tick = m["tick"].as_u64().unwrap_or(last_tick);
-                    if let Some((stage, sent)) = pending
-                        && m["stage"] == stage
-                    {
-                        latencies.push((last_tick - sent) as f64);
-                        pending = None;
-                    }
-                }
-                Some("error") => refused += 1,
-                _ => {}
-            }
-            if Instant::now() >= next_prompt && pending.is_none() {
-                let stage = stages[k % stages.len()];
-                k += 1;
-                op.send(&json!({"type": "prompt_stage", "stage": stage}));
-                pending = Some((stage, last_tick));
-                next_prompt += Duration::from_secs(1);
-            }
-        }
+        let chat = chatty(&mut op, t["tick"].as_u64().unwrap(), Duration::from_secs(run_seconds));
+        latencies.extend(chat.prompts.iter().map(|p| p.1));
+        refused += chat.refused;
         op.send(&json!({"type": "abort"}));
         let e = op.until("the abort", Duration::from_secs(5), |v| v["type"] == "event" && v["kind"] == "abort");
         runs.push(e["run"].as_u64().unwrap());
@@ -191,6 +257,36 @@ fn soak(minutes: f64) -> bool {
             Err(e) => Some(format!("run {id}: {e}")),
         })
         .collect();
+    // The independent reader (Python `mcap`, tests/tools/read_mcap.py) over every run, where
+    // STAGEACT_PYTHON names a Python with it (scripts/check sets it).
+    let python = std::env::var("STAGEACT_PYTHON").ok();
+    let mut python_unreadable = Vec::new();
+    if let Some(py) = &python {
+        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/read_mcap.py");
+        for &id in &runs {
+            let path = c.runs().mcap_path(id);
+            let out = std::process::Command::new(py).arg(&script).arg(&path).output();
+            let verdict = match out {
+                Ok(o) if o.status.success() => match serde_json::from_slice::<serde_json::Value>(&o.stdout) {
+                    Ok(v) => {
+                        let (frames, ok) = (v["camera"]["frames"].as_u64(), v["camera"]["jpeg_ok"].as_u64());
+                        let ticks = v["channels"]["/robot/joint_state"]["count"].as_u64().unwrap_or(0);
+                        if frames.is_some() && frames == ok && frames > Some(0) && ticks > 0 {
+                            None
+                        } else {
+                            Some(format!("{ticks} ticks, {frames:?} frames of which {ok:?} decode"))
+                        }
+                    }
+                    Err(e) => Some(format!("its output is not JSON: {e}")),
+                },
+                Ok(o) => Some(String::from_utf8_lossy(&o.stderr).trim().to_owned()),
+                Err(e) => Some(format!("running {py}: {e}")),
+            };
+            if let Some(v) = verdict {
+                python_unreadable.push(format!("run {id}: {v}"));
+            }
+        }
+    }
     let (base_rss, base_fds) = baseline.unwrap_or(end_usage);
     let growth = (end_usage.0 as f64 / base_rss.max(1) as f64 - 1.0) * 100.0;
     let missed: u64 = reports.iter().map(|r| r.missed).sum();
@@ -214,6 +310,19 @@ fn soak(minutes: f64) -> bool {
     for u in &unreadable {
         println!("    {u}");
     }
+    match &python {
+        Some(_) => {
+            println!(
+                "  runs the Python mcap reader reads (every frame a JPEG): {} of {}",
+                runs.len() - python_unreadable.len(),
+                runs.len()
+            );
+            for u in &python_unreadable {
+                println!("    {u}");
+            }
+        }
+        None => println!("  the Python reader: not run (STAGEACT_PYTHON not set)"),
+    }
     let mut failures = Vec::new();
     if growth > 5.0 {
         failures.push(format!("resident memory grew {growth:.1} % after run {warmup} (budget 5 %)"));
@@ -223,6 +332,9 @@ fn soak(minutes: f64) -> bool {
     }
     if !unreadable.is_empty() {
         failures.push(format!("{} recorded runs do not read back", unreadable.len()));
+    }
+    if !python_unreadable.is_empty() {
+        failures.push(format!("{} recorded runs do not read back in the Python reader", python_unreadable.len()));
     }
     if latencies.is_empty() || pct(&mut lat, 0.99) > prompt_budget {
         failures.push(format!("prompt latency p99 {:.0} ticks (budget {prompt_budget})", pct(&mut lat, 0.99)));
@@ -234,6 +346,13 @@ fn soak(minutes: f64) -> bool {
 }
 
 fn main() {
+    if flag("--chatty") {
+        let ok = chatty_run(arg("--chatty", 15));
+        if flag("--check") && !ok {
+            std::process::exit(1);
+        }
+        return;
+    }
     if flag("--soak") {
         let minutes = std::env::args()
             .skip_while(|a| a != "--soak")

@@ -88,7 +88,13 @@ pub mod console {
     /// Connects to `/ws` with the token in the query, as the page does.
     pub fn ws(console: &Console, name: &str) -> Ws {
         // (A `Running` derefs to the console.)
-        let url = format!("ws://{}/ws?token={}&name={name}", console.addr(), console.token());
+        ws_at(&console.addr().to_string(), console.token(), name)
+    }
+
+    /// Connects to `/ws` of the console at `addr` (`host:port`, e.g. a `stageact serve` of another
+    /// build) with `token`.
+    pub fn ws_at(addr: &str, token: &str, name: &str) -> Ws {
+        let url = format!("ws://{addr}/ws?token={token}&name={name}");
         let (socket, _) = tungstenite::connect(url).unwrap_or_else(|e| panic!("connecting the WebSocket: {e}"));
         if let MaybeTlsStream::Plain(s) = socket.get_ref() {
             s.set_read_timeout(Some(Duration::from_millis(50))).unwrap();

@@ -5,7 +5,7 @@
 //! back, so a message can be edited by hand:
 //!
 //! ```sh
-//! cargo run -- bridge decode --type LowState_ server/tests/vectors/lowstate.cdr > state.json
+//! cargo run -- bridge decode --type LowState_ robot/tests/vectors/lowstate.cdr > state.json
 //! cargo run -- bridge encode --type LowCmd_ cmd.json -o cmd.cdr
 //! ```
 //!

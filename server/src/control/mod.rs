@@ -240,6 +240,9 @@ pub struct LoopHealth {
     pub starved: u64,
     /// Chunks refused (stale or computed for another stage).
     pub chunks_refused: u64,
+    /// Inference results dropped because their observation was of an earlier run (in flight when
+    /// it ended).
+    pub stale_results_dropped: u64,
     /// Inputs refused because the queue was full.
     pub inputs_dropped: u64,
 }
@@ -408,6 +411,8 @@ struct ActiveRun {
     stage: Stage,
     source: StageSource,
     started: Instant,
+    /// The tick it started on: an inference of an earlier observation belongs to an earlier run.
+    first_tick: u64,
     /// When it finished (its clock stops there).
     ended: Option<Instant>,
     end: Option<RunEnd>,
@@ -817,7 +822,10 @@ impl Loop {
             && run.state == RunState::Running
         {
             self.take_inference(now);
+            // (Not after the result just taken ended the run: its request would be the next
+            // run's first result.)
             if let Some(f) = &frame
+                && self.run.as_ref().is_some_and(|r| r.state == RunState::Running)
                 && !self.inference.busy()
                 && self.scheduler.wants_chunk(self.tick, self.latency_ticks())
             {
@@ -954,6 +962,12 @@ impl Loop {
     fn take_inference(&mut self, now: Instant) {
         let Some(o) = self.inference.poll() else { return };
         self.health.inference_ms = ms(o.elapsed);
+        // A result of an earlier run's observation (in flight when it ended) says nothing about
+        // this one: neither its chunk nor its error is this run's.
+        if self.run.as_ref().is_some_and(|r| o.tick < r.first_tick) {
+            self.health.stale_results_dropped += 1;
+            return;
+        }
         match &o.error {
             Some((msg, true)) => {
                 let msg = msg.clone();
@@ -1388,6 +1402,7 @@ impl Loop {
                     stage: first,
                     source,
                     started: now,
+                    first_tick: self.tick,
                     ended: None,
                     end: None,
                     outcome: None,

@@ -396,6 +396,12 @@ async fn metrics(State(state): State<Arc<AppState>>) -> Response {
     metric("scheduler_starved_total", "counter", "Running ticks without an action.", l.starved as f64);
     metric("chunks_refused_total", "counter", "Chunks refused as stale or for another stage.", l.chunks_refused as f64);
     metric(
+        "stale_results_dropped_total",
+        "counter",
+        "Inference results dropped because their observation was of an earlier run.",
+        l.stale_results_dropped as f64,
+    );
+    metric(
         "inputs_dropped_total",
         "counter",
         "Client inputs refused because the loop's queue was full.",

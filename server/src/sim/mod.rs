@@ -166,7 +166,7 @@ impl Sim {
         for _ in 0..steps {
             let now = self.world.time();
             let world = &self.world;
-            let bumped = self.robot.step(PHYSICS_DT, now, |b| world.blocks_base(b));
+            let bumped = self.robot.step(PHYSICS_DT, now, |b| world.base_penetration(b));
             if bumped {
                 self.truth.bumps += 1;
             }
@@ -370,6 +370,30 @@ mod tests {
         sim.advance(3.0);
         assert!(sim.door().door_angle < 0.02, "{:?}", sim.door());
         assert!(sim.truth().bumps > bumps, "the closed door stopped the base");
+    }
+
+    #[test]
+    fn turning_against_the_wall_or_the_latched_door_never_lets_the_base_through() {
+        // In the opening facing the latched door, and in front of the wall beside it: walk in
+        // while turning back and forth. Turning swings the torso's corners forward; a robot that
+        // had put one into the wall used to walk on through it (and through the shut door).
+        for (y, what) in [(0.0, "the latched door"), (-0.75, "the wall")] {
+            let mut params = EpisodeParams::from_seed(3, DoorVariant::Latched);
+            params.start = kinematics::BasePose { x: -0.3, y, yaw: 0.0 };
+            let mut sim = Sim::new(params);
+            let mut deepest: f32 = 0.0;
+            for i in 0..80 {
+                let w = if (i / 4) % 2 == 0 { 1.0 } else { -1.0 };
+                sim.apply_velocity([0.5, 0.1, w], 0.5);
+                sim.advance(0.125);
+                deepest = deepest.max(sim.world.base_penetration(&sim.robot.base));
+            }
+            let base = sim.robot.base;
+            assert!(sim.truth().bumps > 0, "{what}: never reached");
+            assert!(deepest < 1e-4, "{what}: the torso went {deepest} m into it");
+            assert!(base.x < 0.0, "{what}: the base got to x = {} (through)", base.x);
+            assert!(sim.door().door_angle < 0.02, "{what}: {:?}", sim.door());
+        }
     }
 
     #[test]

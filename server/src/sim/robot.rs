@@ -8,7 +8,9 @@
 //! - Hands: 7 joints each, first-order tracking of the Dex-3 targets (state only, no collision).
 //! - Base: the commanded velocity (bounded to ±0.6 m/s, ±0.4 m/s, ±1 rad/s) is followed with a
 //!   250 ms lag and integrated; a `SetVelocity` holds for its `duration`, then the base stops by
-//!   itself (the robot-side dead-man). The closed door and the wall stop the base (counted bumps).
+//!   itself (the robot-side dead-man). The wall and the latched door stop the base (counted bumps): a
+//!   step that would take the torso deeper into either is refused; an unlatched door is pushed open
+//!   by the torso collider in the physics.
 //! - `tau_est`: the tracking torque plus the torque that contact forces on the forearm and fist
 //!   exert about each arm joint, so pressing the handle or pushing the door shows as torque.
 
@@ -124,9 +126,9 @@ impl SimRobot {
         Side::BOTH.map(|s| kinematics::arm_pose(&self.base, &self.q, s))
     }
 
-    /// Advances joints and base by `dt`. `blocked` says whether a proposed base pose runs into
-    /// the wall or the closed door; returns whether the base bumped.
-    pub fn step(&mut self, dt: f32, now: f64, blocked: impl Fn(&BasePose) -> bool) -> bool {
+    /// Advances joints and base by `dt`. `penetration` says how deep a base pose is in the wall
+    /// or the closed door (0: clear); returns whether the base bumped.
+    pub fn step(&mut self, dt: f32, now: f64, penetration: impl Fn(&BasePose) -> f32) -> bool {
         #[allow(clippy::needless_range_loop)] // j indexes five parallel arrays and the joint table
         for j in 0..BODY_JOINTS {
             let target = if ARM_SDK_JOINTS.contains(&j) {
@@ -163,9 +165,18 @@ impl SimRobot {
             y: self.base.y + (s * vx + c * vy) * dt,
             yaw: self.base.yaw + w * dt,
         };
-        if blocked(&next) && !blocked(&self.base) {
-            // Walking into the wall or the shut door: the body stops, it can still turn.
-            self.base.yaw = next.yaw;
+        // Walking into the wall or the shut door: the body stops; it may still turn where turning
+        // does not push it in further. A step is refused when it goes deeper, not merely when it
+        // ends inside: asking only whether the pose before was clear let a robot that had turned
+        // a corner of its torso into the wall walk on through it and through the latched door
+        // (seen in evaluation: "through" with the door never opened, 2026-12-17).
+        const EPS: f32 = 1e-6;
+        let before = penetration(&self.base);
+        if penetration(&next) > before + EPS {
+            let turned = BasePose { yaw: next.yaw, ..self.base };
+            if penetration(&turned) <= before + EPS {
+                self.base = turned;
+            }
             self.base_velocity[0] = 0.0;
             self.base_velocity[1] = 0.0;
             return true;

@@ -358,16 +358,28 @@ impl World {
         out
     }
 
-    /// Whether the torso box overlaps the closed door region (the robot cannot walk through a
-    /// closed door; kinematic bodies are not stopped by physics, so the robot model asks).
-    pub fn blocks_base(&self, base: &BasePose) -> bool {
-        let s = self.door_state();
-        let front = base.x + 0.11 * base.yaw.cos().abs() + 0.17 * base.yaw.sin().abs();
-        let in_opening = base.y.abs() < 0.45 - 0.17;
-        if !in_opening {
-            return front > -0.0;
+    /// How deep the torso at `base` is in the wall or the nearly shut door, m (0: clear). The
+    /// torso is a kinematic body, which physics does not stop, so the robot model asks before it
+    /// moves: it refuses a step that would go deeper (see [`SimRobot::step`](super::robot::SimRobot::step)).
+    pub fn base_penetration(&self, base: &BasePose) -> f32 {
+        // The torso's footprint as the axis-aligned box around it (half-depth 0.11, half-width
+        // 0.17, turned by the yaw), against the wall on either side of the opening (x 0–0.1,
+        // |y| ≥ 0.45) and, while the latch holds it, the door slab in the opening (x 0–0.04). An
+        // unlatched door is not in this list: the torso collider pushes it open in the physics,
+        // as a robot leaning into a sprung door does. Each overlap's depth is the smaller of its x
+        // and y extents (how far the box must move out).
+        let (s, c) = (base.yaw.sin().abs(), base.yaw.cos().abs());
+        let (hx, hy) = (0.11 * c + 0.17 * s, 0.11 * s + 0.17 * c);
+        let overlap =
+            |lo: f32, hi: f32, centre: f32, half: f32| ((centre + half).min(hi) - (centre - half).max(lo)).max(0.0);
+        let mut depth: f32 = 0.0;
+        for (y0, y1) in [(0.45, 5.45), (-5.45, -0.45)] {
+            depth = depth.max(overlap(0.0, 0.1, base.x, hx).min(overlap(y0, y1, base.y, hy)));
         }
-        // The door sweeps from the frame; when it is nearly closed its slab is at x ≈ 0.
-        front > 0.0 && s.door_angle < 0.35
+        if self.door_state().latched {
+            let slab = 2.0 * DOOR_HALF_THICK;
+            depth = depth.max(overlap(0.0, slab, base.x, hx).min(overlap(-0.45, 0.45, base.y, hy)));
+        }
+        depth
     }
 }

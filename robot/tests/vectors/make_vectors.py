@@ -7,12 +7,12 @@ unitree_api messages (all @final, so XCDR1). The LowCmd_/LowState_ CRC is comput
 the C struct packing and the bitwise algorithm, so the Rust side can check its own CRC against it.
 
 Every field gets a distinct, non-trivial value from the formulas below (floats are exact in f32);
-`server/tests/cdr_vectors.rs` repeats the formulas and checks the decoded fields against them.
+`robot/tests/cdr_vectors.rs` repeats the formulas and checks the decoded fields against them.
 
 Regenerate (from the repository root):
 
     /work/venv/bin/pip install cyclonedds   # any venv with cyclonedds
-    /work/venv/bin/python server/tests/vectors/make_vectors.py
+    /work/venv/bin/python robot/tests/vectors/make_vectors.py
 """
 
 import json

@@ -2,12 +2,12 @@
 //! receiver does) and encode a `LowCmd_` with its CRC into a reused buffer (as a sender does).
 //! Budget: 5 µs each.
 //!
-//! Run with `cargo bench -p stageact-server --bench bridge`.
+//! Run with `cargo bench -p stageact-robot --bench codec`.
 
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use stageact_server::robot::{LowCmd, LowState, Message};
+use stageact_robot::{LowCmd, LowState, Message};
 
 const LOW_STATE: &[u8] = include_bytes!("../tests/vectors/lowstate.cdr");
 const LOW_CMD: &[u8] = include_bytes!("../tests/vectors/lowcmd.cdr");

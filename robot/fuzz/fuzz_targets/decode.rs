@@ -3,7 +3,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use stageact_server::robot::{AnyMessage, MessageType};
+use stageact_robot::{AnyMessage, MessageType};
 
 fuzz_target!(|data: &[u8]| {
     for &ty in MessageType::ALL {

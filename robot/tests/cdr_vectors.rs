@@ -6,7 +6,7 @@
 use std::path::PathBuf;
 
 use proptest::prelude::*;
-use stageact_server::robot::{
+use stageact_robot::{
     AnyMessage, DecodeError, HandCmd, HandState, ImuState, LowCmd, LowState, Message, MessageType, MotorCmd,
     MotorState, PressSensorState, Request, Response, SportModeState,
 };

@@ -1,5 +1,5 @@
-//! The robot side of the G1 bridge: the wire formats of the Unitree messages the console reads and
-//! writes, byte-identical to what the robot's DDS topics carry and `zenoh-bridge-dds` forwards
+//! `stageact-robot`: the robot side of the G1 bridge — the wire formats of the Unitree messages the
+//! console reads and writes, byte-identical to what the robot's DDS topics carry and `zenoh-bridge-dds` forwards
 //! (one sample = the 4-byte encapsulation header + XCDR1 CDR).
 //!
 //! | module | owns |
@@ -21,7 +21,7 @@
 //! match, as the SDK does); senders call [`Message::encode_with_crc`] into a buffer they keep:
 //!
 //! ```
-//! use stageact_server::robot::{LowCmd, Message};
+//! use stageact_robot::{LowCmd, Message};
 //!
 //! let mut cmd = LowCmd { mode_machine: 5, ..LowCmd::default() };
 //! cmd.motor_cmd[29].q = 1.0; // the rt/arm_sdk weight
@@ -33,8 +33,8 @@
 //! ```
 //!
 //! The layouts and the CRC come from `shared/reference/g1-interface.md` §2; the test vectors in
-//! `server/tests/vectors/` are serialised by Cyclone DDS's Python binding
-//! (`server/tests/vectors/make_vectors.py`).
+//! `robot/tests/vectors/` are serialised by Cyclone DDS's Python binding
+//! (`robot/tests/vectors/make_vectors.py`).
 
 #![warn(missing_docs)]
 

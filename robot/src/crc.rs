@@ -212,7 +212,7 @@ impl LowState {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::robot::hg::MotorCmd;
+    use crate::hg::MotorCmd;
 
     /// The algorithm as Unitree writes it, one bit at a time: the oracle for the tables.
     fn crc32_core_bitwise(words: &[u32]) -> u32 {
