@@ -1,0 +1,321 @@
+//! The run controller's state machine, stepped deterministically through [`Lockstep`] (a virtual
+//! clock: no wall-clock bound anywhere): the lease rules, a run's states from start to idle, and
+//! each watchdog — over a robot whose streams a test sets tick by tick and a camera frame
+//! published before every tick.
+
+use std::sync::atomic::AtomicU32;
+
+use serde_json::json;
+use stageact_policy::LoadOptions;
+
+use super::*;
+use crate::bridge::BridgeError;
+use crate::camera::CameraFrame;
+
+/// A robot whose state the test controls: fresh unless told otherwise, arms engaged on request.
+#[derive(Debug, Default)]
+struct FakeRobot {
+    /// `rt/lowstate` age the loop sees (None: never received).
+    state_age: Mutex<Option<Duration>>,
+    phase: Mutex<ArmPhase>,
+    /// L2+B presses seen on the remote.
+    remote_stops: AtomicU64,
+    commands: AtomicU64,
+    stops: AtomicU64,
+    engages: AtomicU32,
+}
+
+impl Robot for FakeRobot {
+    fn observe(&self, out: &mut Observation) {
+        out.lowstate_age = *lock(&self.state_age);
+        out.hand_age = [Some(Duration::ZERO); 2];
+        out.fsm = Some((500, 0));
+        out.sport_state_age = Some(Duration::ZERO);
+        out.remote_stops = self.remote_stops.load(Ordering::Relaxed);
+        out.arm_phase = *lock(&self.phase);
+        out.arm_weight = if out.arm_phase == ArmPhase::Engaged { 1.0 } else { 0.0 };
+    }
+
+    fn command(&self, _cmd: &Command) {
+        self.commands.fetch_add(1, Ordering::Relaxed);
+    }
+
+    fn engage(&self) -> Result<(), BridgeError> {
+        self.engages.fetch_add(1, Ordering::Relaxed);
+        *lock(&self.phase) = ArmPhase::Engaged;
+        Ok(())
+    }
+
+    fn release(&self) {
+        *lock(&self.phase) = ArmPhase::Released;
+    }
+
+    fn stop(&self) {
+        self.stops.fetch_add(1, Ordering::Relaxed);
+    }
+
+    fn stats(&self) -> BridgeStats {
+        BridgeStats::default()
+    }
+}
+
+struct Harness {
+    ls: Lockstep,
+    robot: Arc<FakeRobot>,
+    feed: Arc<CameraFeed>,
+    events: broadcast::Receiver<Event>,
+    /// Publish a camera frame before each tick.
+    camera_on: bool,
+    frames: u64,
+}
+
+const ALICE: ClientId = 1;
+const BOB: ClientId = 2;
+
+fn harness() -> Harness {
+    let path = stageact_policy::fixtures_dir().join("stageact_tiny.onnx");
+    let policy = Policy::load(&path, &LoadOptions::default()).unwrap();
+    let cfg = LoopConfig::for_contract(policy.contract());
+    let robot = Arc::new(FakeRobot { state_age: Mutex::new(Some(Duration::ZERO)), ..FakeRobot::default() });
+    let feed = CameraFeed::local("test camera");
+    let robot_dyn: Arc<dyn Robot> = robot.clone();
+    let ls = lockstep(cfg, policy, robot_dyn, Some(Arc::clone(&feed)), None).unwrap();
+    let events = ls.outputs().events.subscribe();
+    let mut h = Harness { ls, robot, feed, events, camera_on: true, frames: 0 };
+    // The driver's own lease goes: the tests play the operators.
+    h.ls.message(ClientMessage::ReleaseControl).unwrap();
+    h.ls.keep_heartbeat(false);
+    h.step(1);
+    h
+}
+
+fn msg(v: serde_json::Value) -> ClientMessage {
+    serde_json::from_value(v).unwrap()
+}
+
+impl Harness {
+    fn step(&mut self, n: usize) {
+        for _ in 0..n {
+            if self.camera_on {
+                self.frames += 1;
+                self.feed.publish(Arc::new(CameraFrame {
+                    frame_id: self.frames,
+                    capture_time: None,
+                    received: self.ls.now(),
+                    decode_time: Duration::ZERO,
+                    width: 64,
+                    height: 48,
+                    rgb: vec![90; 64 * 48 * 3],
+                    color: stageact_policy::ColorOrder::Rgb,
+                    jpeg: bytes::Bytes::new(),
+                    source_size: (64, 48),
+                }));
+            }
+            self.ls.step();
+        }
+    }
+
+    /// Steps while `client` heartbeats once a tick (a live page sends a few per second).
+    fn step_heartbeating(&mut self, client: ClientId, name: &str, n: usize) {
+        for _ in 0..n {
+            self.send(client, name, json!({"type": "heartbeat"})).unwrap();
+            self.step(1);
+        }
+    }
+
+    fn send(&mut self, client: ClientId, name: &str, v: serde_json::Value) -> Result<(), String> {
+        self.ls.message_from(client, name, msg(v))
+    }
+
+    fn run(&mut self) -> RunStatus {
+        self.ls.status().run.expect("a run")
+    }
+
+    fn holder(&mut self) -> Option<String> {
+        self.ls.status().holder.map(|h| h.1)
+    }
+
+    fn events(&mut self) -> Vec<Event> {
+        let mut out = Vec::new();
+        while let Ok(e) = self.events.try_recv() {
+            out.push(e);
+        }
+        out
+    }
+
+    /// Alice takes the lease and starts an operator run; returns once it runs.
+    fn running(&mut self) -> u64 {
+        self.send(ALICE, "alice", json!({"type": "acquire_control"})).unwrap();
+        self.send(ALICE, "alice", json!({"type": "start", "stage_source": "operator"})).unwrap();
+        assert_eq!(self.run().state, RunState::Arming);
+        self.step_heartbeating(ALICE, "alice", 2);
+        let run = self.run();
+        assert_eq!(run.state, RunState::Running, "engaged arms: running on the next tick");
+        run.id
+    }
+}
+
+#[test]
+fn the_lease_decides_who_may_start_prompt_and_end_and_anyone_may_abort() {
+    let mut h = harness();
+    let e = h.send(BOB, "bob", json!({"type": "start"})).unwrap_err();
+    assert_eq!(e, "start: acquire control first (acquire_control)");
+    h.send(ALICE, "alice", json!({"type": "acquire_control"})).unwrap();
+    assert_eq!(h.holder().as_deref(), Some("alice"));
+    let e = h.send(BOB, "bob", json!({"type": "acquire_control"})).unwrap_err();
+    assert_eq!(e, "acquire_control: alice holds control; take_control takes it");
+    let e = h.send(BOB, "bob", json!({"type": "start"})).unwrap_err();
+    assert_eq!(e, "start: alice holds control; send take_control first");
+    let id = h.running();
+    for refused in [
+        json!({"type": "prompt_stage", "stage": "S3"}),
+        json!({"type": "pause"}),
+        json!({"type": "mark_outcome", "success": true}),
+        json!({"type": "release"}),
+    ] {
+        let e = h.send(BOB, "bob", refused.clone()).unwrap_err();
+        assert!(e.contains("alice holds control"), "{refused}: {e}");
+    }
+    assert_eq!(h.run().state, RunState::Running, "nothing a viewer sent changed the run");
+    // A heartbeat from someone else does not keep the holder's lease alive (and is not an error).
+    h.send(BOB, "bob", json!({"type": "heartbeat"})).unwrap();
+
+    // take_control moves the lease; the old holder is refused from then on.
+    h.send(BOB, "bob", json!({"type": "take_control"})).unwrap();
+    assert_eq!(h.holder().as_deref(), Some("bob"));
+    assert!(h.send(ALICE, "alice", json!({"type": "prompt_stage", "stage": "S2"})).is_err());
+    h.send(BOB, "bob", json!({"type": "prompt_stage", "stage": "S2"})).unwrap();
+    h.step_heartbeating(BOB, "bob", 1);
+    assert_eq!(h.run().stage, Stage::S2);
+
+    // Abort needs no lease: alice (no longer the holder) ends the run, and the robot is stopped
+    // from the message itself, before any tick.
+    let stops = h.robot.stops.load(Ordering::Relaxed);
+    h.send(ALICE, "alice", json!({"type": "abort"})).unwrap();
+    assert!(h.robot.stops.load(Ordering::Relaxed) > stops, "stopped before the next tick");
+    let run = h.run();
+    assert_eq!((run.id, run.state), (id, RunState::Finished));
+    assert_eq!(run.end, Some(RunEnd::Aborted { reason: "aborted by alice".into() }));
+    let kinds: Vec<EventKind> = h.events().iter().map(|e| e.kind).collect();
+    assert!(kinds.contains(&EventKind::Abort), "{kinds:?}");
+
+    // The holder's connection goes: the lease is free, with an event saying so.
+    h.ls.input(Input::Disconnected(BOB));
+    assert_eq!(h.holder(), None);
+    let released = h.events().into_iter().find(|e| e.kind == EventKind::Control).expect("a control event");
+    assert_eq!(released.detail, "bob disconnected; control released");
+}
+
+#[test]
+fn a_run_goes_from_arming_to_running_paused_marked_released_and_idle() {
+    let mut h = harness();
+    let id = h.running();
+    assert_eq!(h.robot.engages.load(Ordering::Relaxed), 1, "start engaged the arms once");
+    let e = h.send(ALICE, "alice", json!({"type": "start"})).unwrap_err();
+    assert_eq!(e, "start: a run is Running; abort or finish it first");
+
+    h.send(ALICE, "alice", json!({"type": "prompt_stage", "stage": "S3"})).unwrap();
+    h.step_heartbeating(ALICE, "alice", 1);
+    assert_eq!(h.run().stage, Stage::S3);
+
+    // Paused: the robot is held (commands keep coming, as holds) and the run clock goes on.
+    h.send(ALICE, "alice", json!({"type": "pause"})).unwrap();
+    let commands = h.robot.commands.load(Ordering::Relaxed);
+    h.step_heartbeating(ALICE, "alice", 5);
+    assert_eq!(h.run().state, RunState::Paused);
+    assert_eq!(h.robot.commands.load(Ordering::Relaxed), commands + 5, "a hold every tick while paused");
+    h.send(ALICE, "alice", json!({"type": "resume"})).unwrap();
+    h.step_heartbeating(ALICE, "alice", 1);
+    assert_eq!(h.run().state, RunState::Running);
+
+    // The operator's mark ends it; the clock stops there.
+    h.send(ALICE, "alice", json!({"type": "mark_outcome", "success": false, "failed_stage": "S3", "note": "slipped"}))
+        .unwrap();
+    let run = h.run();
+    assert_eq!((run.id, run.state), (id, RunState::Finished));
+    assert_eq!(run.end, Some(RunEnd::Marked { success: false, failed_stage: Some(Stage::S3) }));
+    let elapsed = run.elapsed_s;
+    h.step_heartbeating(ALICE, "alice", 10);
+    assert_eq!(h.run().elapsed_s, elapsed, "a finished run's clock is stopped");
+    let e = h.send(ALICE, "alice", json!({"type": "pause"})).unwrap_err();
+    assert_eq!(e, "pause: the run is Finished");
+
+    // Release hands the arms back; idle once the bridge says they are.
+    h.send(ALICE, "alice", json!({"type": "release"})).unwrap();
+    h.step_heartbeating(ALICE, "alice", 2);
+    assert_eq!(h.run().state, RunState::Idle);
+    let kinds: Vec<EventKind> = h.events().iter().map(|e| e.kind).collect();
+    for k in [
+        EventKind::RunStarted,
+        EventKind::StageChange,
+        EventKind::Pause,
+        EventKind::Resume,
+        EventKind::Outcome,
+        EventKind::Released,
+    ] {
+        assert!(kinds.contains(&k), "{k:?} in {kinds:?}");
+    }
+    // A new run can start from idle.
+    h.send(ALICE, "alice", json!({"type": "start"})).unwrap();
+    assert_eq!(h.run().id, id + 1);
+}
+
+#[test]
+fn each_watchdog_ends_or_pauses_the_run_at_its_limit_and_no_sooner() {
+    // The operator's heartbeat: 1 s, i.e. the 31st tick without one at 30 Hz.
+    let mut h = harness();
+    h.running();
+    assert_eq!(SafetyConfig::default().heartbeat_timeout, Duration::from_secs(1));
+    // A viewer's heartbeats (bob's, every tick) do not count: only the holder's.
+    h.send(ALICE, "alice", json!({"type": "heartbeat"})).unwrap();
+    h.step_heartbeating(BOB, "bob", 30);
+    assert_eq!(h.run().state, RunState::Running, "1.0 s without a heartbeat is not past the limit");
+    h.step_heartbeating(BOB, "bob", 1);
+    assert_eq!(h.run().state, RunState::Paused, "past it");
+    let pause = h.events().into_iter().find(|e| e.kind == EventKind::Pause).expect("a pause event");
+    assert_eq!((pause.source.as_str(), pause.detail.as_str()), ("watchdog", "operator heartbeat lost: alice (1)"));
+    h.send(ALICE, "alice", json!({"type": "resume"})).unwrap();
+    h.step_heartbeating(ALICE, "alice", 1);
+    assert_eq!(h.run().state, RunState::Running);
+
+    // Robot state older than 100 ms: faulted at once, naming the age.
+    *lock(&h.robot.state_age) = Some(Duration::from_millis(101));
+    h.step_heartbeating(ALICE, "alice", 1);
+    let run = h.run();
+    assert_eq!(run.state, RunState::Finished);
+    match run.end {
+        Some(RunEnd::Faulted { reason }) => assert!(reason.contains("101 ms old (limit 100 ms)"), "{reason}"),
+        other => panic!("expected a fault, got {other:?}"),
+    }
+    // … and no new run while it stays stale.
+    h.send(ALICE, "alice", json!({"type": "release"})).unwrap();
+    h.step_heartbeating(ALICE, "alice", 2);
+    let e = h.send(ALICE, "alice", json!({"type": "start"})).unwrap_err();
+    assert!(e.starts_with("start: robot state is 101 ms old"), "{e}");
+    *lock(&h.robot.state_age) = Some(Duration::ZERO);
+
+    // The camera: frames stop; the run faults once the last is older than 200 ms (the 7th tick
+    // after it was received: 233 ms), not before.
+    h.step_heartbeating(ALICE, "alice", 1);
+    h.send(ALICE, "alice", json!({"type": "start"})).unwrap();
+    h.step_heartbeating(ALICE, "alice", 2);
+    assert_eq!(h.run().state, RunState::Running);
+    h.camera_on = false;
+    h.step_heartbeating(ALICE, "alice", 4);
+    assert_eq!(h.run().state, RunState::Running, "a frame 167 ms old is within the limit");
+    h.step_heartbeating(ALICE, "alice", 2);
+    match h.run().end {
+        Some(RunEnd::Faulted { reason }) => assert!(reason.starts_with("camera frame is 2"), "{reason}"),
+        other => panic!("expected a camera fault, got {other:?}"),
+    }
+    h.camera_on = true;
+
+    // L2+B on the remote: aborted by `remote` on the next tick.
+    h.send(ALICE, "alice", json!({"type": "release"})).unwrap();
+    h.step_heartbeating(ALICE, "alice", 2);
+    h.send(ALICE, "alice", json!({"type": "start"})).unwrap();
+    h.step_heartbeating(ALICE, "alice", 2);
+    h.robot.remote_stops.fetch_add(1, Ordering::Relaxed);
+    h.step_heartbeating(ALICE, "alice", 1);
+    assert_eq!(h.run().end, Some(RunEnd::Aborted { reason: "L2+B pressed on the Unitree remote".into() }));
+}
