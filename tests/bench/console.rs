@@ -345,7 +345,16 @@ fn soak(minutes: f64) -> bool {
     failures.is_empty()
 }
 
+const USAGE: &str = "usage: console-bench [--viewers 50] [--seconds 300] [--aborts 20] [--check]
+       console-bench --chatty SECONDS [--addr HOST:PORT --token T] [--prompt-ticks 2] [--check]
+       console-bench --soak MINUTES [--viewers 20] [--run-seconds 20] [--warmup-runs 1] [--prompt-ticks 2] [--check]
+(the module documentation of tests/bench/console.rs says what each measures)";
+
 fn main() {
+    if flag("--help") || flag("-h") {
+        println!("{USAGE}");
+        return;
+    }
     if flag("--chatty") {
         let ok = chatty_run(arg("--chatty", 15));
         if flag("--check") && !ok {
