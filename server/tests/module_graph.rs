@@ -79,7 +79,30 @@ fn no_top_level_module_imports_in_a_cycle() {
         }
     }
     // The layers at the bottom depend on nothing of the crate's.
-    for leaf in ["robot", "stage", "sync"] {
+    for leaf in ["stage", "sync"] {
         assert!(g[leaf].is_empty(), "{leaf} depends on {:?}", g[leaf]);
+    }
+    // The robot's wire formats are their own crate, re-exported as `robot`: no module of that name
+    // may grow back here, where it could reach into the server.
+    assert!(!g.contains_key("robot"), "server/src/robot is back; the wire formats live in robot/ (stageact-robot)");
+}
+
+/// The wire-format crate builds without async or network code: its normal dependencies (not the
+/// dev ones) name none of the server's runtime crates, nor the server itself.
+#[test]
+fn the_robot_crate_has_no_async_or_network_dependency() {
+    let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("../robot/Cargo.toml");
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    let normal = text
+        .split("\n[dependencies]\n")
+        .nth(1)
+        .unwrap_or_else(|| panic!("{}: no [dependencies] table", manifest.display()))
+        .split("\n[")
+        .next()
+        .unwrap_or_default();
+    let names: Vec<&str> = normal.lines().filter_map(|l| l.split(['=', '.']).next()).map(str::trim).collect();
+    assert!(names.contains(&"serde"), "the scan reads the table: {names:?}");
+    for banned in ["tokio", "zenoh", "axum", "zeromq", "futures", "stageact-server", "wgpu", "rapier3d"] {
+        assert!(!names.contains(&banned), "{}: [dependencies] names {banned}", manifest.display());
     }
 }
