@@ -219,14 +219,8 @@ fn the_robot_process_killed_mid_run_faults_the_run_and_the_console_recovers_when
     assert_eq!(run_state(addr)["state"], "running", "the second run runs");
 
     // The fault is in the log once, with the run's id and the reason.
-    let text = std::fs::read_to_string(&log).unwrap();
-    let faults: Vec<Value> = text
-        .lines()
-        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-        .filter(|l| l["event"] == "fault" && l["run"] == first)
-        .collect();
-    assert_eq!(faults.len(), 1, "one fault line for run {first}:\n{text}");
-    assert_eq!(faults[0]["level"], "WARN", "{}", faults[0]);
+    let fault = logged_once(&log, "fault", first);
+    assert_eq!(fault["level"], "WARN", "{fault}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -403,6 +397,13 @@ fn logged(log: &Path, event: &str, run: u64) -> Vec<Value> {
         .collect()
 }
 
+/// The one JSON log line for `event` about run `run` (fails unless there is exactly one).
+fn logged_once(log: &Path, event: &str, run: u64) -> Value {
+    let mut lines = logged(log, event, run);
+    assert_eq!(lines.len(), 1, "one {event} line for run {run}: {lines:?}");
+    lines.remove(0)
+}
+
 /// The run's summary (`GET /api/runs/{id}`) once the recorder has closed it.
 fn closed_summary(addr: SocketAddr, id: u64) -> Value {
     let end = Instant::now() + Duration::from_secs(10);
@@ -473,9 +474,8 @@ fn a_full_disk_stops_the_recording_with_one_logged_fault_and_the_run_goes_on() {
     assert!(summary["recording"]["error"].as_str().unwrap_or_default().contains("too large"), "{summary}");
     let fault = has_event(&summary, "recording_fault").unwrap_or_else(|| panic!("no recording_fault event: {summary}"));
     assert!(fault["detail"].as_str().unwrap().contains("too large"), "{fault}");
-    let lines = logged(&log, "recording_fault", id);
-    assert_eq!(lines.len(), 1, "one recording_fault line for run {id}: {lines:?}");
-    assert_eq!(lines[0]["level"], "WARN", "{}", lines[0]);
+    let line = logged_once(&log, "recording_fault", id);
+    assert_eq!(line["level"], "WARN", "{line}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -503,9 +503,8 @@ fn a_model_that_emits_nan_aborts_the_run_nothing_non_finite_is_sent_and_the_abor
     let summary = closed_summary(addr, id);
     let abort = has_event(&summary, "abort").unwrap_or_else(|| panic!("no abort event: {summary}"));
     assert_eq!(abort["source"], "safety", "{abort}");
-    let lines = logged(&log, "abort", id);
-    assert_eq!(lines.len(), 1, "one abort line for run {id}: {lines:?}");
-    assert_eq!(lines[0]["level"], "WARN", "{}", lines[0]);
+    let line = logged_once(&log, "abort", id);
+    assert_eq!(line["level"], "WARN", "{line}");
     // The console is usable again at once: a new run (S1, finite actions) starts and runs.
     let second = start_run(addr, Duration::from_secs(10));
     assert!(second > id);
@@ -568,8 +567,7 @@ fn an_operator_whose_connection_vanishes_pauses_the_run_and_another_operator_res
     assert!(cut.elapsed() < Duration::from_millis(1800), "paused only after {:?}", cut.elapsed());
     let (_, s) = request(addr, "GET", "/api/status", "");
     assert!(s["control"]["holder"].is_null(), "the vanished operator's lease is released: {s}");
-    let lines = logged(&log, "pause", id);
-    assert_eq!(lines.len(), 1, "one pause line for run {id}: {lines:?}");
+    logged_once(&log, "pause", id);
 
     // Another operator takes the lease and resumes the same run; nothing was restarted.
     let (code, v) = request(addr, "POST", "/api/commands", r#"{"type": "acquire_control"}"#);
