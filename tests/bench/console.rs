@@ -5,7 +5,7 @@
 //! ```sh
 //! cargo run -p stageact-tests --bin console-bench -- [--viewers 50] [--seconds 300] [--aborts 20]
 //! cargo run -p stageact-tests --bin console-bench -- --chatty SECONDS [--addr HOST:PORT --token T] [--check]
-//! cargo run -p stageact-tests --bin console-bench -- --soak MINUTES [--viewers 20] [--run-seconds 20] [--warmup-runs 1] [--prompt-ticks 2] [--check]
+//! cargo run -p stageact-tests --bin console-bench -- --soak MINUTES [--child] [--viewers 20] [--run-seconds 20] [--warmup-runs 1] [--prompt-ticks 2] [--check]
 //! ```
 //!
 //! `--chatty`: one run with only the chatty operator (below), against this build's console or,
@@ -15,11 +15,16 @@
 //! `--soak`: runs back to back for MINUTES (operator-prompted, aborted after `--run-seconds`),
 //! with the viewers connected throughout and a chatty operator (a heartbeat for every message it
 //! receives, a prompt each second). Reports resident memory and open file descriptors after the
-//! first run (`--warmup-runs N`: after the N-th) and at the end, overruns, prompt → tick-with-that-stage latency (p50 / p99 / max, in
-//! ticks), and whether every recorded run reads back (through our reader, and through the Python
-//! `mcap` reader `tests/tools/read_mcap.py` where `STAGEACT_PYTHON` names a Python with it). `--check` exits 1 when memory grew more
-//! than 5 % after that, descriptors grew, a run does not read back, or a prompt took
-//! more than 2 ticks at p99 (`--prompt-ticks`) (overruns are reported; a debug build on two cores has some).
+//! first run (`--warmup-runs N`: after the N-th) and at the end — with `--child`, of a `stageact
+//! serve` child (the build beside this binary) measured alone and stopped with SIGTERM at the end,
+//! which must exit 0; without, of this process, viewers included — overruns, prompt →
+//! tick-with-that-stage latency (p50 / p99 / max, in ticks), and whether every recorded run reads
+//! back (through our reader, and through the Python `mcap` reader `tests/tools/read_mcap.py` where
+//! `STAGEACT_PYTHON` names a Python with it). `--check` exits 1 when memory grew more than 5 %
+//! after the warm-up, descriptors stayed above the warm-up's count (the fewest over the last third
+//! of the runs: a leak stays, a socket open at one sample does not), a run does not read back, or
+//! a prompt took more than 2 ticks at p99 (`--prompt-ticks`) (overruns are reported; a debug build
+//! on two cores has some).
 //!
 //! Reports: control ticks run vs expected and overruns (missed ticks), per-tick console work p50 /
 //! p99 / max (everything but the model's own run), ticks each viewer missed, camera latency from
@@ -63,23 +68,28 @@ fn flag(name: &str) -> bool {
     std::env::args().any(|a| a == name)
 }
 
-/// (resident memory in KiB, open file descriptors) of this process.
-fn process_usage() -> (u64, usize) {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+/// (resident memory in KiB, open file descriptors) of process `pid`.
+fn process_usage(pid: u32) -> (u64, usize) {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
     let rss = status
         .lines()
         .find_map(|l| l.strip_prefix("VmRSS:"))
         .and_then(|v| v.split_whitespace().next()?.parse().ok())
         .unwrap_or(0);
-    let fds = std::fs::read_dir("/proc/self/fd").map_or(0, Iterator::count);
+    let fds = std::fs::read_dir(format!("/proc/{pid}/fd")).map_or(0, Iterator::count);
     (rss, fds)
 }
 
-/// Viewers that read everything until `stop`; each returns what it saw.
-fn spawn_viewers(c: &console::Running, n: usize, stop: &Arc<AtomicBool>) -> Vec<std::thread::JoinHandle<ViewerReport>> {
+/// Viewers of the console at `addr` that read everything until `stop`; each returns what it saw.
+fn spawn_viewers(
+    addr: &str,
+    token: &str,
+    n: usize,
+    stop: &Arc<AtomicBool>,
+) -> Vec<std::thread::JoinHandle<ViewerReport>> {
     let mut threads = Vec::new();
     for i in 0..n {
-        let mut v = ws(c, &format!("viewer-{i}"));
+        let mut v = console::ws_at(addr, token, &format!("viewer-{i}"));
         let stop = Arc::clone(stop);
         threads.push(
             std::thread::Builder::new()
@@ -217,16 +227,23 @@ fn soak(minutes: f64) -> bool {
     let run_seconds = arg("--run-seconds", 20);
     let warmup = arg("--warmup-runs", 1).max(1);
     let prompt_budget = arg("--prompt-ticks", 2) as f64;
-    let c = console::start(&[]);
-    eprintln!("soak: console on {}; {viewers} viewers, runs of {run_seconds} s for {minutes} min", c.addr());
+    let c = if flag("--child") { Soaked::child() } else { Soaked::in_process() };
+    eprintln!(
+        "soak: console on {} ({}, pid {}); {viewers} viewers, runs of {run_seconds} s for {minutes} min",
+        c.addr,
+        if c.child.is_some() { "a `stageact serve` child" } else { "in this process" },
+        c.pid
+    );
     let stop = Arc::new(AtomicBool::new(false));
-    let threads = spawn_viewers(&c, viewers, &stop);
-    let mut op = ws(&c, "operator");
+    let threads = spawn_viewers(&c.addr, &c.token, viewers, &stop);
+    let mut op = console::ws_at(&c.addr, &c.token, "operator");
     op.send(&json!({"type": "acquire_control"}));
     let deadline = Instant::now() + Duration::try_from_secs_f64(minutes * 60.0).unwrap_or(Duration::from_secs(1800));
     let (mut runs, mut latencies, mut refused) = (Vec::new(), Vec::new(), 0u64);
     let mut baseline = None;
-    let first_status = console::api(&c, "GET", "/api/status", "").1;
+    let first_status = c.status();
+    // (resident KiB, descriptors) after each run from the warm-up on.
+    let mut samples: Vec<(u64, usize)> = Vec::new();
     while Instant::now() < deadline {
         op.send(&json!({"type": "start", "stage_source": "operator"}));
         let t = op.until("running", Duration::from_secs(20), |v| v["type"] == "tick" && v["state"] == "running");
@@ -238,20 +255,23 @@ fn soak(minutes: f64) -> bool {
         runs.push(e["run"].as_u64().unwrap());
         // Let the recorder close the run before measuring.
         std::thread::sleep(Duration::from_millis(500));
-        let usage = process_usage();
+        let usage = process_usage(c.pid);
         eprintln!("  run {}: resident {:.1} MiB, {} descriptors", runs.len(), usage.0 as f64 / 1024.0, usage.1);
         if runs.len() as u64 == warmup {
             baseline = Some(usage);
         }
+        if runs.len() as u64 >= warmup {
+            samples.push(usage);
+        }
     }
-    let end_usage = process_usage();
-    let status = console::api(&c, "GET", "/api/status", "").1;
+    let end_usage = process_usage(c.pid);
+    let status = c.status();
     stop.store(true, Ordering::Relaxed);
     let reports: Vec<ViewerReport> = threads.into_iter().map(|t| t.join().unwrap()).collect();
     let overruns = status["loop"]["overruns"].as_u64().unwrap() - first_status["loop"]["overruns"].as_u64().unwrap();
     let unreadable: Vec<String> = runs
         .iter()
-        .filter_map(|&id| match stageact_server::record::read::run_data(&c.runs().mcap_path(id)) {
+        .filter_map(|&id| match stageact_server::record::read::run_data(&c.runs.mcap_path(id)) {
             Ok(d) if !d.ticks.is_empty() && !d.recovery_mode => None,
             Ok(d) => Some(format!("run {id}: {} ticks, recovery mode {}", d.ticks.len(), d.recovery_mode)),
             Err(e) => Some(format!("run {id}: {e}")),
@@ -264,7 +284,7 @@ fn soak(minutes: f64) -> bool {
     if let Some(py) = &python {
         let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/read_mcap.py");
         for &id in &runs {
-            let path = c.runs().mcap_path(id);
+            let path = c.runs.mcap_path(id);
             let out = std::process::Command::new(py).arg(&script).arg(&path).output();
             let verdict = match out {
                 Ok(o) if o.status.success() => match serde_json::from_slice::<serde_json::Value>(&o.stdout) {
@@ -297,7 +317,15 @@ fn soak(minutes: f64) -> bool {
         base_rss as f64 / 1024.0,
         end_usage.0 as f64 / 1024.0
     );
-    println!("  open file descriptors: {base_fds} after run {warmup}, {} at the end", end_usage.1);
+    // A descriptor leak grows with the runs; one socket or file open at the moment of a sample
+    // (Zenoh's, a viewer's mid-handshake) does not. So the descriptors that stayed: the fewest
+    // over the last third of the samples.
+    let tail = samples.len().div_ceil(3).max(1);
+    let kept_fds = samples.iter().rev().take(tail).map(|u| u.1).min().unwrap_or(end_usage.1);
+    println!(
+        "  open file descriptors: {base_fds} after run {warmup}, {} at the end, at least {kept_fds} over the last {tail} runs",
+        end_usage.1
+    );
     println!("  control-loop overruns: {overruns}; viewers missed {missed} ticks (lagged)");
     println!(
         "  prompt → tick with that stage: p50 {:.0}, p99 {:.0}, max {:.0} ticks ({} prompts, {refused} error replies)",
@@ -327,8 +355,9 @@ fn soak(minutes: f64) -> bool {
     if growth > 5.0 {
         failures.push(format!("resident memory grew {growth:.1} % after run {warmup} (budget 5 %)"));
     }
-    if end_usage.1 > base_fds {
-        failures.push(format!("open file descriptors grew {base_fds} → {}", end_usage.1));
+    if kept_fds > base_fds {
+        failures
+            .push(format!("open file descriptors grew {base_fds} → {kept_fds} (the fewest over the last {tail} runs)"));
     }
     if !unreadable.is_empty() {
         failures.push(format!("{} recorded runs do not read back", unreadable.len()));
@@ -339,15 +368,112 @@ fn soak(minutes: f64) -> bool {
     if latencies.is_empty() || pct(&mut lat, 0.99) > prompt_budget {
         failures.push(format!("prompt latency p99 {:.0} ticks (budget {prompt_budget})", pct(&mut lat, 0.99)));
     }
+    if let Some(code) = c.stop() {
+        println!("  the `stageact serve` child, sent SIGTERM: {code}");
+        if !code.success() {
+            failures.push(format!("the console did not exit cleanly on SIGTERM: {code}"));
+        }
+    }
     for f in &failures {
         println!("  BUDGET MISSED: {f}");
     }
     failures.is_empty()
 }
 
+/// The console a soak measures: in this process (its memory and descriptors then include the
+/// viewers' and the harness's), or with `--child` a `stageact serve` child of the build beside
+/// this binary, measured alone through `/proc/<pid>`.
+struct Soaked {
+    addr: String,
+    token: String,
+    pid: u32,
+    runs: stageact_server::record::store::RunStore,
+    in_process: Option<console::Running>,
+    child: Option<std::process::Child>,
+}
+
+impl Soaked {
+    fn in_process() -> Soaked {
+        let c = console::start(&[]);
+        Soaked {
+            addr: c.addr().to_string(),
+            token: c.token().to_owned(),
+            pid: std::process::id(),
+            runs: stageact_server::record::store::RunStore::open(c.runs().dir()).unwrap(),
+            in_process: Some(c),
+            child: None,
+        }
+    }
+
+    /// Starts `stageact serve` on a free loopback port with its own data directory; its first
+    /// line of output names the address.
+    fn child() -> Soaked {
+        use std::io::BufRead;
+        let exe = std::env::current_exe().unwrap().with_file_name("stageact");
+        let data = stageact_tests::scratch_dir("soak-child");
+        let token = format!("soak-{:016x}", SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_nanos() as u64);
+        let mut child = std::process::Command::new(&exe)
+            .args(["serve", "--bind", "127.0.0.1:0", "--token", &token, "--data-dir"])
+            .arg(&data)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::fs::File::create(data.join("serve.log")).unwrap())
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {} (build it: cargo build -p stageact-server): {e}", exe.display()));
+        let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+        let mut first = String::new();
+        out.read_line(&mut first).unwrap();
+        let addr = first
+            .split("://")
+            .nth(1)
+            .and_then(|rest| rest.split('/').next())
+            .unwrap_or_else(|| {
+                panic!("{}: expected `StageACT console: http://HOST:PORT/…`, found {first:?}", exe.display())
+            })
+            .to_owned();
+        // Keep reading its output so that it never blocks on a full pipe.
+        std::thread::Builder::new().name("serve-stdout".into()).spawn(move || for _ in out.lines() {}).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        // Ready as `Console::wait_ready` has it: robot state and camera both fresh.
+        let fresh = |v: &serde_json::Value| v.as_f64().is_some_and(|ms| ms < 1000.0);
+        loop {
+            let s = console::api_at(&addr, &token, "GET", "/api/status", "").1;
+            if fresh(&s["streams"]["lowstate_age_ms"]) && fresh(&s["streams"]["camera_age_ms"]) {
+                break;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "the `stageact serve` child at {addr}: robot state or camera missing after 60 s: {}",
+                s["streams"]
+            );
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        eprintln!("soak: the child's log: {}", data.join("serve.log").display());
+        Soaked {
+            addr,
+            token,
+            pid: child.id(),
+            runs: stageact_server::record::store::RunStore::open(&data).unwrap(),
+            in_process: None,
+            child: Some(child),
+        }
+    }
+
+    fn status(&self) -> serde_json::Value {
+        console::api_at(&self.addr, &self.token, "GET", "/api/status", "").1
+    }
+
+    /// Stops the console: a child with SIGTERM, as a service manager would; its exit status.
+    fn stop(mut self) -> Option<std::process::ExitStatus> {
+        drop(self.in_process.take());
+        let mut child = self.child.take()?;
+        let _ = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
+        Some(child.wait().unwrap())
+    }
+}
+
 const USAGE: &str = "usage: console-bench [--viewers 50] [--seconds 300] [--aborts 20] [--check]
        console-bench --chatty SECONDS [--addr HOST:PORT --token T] [--prompt-ticks 2] [--check]
-       console-bench --soak MINUTES [--viewers 20] [--run-seconds 20] [--warmup-runs 1] [--prompt-ticks 2] [--check]
+       console-bench --soak MINUTES [--child] [--viewers 20] [--run-seconds 20] [--warmup-runs 1] [--prompt-ticks 2] [--check]
 (the module documentation of tests/bench/console.rs says what each measures)";
 
 fn main() {
@@ -383,7 +509,7 @@ fn main() {
     eprintln!("console on {}; {viewers} viewers for {seconds} s, then {aborts} aborts", c.addr());
 
     let stop = Arc::new(AtomicBool::new(false));
-    let threads = spawn_viewers(&c, viewers, &stop);
+    let threads = spawn_viewers(&c.addr().to_string(), c.token(), viewers, &stop);
 
     let mut op = ws(&c, "operator");
     op.send(&json!({"type": "acquire_control"}));

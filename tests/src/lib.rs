@@ -210,8 +210,14 @@ pub mod console {
 
     /// [`http`] with the token, the body parsed as JSON.
     pub fn api(console: &Console, method: &str, path: &str, body: &str) -> (u16, Value) {
-        let auth = format!("Bearer {}", console.token());
-        let (code, body) = http(console, method, path, &[("Authorization", &auth)], body);
+        api_at(&console.addr().to_string(), console.token(), method, path, body)
+    }
+
+    /// [`api`] for the console at `addr` (`host:port`, e.g. a `stageact serve` child) with `token`.
+    pub fn api_at(addr: &str, token: &str, method: &str, path: &str, body: &str) -> (u16, Value) {
+        let auth = format!("Bearer {token}");
+        let (code, _, raw) = http_raw_at(addr, method, path, &[("Authorization", &auth)], body);
+        let body = String::from_utf8_lossy(&raw);
         (code, serde_json::from_str(&body).unwrap_or_else(|e| panic!("{method} {path}: not JSON ({e}): {body}")))
     }
 
@@ -224,11 +230,22 @@ pub mod console {
         headers: &[(&str, &str)],
         body: &str,
     ) -> (u16, String, Vec<u8>) {
-        let mut s = TcpStream::connect(console.addr()).unwrap();
+        http_raw_at(&console.addr().to_string(), method, path, headers, body)
+    }
+
+    /// [`http_raw`] to the console at `addr` (`host:port`).
+    pub fn http_raw_at(
+        addr: &str,
+        method: &str,
+        path: &str,
+        headers: &[(&str, &str)],
+        body: &str,
+    ) -> (u16, String, Vec<u8>) {
+        let mut s = TcpStream::connect(addr).unwrap();
         s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
         let mut req = format!("{method} {path} HTTP/1.1\r\n");
         if !headers.iter().any(|(k, _)| k.eq_ignore_ascii_case("host")) {
-            req.push_str(&format!("Host: {}\r\n", console.addr()));
+            req.push_str(&format!("Host: {addr}\r\n"));
         }
         if !headers.iter().any(|(k, _)| k.eq_ignore_ascii_case("connection")) {
             req.push_str("Connection: close\r\n");
