@@ -397,6 +397,27 @@ mod tests {
     }
 
     #[test]
+    fn a_torso_against_the_wall_slides_along_it_when_the_step_has_a_part_along_it() {
+        // In front of the wall beside the opening, asked to walk forward and sideways towards
+        // the opening: the wall stops the forward part, the sideways part goes on (a refused
+        // whole step left the robot where it met the wall, y ≈ −0.55).
+        let mut params = EpisodeParams::from_seed(3, DoorVariant::Latched);
+        params.start = kinematics::BasePose { x: -0.3, y: -0.75, yaw: 0.0 };
+        let mut sim = Sim::new(params);
+        let mut deepest: f32 = 0.0;
+        for _ in 0..24 {
+            sim.apply_velocity([0.3, 0.3, 0.0], 0.5);
+            sim.advance(0.125);
+            deepest = deepest.max(sim.world.base_penetration(&sim.robot.base));
+        }
+        let base = sim.robot.base;
+        assert!(sim.truth().bumps > 0, "never met the wall: {base:?}");
+        assert!(deepest < 1e-4, "the torso went {deepest} m into the wall");
+        assert!(base.y > -0.2, "did not slide along the wall towards the opening: {base:?}");
+        assert!(base.x < 0.0 && sim.door().door_angle < 0.02, "through the latched door: {base:?}, {:?}", sim.door());
+    }
+
+    #[test]
     fn on_a_latch_free_door_the_expert_skips_to_s4() {
         let (truth, labels) = run_expert(EpisodeParams::from_seed(7, DoorVariant::NoLatch), 30.0, 40.0);
         assert!(truth.success, "{truth:?}");

@@ -165,24 +165,64 @@ impl SimRobot {
             y: self.base.y + (s * vx + c * vy) * dt,
             yaw: self.base.yaw + w * dt,
         };
-        // Walking into the wall or the shut door: the body stops; it may still turn where turning
-        // does not push it in further. A step is refused when it goes deeper, not merely when it
-        // ends inside: asking only whether the pose before was clear let a robot that had turned
-        // a corner of its torso into the wall walk on through it and through the latched door
-        // (seen in evaluation: "through" with the door never opened, 2026-12-17).
+        // Walking into the wall or the shut door: the body stops in the direction that would take
+        // it in and keeps the rest of the step (collide and slide). A walking controller asked
+        // for a diagonal step while its torso leans on a wall walks sideways along the wall; the
+        // wall stops only the part of the motion into it. Refusing the whole step instead trapped
+        // even the scripted expert: under DART perturbation 12 of 34 latched doors ended with the
+        // torso against the wall beside the opening, the expert asking for vy ≈ +0.3 m/s towards
+        // the opening for 30 s and the robot not moving (2026-12-17).
+        //
+        // A step is refused when it goes deeper, not merely when it ends inside: asking only
+        // whether the pose before was clear let a robot that had turned a corner of its torso
+        // into the wall walk on through it and through the latched door (seen in evaluation:
+        // "through" with the door never opened, 2026-12-17).
         const EPS: f32 = 1e-6;
         let before = penetration(&self.base);
         if penetration(&next) > before + EPS {
-            let turned = BasePose { yaw: next.yaw, ..self.base };
-            if penetration(&turned) <= before + EPS {
-                self.base = turned;
-            }
-            self.base_velocity[0] = 0.0;
-            self.base_velocity[1] = 0.0;
+            let (kept, blocked) = self.slide(next, |p| penetration(p) <= before + EPS);
+            self.base = kept;
+            // The velocity into the obstacle is lost; the velocity along it is kept.
+            let [bvx, bvy, _] = self.base_velocity;
+            let (wx, wy) = (c * bvx - s * bvy, s * bvx + c * bvy);
+            let (wx, wy) = (if blocked[0] { 0.0 } else { wx }, if blocked[1] { 0.0 } else { wy });
+            self.base_velocity[0] = c * wx + s * wy;
+            self.base_velocity[1] = -s * wx + c * wy;
             return true;
         }
         self.base = next;
         false
+    }
+
+    /// The part of a refused step from the current pose to `next` that `allowed` accepts, and
+    /// which world axes of its motion were blocked ([x, y]). The obstacles are boxes whose faces lie
+    /// along the world axes (the wall's face, normal x; the opening's edges, normal y), so the
+    /// part along a face is the step's world-y or world-x part; of those allowed, the one that
+    /// moves further is kept, with the turn where the turn is allowed too; failing both, the
+    /// turn alone, else nothing.
+    fn slide(&self, next: BasePose, allowed: impl Fn(&BasePose) -> bool) -> (BasePose, [bool; 2]) {
+        let here = self.base;
+        let (dx, dy) = ((next.x - here.x).abs(), (next.y - here.y).abs());
+        let along_y = BasePose { x: here.x, ..next };
+        let along_x = BasePose { y: here.y, ..next };
+        let mut parts = [(along_y, dy, [true, false]), (along_x, dx, [false, true])];
+        if dx > dy {
+            parts.swap(0, 1);
+        }
+        for (pose, moved, blocked) in parts {
+            if moved <= 0.0 {
+                continue;
+            }
+            if allowed(&pose) {
+                return (pose, blocked);
+            }
+            let straight = BasePose { yaw: here.yaw, ..pose };
+            if allowed(&straight) {
+                return (straight, blocked);
+            }
+        }
+        let turned = BasePose { yaw: next.yaw, ..here };
+        (if allowed(&turned) { turned } else { here }, [true, true])
     }
 
     /// Adds the torque that contact forces exert about each arm joint (motor torque resisting).
