@@ -5,7 +5,7 @@
 //! ```sh
 //! cargo run -p stageact-tests --bin console-bench -- [--viewers 50] [--seconds 300] [--aborts 20]
 //! cargo run -p stageact-tests --bin console-bench -- --chatty SECONDS [--addr HOST:PORT --token T] [--check]
-//! cargo run -p stageact-tests --bin console-bench -- --soak MINUTES [--child] [--viewers 20] [--run-seconds 20] [--warmup-runs 1] [--prompt-ticks 2] [--check]
+//! cargo run -p stageact-tests --bin console-bench -- --soak MINUTES [--child] [--viewers 20] [--run-seconds 20] [--warmup-runs 1] [--prompt-ticks 2] [--fd-slack 0] [--check]
 //! ```
 //!
 //! `--chatty`: one run with only the chatty operator (below), against this build's console or,
@@ -21,8 +21,9 @@
 //! tick-with-that-stage latency (p50 / p99 / max, in ticks), and whether every recorded run reads
 //! back (through our reader, and through the Python `mcap` reader `tests/tools/read_mcap.py` where
 //! `STAGEACT_PYTHON` names a Python with it). `--check` exits 1 when memory grew more than 5 %
-//! after the warm-up, descriptors stayed above the warm-up's count (the fewest over the last third
-//! of the runs: a leak stays, a socket open at one sample does not), a run does not read back, or
+//! after the warm-up, descriptors grew (the fewest over the last third of the runs above the most
+//! over the first third, plus `--fd-slack`, default 0: a leak grows, a socket open at some samples
+//! and not others does not), a run does not read back, or
 //! a prompt took more than 2 ticks at p99 (`--prompt-ticks`) (overruns are reported; a debug build
 //! on two cores has some).
 //!
@@ -227,6 +228,7 @@ fn soak(minutes: f64) -> bool {
     let run_seconds = arg("--run-seconds", 20);
     let warmup = arg("--warmup-runs", 1).max(1);
     let prompt_budget = arg("--prompt-ticks", 2) as f64;
+    let fd_slack = arg("--fd-slack", 0) as usize;
     let c = if flag("--child") { Soaked::child() } else { Soaked::in_process() };
     eprintln!(
         "soak: console on {} ({}, pid {}); {viewers} viewers, runs of {run_seconds} s for {minutes} min",
@@ -317,13 +319,15 @@ fn soak(minutes: f64) -> bool {
         base_rss as f64 / 1024.0,
         end_usage.0 as f64 / 1024.0
     );
-    // A descriptor leak grows with the runs; one socket or file open at the moment of a sample
-    // (Zenoh's, a viewer's mid-handshake) does not. So the descriptors that stayed: the fewest
-    // over the last third of the samples.
+    // A descriptor leak grows with the runs; a socket or file that is open at some samples and
+    // not at others (a `serve` child alternates 57/58 from run to run) does not. So the soak's
+    // two ends are compared: the fewest over the last third of the samples against the most over
+    // the first third (from the warm-up run on).
     let tail = samples.len().div_ceil(3).max(1);
+    let early_fds = samples.iter().take(tail).map(|u| u.1).max().unwrap_or(base_fds);
     let kept_fds = samples.iter().rev().take(tail).map(|u| u.1).min().unwrap_or(end_usage.1);
     println!(
-        "  open file descriptors: {base_fds} after run {warmup}, {} at the end, at least {kept_fds} over the last {tail} runs",
+        "  open file descriptors: {base_fds} after run {warmup}, {} at the end; at most {early_fds} over the first {tail} runs, at least {kept_fds} over the last {tail}",
         end_usage.1
     );
     println!("  control-loop overruns: {overruns}; viewers missed {missed} ticks (lagged)");
@@ -355,9 +359,10 @@ fn soak(minutes: f64) -> bool {
     if growth > 5.0 {
         failures.push(format!("resident memory grew {growth:.1} % after run {warmup} (budget 5 %)"));
     }
-    if kept_fds > base_fds {
-        failures
-            .push(format!("open file descriptors grew {base_fds} → {kept_fds} (the fewest over the last {tail} runs)"));
+    if kept_fds > early_fds + fd_slack {
+        failures.push(format!(
+            "open file descriptors grew: at most {early_fds} over the first {tail} runs, at least {kept_fds} over the last {tail}"
+        ));
     }
     if !unreadable.is_empty() {
         failures.push(format!("{} recorded runs do not read back", unreadable.len()));
@@ -415,6 +420,7 @@ impl Soaked {
         let mut child = std::process::Command::new(&exe)
             .args(["serve", "--bind", "127.0.0.1:0", "--token", &token, "--data-dir"])
             .arg(&data)
+            .stdin(std::process::Stdio::null())
             .stdout(std::process::Stdio::piped())
             .stderr(std::fs::File::create(data.join("serve.log")).unwrap())
             .spawn()
@@ -463,6 +469,7 @@ impl Soaked {
     }
 
     /// Stops the console: a child with SIGTERM, as a service manager would; its exit status.
+    /// (A bench that panics before this kills the child in `drop`: no console outlives it.)
     fn stop(mut self) -> Option<std::process::ExitStatus> {
         drop(self.in_process.take());
         let mut child = self.child.take()?;
@@ -471,9 +478,18 @@ impl Soaked {
     }
 }
 
+impl Drop for Soaked {
+    fn drop(&mut self) {
+        if let Some(child) = self.child.as_mut() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
 const USAGE: &str = "usage: console-bench [--viewers 50] [--seconds 300] [--aborts 20] [--check]
        console-bench --chatty SECONDS [--addr HOST:PORT --token T] [--prompt-ticks 2] [--check]
-       console-bench --soak MINUTES [--child] [--viewers 20] [--run-seconds 20] [--warmup-runs 1] [--prompt-ticks 2] [--check]
+       console-bench --soak MINUTES [--child] [--viewers 20] [--run-seconds 20] [--warmup-runs 1] [--prompt-ticks 2] [--fd-slack 0] [--check]
 (the module documentation of tests/bench/console.rs says what each measures)";
 
 fn main() {
