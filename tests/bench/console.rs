@@ -242,9 +242,8 @@ fn soak(minutes: f64) -> bool {
     op.send(&json!({"type": "acquire_control"}));
     let deadline = Instant::now() + Duration::try_from_secs_f64(minutes * 60.0).unwrap_or(Duration::from_secs(1800));
     let (mut runs, mut latencies, mut refused) = (Vec::new(), Vec::new(), 0u64);
-    let mut baseline = None;
     let first_status = c.status();
-    // (resident KiB, descriptors) after each run from the warm-up on.
+    // (resident KiB, descriptors) after each run from the warm-up on; the first is the baseline.
     let mut samples: Vec<(u64, usize)> = Vec::new();
     while Instant::now() < deadline {
         op.send(&json!({"type": "start", "stage_source": "operator"}));
@@ -259,9 +258,6 @@ fn soak(minutes: f64) -> bool {
         std::thread::sleep(Duration::from_millis(500));
         let usage = process_usage(c.pid);
         eprintln!("  run {}: resident {:.1} MiB, {} descriptors", runs.len(), usage.0 as f64 / 1024.0, usage.1);
-        if runs.len() as u64 == warmup {
-            baseline = Some(usage);
-        }
         if runs.len() as u64 >= warmup {
             samples.push(usage);
         }
@@ -309,7 +305,7 @@ fn soak(minutes: f64) -> bool {
             }
         }
     }
-    let (base_rss, base_fds) = baseline.unwrap_or(end_usage);
+    let (base_rss, base_fds) = samples.first().copied().unwrap_or(end_usage);
     let growth = (end_usage.0 as f64 / base_rss.max(1) as f64 - 1.0) * 100.0;
     let missed: u64 = reports.iter().map(|r| r.missed).sum();
     let mut lat = latencies.clone();
@@ -404,7 +400,7 @@ impl Soaked {
             addr: c.addr().to_string(),
             token: c.token().to_owned(),
             pid: std::process::id(),
-            runs: stageact_server::record::store::RunStore::open(c.runs().dir()).unwrap(),
+            runs: c.runs().clone(),
             in_process: Some(c),
             child: None,
         }
