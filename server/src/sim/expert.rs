@@ -9,6 +9,11 @@
 //! boundary the oracle put elsewhere would deadlock a faithful policy — e.g. "press" only once
 //! the fist touches the handle, which a policy imitating the expert's approach (the fist stops
 //! above the lever) never does.
+//!
+//! The expert also falls back as the oracle does: a push on a door that has latched again (the
+//! fist slipped off the handle, or the door swung shut before it was out of the frame) goes back to
+//! S2 after [`RELATCHED_FOR`], approaches and presses again. So the demonstrations show the retry
+//! that a prompt back to S2 asks a policy for, from where a failed push leaves the robot.
 
 use rapier3d::glamx::Vec3;
 
@@ -62,6 +67,13 @@ pub const HELD_OPEN: f32 = 0.15;
 
 /// After letting go, the expert takes the handle again if the door swings back below this, rad.
 pub const REGRAB_BELOW: f32 = 0.10;
+
+/// S2: back off when the fist is below the lever this close to the stand point, m (only reached
+/// when S2 starts again after a push, at the door).
+pub const RETREAT_INSIDE: f32 = 0.25;
+
+/// S4 goes back to S2 once the door has been latched again this long, s.
+pub const RELATCHED_FOR: f32 = 1.0;
 
 /// The oracle's slack on the expert's S2 → S3 tolerances.
 pub const ORACLE_PRESS_SLACK: f32 = 2.5;
@@ -141,6 +153,8 @@ pub struct Expert {
     /// S4 on a latched door: the handle has been let go (the door was open past [`HELD_OPEN`]);
     /// it is not taken again as the door swings.
     let_go: bool,
+    /// S4: how long the door has been latched again, s.
+    relatched: f32,
     /// The last IK solution per arm (left, right), if that arm reached last tick.
     last_reach: [Option<[f32; BODY_JOINTS]>; 2],
     /// This tick's solutions (next tick's `last_reach`; an arm not reached drops its own).
@@ -156,6 +170,7 @@ impl Default for Expert {
             skip_press: false,
             push_ready: false,
             let_go: false,
+            relatched: 0.0,
             last_reach: [None, None],
             this_reach: [None, None],
         }
@@ -240,10 +255,12 @@ impl Expert {
                     let back = 0.5 * d.min(0.3);
                     let above = press_above(p) + Vec3::new(-back, 0.0, back);
                     self.reach(&base, &mut q, Side::Left, above, 40);
-                    // Wait for the arm: no closer than 0.35 m while the fist is below the lever.
+                    // Wait for the arm: no closer than 0.35 m while the fist is below the lever. Back
+                    // off when well inside that (back in S2 after a push, standing where it pressed):
+                    // a fist rising there would catch the lever from below.
                     let fist = p.fists[Side::Left.index()];
                     if d < 0.35 && fist.z < p.handle_tip.z + 0.04 {
-                        v[0] = v[0].min(0.0);
+                        v[0] = if d < RETREAT_INSIDE { -0.15 } else { v[0].min(0.0) };
                     }
                 }
                 // Ready once the measured fist is there, not the commanded one: through the
@@ -269,8 +286,22 @@ impl Expert {
                     self.settle = 0.0;
                 }
             }
+            Stage::S4 if self.relatched >= RELATCHED_FOR => {
+                // The door swung back into the frame and latched again (let go too early, or
+                // pushed off its line): press again, the oracle's fall-back. Without it the push
+                // goes on against a shut door until the time limit.
+                self.stage = Stage::S2;
+                self.let_go = false;
+                self.push_ready = false;
+                self.relatched = 0.0;
+                return self.act_now(p, dt);
+            }
             Stage::S4 => {
                 self.settle += dt;
+                // The latch catches for a few ticks while the fist moves from pressing to holding
+                // the handle down; only a latch that stays caught is a failed push.
+                let relatched = p.latch_enabled && !self.skip_press && p.door.latched;
+                self.relatched = if relatched { self.relatched + dt } else { 0.0 };
                 // A latched door: keep the handle down and push the door out of the frame with the
                 // same fist, standing where it pressed (the right arm cannot reach the door from
                 // there, and stepping sideways would pull the fist off the lever). Then let go,

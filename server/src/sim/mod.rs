@@ -304,7 +304,11 @@ mod tests {
             if truth.success {
                 successes += 1;
                 assert!(truth.unlatched, "seed {seed}: a latched door was unlatched");
-                assert!(labels.windows(2).all(|w| w[1] >= w[0]), "seed {seed}: the expert's stages only advance");
+                // Stages only advance, but for the fall-back from S4 to S2 on a door latched again.
+                let advance = |w: &[Stage]| w[1] >= w[0] || (w[0] == Stage::S4 && w[1] == Stage::S2);
+                let changes: Vec<_> =
+                    labels.windows(2).enumerate().filter(|(_, w)| w[0] != w[1]).map(|(i, w)| (i, w[0], w[1])).collect();
+                assert!(labels.windows(2).all(advance), "seed {seed}: the expert's stages only advance: {changes:?}");
                 assert!(truth.stage_entered.iter().all(Option::is_some), "seed {seed}: the oracle saw every stage");
             } else {
                 failures.push((seed, truth.failed_stage));
@@ -370,6 +374,54 @@ mod tests {
         sim.advance(3.0);
         assert!(sim.door().door_angle < 0.02, "{:?}", sim.door());
         assert!(sim.truth().bumps > bumps, "the closed door stopped the base");
+    }
+
+    #[test]
+    fn a_door_that_latches_again_during_the_push_sends_the_expert_back_to_s2_and_it_opens_it() {
+        let mut sim = Sim::new(EpisodeParams::from_seed(2, DoorVariant::Latched));
+        let mut expert = Expert::default();
+        let dt = 1.0 / 30.0;
+        let hold = Command { body_q: sim.robot().q, ..Command::default() };
+        let mut filter =
+            crate::control::safety::SafetyFilter::new(crate::control::safety::SafetyConfig::default(), hold);
+        let mut send = |sim: &mut Sim, mut cmd: Command| {
+            if filter.apply(&mut cmd).is_err() {
+                cmd = filter.hold();
+            }
+            sim.apply_command(&cmd, 0.3);
+            sim.advance(dt);
+        };
+        while expert.stage() != Stage::S4 {
+            assert!(sim.time() < 30.0, "the expert should press the handle");
+            let cmd = expert.act(&sim.privileged(), dt);
+            send(&mut sim, cmd);
+        }
+        // The fist slips off the handle before the door is out of the frame: arms down, standing,
+        // for 3 s. The handle springs up and the door shuts and latches again.
+        let rest = Command { body_q: kinematics::default_pose(), ..Command::default() };
+        for _ in 0..90 {
+            send(&mut sim, rest);
+        }
+        assert!(sim.door().latched, "{:?}", sim.door());
+        let mut labels = vec![];
+        while !expert.done() && sim.time() < 60.0 {
+            let cmd = expert.act(&sim.privileged(), dt);
+            labels.push(expert.stage());
+            send(&mut sim, cmd);
+        }
+        // Within a little over `RELATCHED_FOR` of pushing on a shut door, back to S2.
+        let back = labels.iter().position(|s| *s != Stage::S4);
+        assert_eq!(
+            back.map(|i| labels[i]),
+            Some(Stage::S2),
+            "{} ticks in S4, then {:?}",
+            back.unwrap_or(labels.len()),
+            back.map(|i| labels[i])
+        );
+        assert!(back.is_some_and(|i| i <= 33), "after {back:?} ticks");
+        assert!(labels.contains(&Stage::S3), "pressed again");
+        let truth = sim.finish();
+        assert!(truth.success, "and opened the door: {truth:?}");
     }
 
     #[test]
