@@ -5,7 +5,78 @@
 //! same keys — overrides them key by key, so that stats or names can be fixed without
 //! re-exporting. [`Contract::from_props`] parses and cross-checks the keys;
 //! [`Contract::check_graph`] then checks them against the graph's declared inputs and outputs.
-//! The keys are listed in `DESIGN.md` §4 and in the README.
+//! The keys are listed below (and in `DESIGN.md` §4).
+//!
+//! # Tensors
+//!
+//! One ONNX file per model, f32, batch 1, static shapes, opset ≥ 17:
+//!
+//! | tensor | shape | meaning |
+//! | --- | --- | --- |
+//! | input `image` | `[1, 3, H, W]` | RGB (or BGR if the contract says so), NCHW, `(u8·scale − mean)/std` per channel |
+//! | input `qpos` | `[1, 29]` | joint state in model space |
+//! | input `stage` | `[1, S]` | stage vector in model space; **absent** in a non-stage baseline (`num_stages` 0) |
+//! | output `actions` | `[1, chunk, 32]` | action chunk in model space; the runtime de-normalises |
+//!
+//! With `stageact.history` = k > 1, `image` is `[1, k, 3, H, W]` and `qpos` `[1, k, 29]`, oldest
+//! first (the paper's "ACT with history" baseline); the runtime keeps the last k observations and
+//! repeats the first one of an episode to fill the history.
+//!
+//! # Metadata keys
+//!
+//! The contract lives in ONNX `metadata_props` (string values, JSON where structured). An optional
+//! sidecar `<model>.json` next to the model — an object with the same keys, values as strings or
+//! plain JSON — overrides them key by key (`--sidecar FILE` picks another, `--no-sidecar` ignores
+//! it; [`Sidecar`](crate::Sidecar) in the API):
+//!
+//! | key | value |
+//! | --- | --- |
+//! | `stageact.contract_version` | `"1"` (required) |
+//! | `stageact.chunk_size`, `stageact.state_dim`, `stageact.action_dim`, `stageact.num_stages` | integers (required; `num_stages` 0 for a baseline) |
+//! | `stageact.state_names`, `stageact.action_names` | JSON lists in tensor order (required) |
+//! | `stageact.stage_names` | JSON list (required when `num_stages` > 0) |
+//! | `stageact.image` | `{"height", "width", "color": "RGB"\|"BGR", "layout": "NCHW", "scale", "mean": [3], "std": [3], "resize": "pil_bilinear"\|"cv_linear"\|"nearest", "camera", "views"}` (required; defaults: RGB, NCHW, 1/255, mean 0, std 1, `pil_bilinear`, views `["head"]`) |
+//! | `stageact.norm.qpos`, `stageact.norm.action` | `{"mode": "mean_std"\|"min_max"\|"identity", "mean", "std", "min", "max", "eps"}` (required) |
+//! | `stageact.norm.stage` | the same (default `identity`: a raw one-hot) |
+//! | `stageact.control_hz` | training control rate (default 30) |
+//! | `stageact.source`, `stageact.scheduler`, `stageact.history` | provenance text; suggested scheduler JSON; k (default 1) |
+//!
+//! Trained models also carry `stageact.training` (the data, steps, batch, seed, training time,
+//! samples/s and the git commit of the code that trained them; `stageact model inspect` prints it).
+//!
+//! **State layout** (names are the contract, this is the default order): left arm 7 (G1 joints
+//! 15–21), right arm 7 (22–28), left Dex-3 7, right Dex-3 7, waist yaw (12). Actions: the same 29
+//! targets, then `base_vx`, `base_vy`, `base_yaw_rate`.
+//!
+//! **Normalisation** is applied outside the network exactly as the training code does; the
+//! formulas, and which statistics are refused at load, are in [`crate::norm`].
+//!
+//! # Two head cameras
+//!
+//! `"views": ["head_left", "head_right"]` ([`View`]) asks for both eyes of the G1's binocular head
+//! camera, as Unitree's ACT deployment (unitree_IL_lerobot) feeds them: the `image` input is then
+//! `[1, 2, 3, H, W]` (`[1, k, 2, 3, H, W]` with history), the eyes in the listed order, each cut
+//! from the head image (left half, right half) and resized to H×W on its own. `serve` then keeps
+//! the whole head image (`--eye` left out; `--eye left` or `right` is refused, since the model
+//! would get one eye twice over or not at all), and `start` is refused while the camera's head
+//! image is not wider than 2:1 — a monocular camera, or a missing `--head-columns` — naming the
+//! frame's size. The simulator renders one monocular head camera, so `serve` on the simulator and
+//! `eval` refuse such a model. `policy/models/fixtures/stageact_stereo.onnx` (random weights) is
+//! checked against PyTorch on whole 320×120 binocular frames and served both eyes of Unitree's
+//! 2560×480 composite (head + wrists) by `server/tests/faults.rs`. The live page's details list
+//! the head image the policy gets and the frame it came from ("1280×480 of 2560×480"). The trainer
+//! makes one-view models only: the simulator has no second eye to record.
+//!
+//! # Refusals
+//!
+//! The runtime refuses a model whose metadata and graph disagree, naming the key or tensor, the
+//! expected and the found value, and the file ([`crate::PolicyError`]), e.g.
+//!
+//! ```text
+//! error: input `qpos`: expected f32 [1, 29], found [1, 28]; model policy/models/broken_qpos28.onnx
+//! error: metadata key `stageact.norm.qpos.mean` (from sidecar m.json): expected 29 values, found 1 values; model m.onnx
+//! error: metadata key `stageact.contract_version` is missing: the file carries no `stageact.*` metadata (…); model plain.onnx
+//! ```
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

@@ -17,6 +17,11 @@
 //! - [`scheduler`]: [`ActionScheduler`], temporal ensembling or chunked execution with latency
 //!   alignment and stage-change flushes.
 //!
+//! Each module's docs are the reference for its part: the ONNX contract an export must satisfy
+//! (tensors, `stageact.*` keys, sidecar, two head cameras, refusals) is in [`contract`], the
+//! formulas in [`norm`], the resize and the tables in [`preprocess`], loading and threads in
+//! [`runner`], the convolution rewrites in [`tune`], chunk execution in [`scheduler`].
+//!
 //! ```no_run
 //! use stageact_policy::{Frame, LoadOptions, Observation, Policy};
 //! # fn main() -> Result<(), stageact_policy::PolicyError> {
@@ -29,6 +34,17 @@
 //! assert_eq!(chunk.len(), 100 * 32);
 //! # Ok(()) }
 //! ```
+//!
+//! # Measuring
+//!
+//! `cargo bench -p stageact-policy` (criterion). `policy/examples/profile_plan.rs` times every node
+//! of tract's plan; `ab_runtime.rs` and `ab_models.rs` interleave load/run variants or model files.
+//! The `stageact model inspect | run | bench` commands and the comparison with onnxruntime
+//! (`policy/train/bench_onnxruntime.py`) are in the server crate's `cli::model` docs. tract runs
+//! the 120×160 reference network (`fixtures/stageact_tiny.onnx`) in 1.2–1.3× onnxruntime's time at
+//! one thread and 1.44–1.47× at two (medians of interleaved rounds, back to back and paced at
+//! 30 Hz), inside the ≤ 1.5× target but close to it at two threads, measured on x86 with AVX-512
+//! (`BENCHMARKS.md`, "Closing the gap").
 
 #![warn(missing_docs)]
 

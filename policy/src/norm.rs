@@ -6,7 +6,11 @@
 //!   replaced by eps (LeRobot's rule).
 //! - `identity`: unchanged (a raw one-hot stage vector).
 //!
-//! The formulas mirror `policy/train/stageact/contract.py`, which produced the golden vectors.
+//! The formulas mirror `policy/train/stageact/contract.py`, which produced the golden vectors:
+//! normalisation is applied outside the network exactly as the training code does (`mean_std` is
+//! LeRobot's rule; ACT exports use eps 0 with std already floored, as the trainer here does, the
+//! std floored at 0.01). A std + eps of 0, or a zero range with eps 0, is refused at load
+//! ([`Norm::from_json`]): it would divide by zero at run time.
 
 use serde::Serialize;
 

@@ -1,11 +1,20 @@
 //! Raw camera frame → the model's normalised NCHW `image` tensor.
 //!
-//! A frame is packed u8 H×W×3 in RGB or BGR (the caller says which). If its size differs from the
-//! contract's, it is resized first with the contract's filter (PIL-compatible bilinear by
-//! default, through `fast_image_resize`, whose convolution filters reproduce PIL's). Then each
-//! channel goes through a 256-entry table holding `(u8·scale − mean)/std`, computed in f32 in the
-//! same order as the PyTorch pipeline, so the result is bit-identical to it. Every buffer is
-//! allocated in [`ImagePreprocessor::new`] (the resizer's scratch on its first resize).
+//! A frame is packed u8 H×W×3 in RGB or BGR (the caller says which; `--bgr` on the CLI). If its
+//! size differs from the contract's, it is resized first with the contract's filter — by default
+//! **bilinear with PIL's antialiasing convolution** (PIL `Image.resize(BILINEAR)`, torchvision
+//! `Resize(antialias=True)`), via [`fast_image_resize`](https://crates.io/crates/fast_image_resize),
+//! which implements PIL's convolution filters with SIMD into a reusable buffer. It is not
+//! bit-exact: its fixed-point rounding differs from PIL's by one level on some pixels (about 13 %
+//! of them on the test frame; a test holds it to ±1). A model trained on PIL-resized frames
+//! therefore sees inputs within 1/255 of its training pipeline; for bit-exact parity, feed frames
+//! at the model's size. `cv_linear` gives OpenCV's `INTER_LINEAR` ([`ResizeFilter`]).
+//!
+//! Then each channel goes through a 256-entry table holding `(u8·scale − mean)/std`, computed in
+//! f32 in the same order as the PyTorch pipeline, so the result is bit-identical to it. Every
+//! buffer is allocated in [`ImagePreprocessor::new`] (the resizer's scratch on its first resize).
+//! A two-eye model's views are cut from the head image first ([`cut_view`]; see "Two head
+//! cameras" in [`crate::contract`]).
 
 use fast_image_resize as fir;
 

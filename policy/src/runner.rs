@@ -12,6 +12,19 @@
 //! picks the pool size. The policy owns that rayon pool and starts each run on it, with the other
 //! workers kept awake for that run, so the thread that calls [`Policy::infer`] waits once per run
 //! and no parallel node waits for a sleeping worker.
+//!
+//! In more words: tract's `multithread-mm` feature is on, and `--threads N` (or
+//! [`LoadOptions::threads`]) gives the kernels a rayon pool of N that the policy owns. Each run is
+//! started on that pool, and while it runs the other workers stay awake taking its parallel work
+//! (as onnxruntime's intra-op pool spins), so no parallel node waits for a sleeping thread; they
+//! sleep again between runs. With the workers awake a split is cheap, so the policy lowers tract's
+//! (process-wide) threading gate from 64 to 16 kernel tiles. The console's default is 1 thread: on
+//! a 2-core machine a second one would take the core the control loop and the simulator use.
+//!
+//! A non-finite output is an error naming the step and the action. The load-time rewrites that,
+//! with the awake pool, make small policy networks faster on x86 (the backbone's convolutions as
+//! [`TiledConv`](crate::tiled_conv::TiledConv), a few-input stem as tract's direct convolution;
+//! figures in `BENCHMARKS.md`, "Closing the gap") are described in [`crate::tune`].
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

@@ -13,7 +13,13 @@
 //!   ACT). Kept as a running weighted sum per future tick in a ring of `chunk_size` slots: O(dims)
 //!   per inserted action and per tick, fixed memory, instead of ACT's O(T²) buffer.
 //! - [`Mode::Chunk`]: LeRobot's `n_action_steps`: execute `n` actions of each chunk (starting at
-//!   its aligned head), then the next chunk replaces what is left.
+//!   its aligned head), then the next (fresher) chunk replaces what is left.
+//!   [`ActionScheduler::wants_chunk`]`(now, latency)` asks for the next chunk early enough that the
+//!   queue never runs dry.
+//!
+//! As configuration ([`SchedulerConfig`], serde): `{"mode": "ensemble", "k": 0.01}` or
+//! `{"mode": "chunk", "n_action_steps": n}`, with `"on_stage_change"`: `"flush"` (default) or
+//! `"keep"`.
 //!
 //! A stage change ([`ActionScheduler::stage_changed`]) flushes every prediction made under the
 //! previous stage and refuses chunks still in flight for it ([`StageChange::Flush`], the default),

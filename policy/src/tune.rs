@@ -17,6 +17,20 @@
 //! direct NCHWc convolutions run the same layers at 40–50 GMAC/s. tract's own direct convolution
 //! suits the stem but is only taken for output rows of ≥ 128 points (a 160-wide input at stride 2
 //! gives 80), and is slower than im2col for the wider layers.
+//!
+//! What it gives: every f32 conv [`TiledConv`] takes (one group, batch 1, stride 1 or 2 along W,
+//! output channels a multiple of 16, constant weights) is rewired to it; on the 120×160 reference
+//! network all four are, and the whole network runs about 25 % faster than with tract's
+//! convolutions (one thread). On a CPU without AVX-512 (most Intel laptops) the same kernel runs on
+//! AVX2 + FMA (16 channels × up to 6 points; about 20 % off the run, emulated). Without either
+//! (aarch64), the convs stay with tract, and a first conv with ≤ 64 inputs per output point
+//! ([`MAX_DIRECT_K`]) is rewired to tract's own direct convolution instead (a filter along W, which
+//! tract only takes for output rows ≥ 128 points). `LoadOptions::rewrites = false` / `model bench
+//! --no-rewrites` turns both off for an A/B; `STAGEACT_TILED_ISA=avx2|off` caps `TiledConv` alone.
+//! [`TiledConv`] is the crate's only unsafe code (SIMD intrinsics and the tile's pointer
+//! arithmetic), confined to its module and tested against a direct convolution over odd shapes;
+//! results agree with tract's to float rounding, and the golden tests run through it. It is a tract
+//! op of ours (tract's `TypedOp`/`EvalOp` traits, no fork of tract).
 
 use std::sync::Arc;
 

@@ -128,8 +128,9 @@ fn a_simulator_run_is_recorded_to_mcap_and_reads_back_in_rust_python_and_the_rev
     let counts = s["recording"]["messages"].as_object().unwrap();
     let ours: std::collections::BTreeSet<&String> = counts.keys().collect();
     let theirs: std::collections::BTreeSet<&String> = py["channels"].as_object().unwrap().keys().collect();
-    // Every topic the README documents, spelt out here (not taken from the recorder's constants):
-    // a topic the recorder drops or renames fails this.
+    // Every topic the recording format documents (`stageact_server::record`, "Topics"), spelt out
+    // here (not taken from the recorder's constants): a topic the recorder drops or renames fails
+    // this.
     let documented = [
         "/camera/head",
         "/command/velocity",

@@ -17,6 +17,56 @@
 //! (`g1-bridge`): `rt/arm_sdk` at 250 Hz, the Dex-3 commands at 100 Hz, and one `SetVelocity` per
 //! [`Robot::command`] call (the thread is woken at once). So the caller — the 30 Hz control tick —
 //! never touches a socket: [`Robot::command`] copies the targets and returns.
+//!
+//! # The robot interface
+//!
+//! [`Robot`]: [`observe`](Robot::observe) (latest snapshot: body q/dq/tau_est in slot order 0–28,
+//! Dex-3 q/dq/tau per hand, pelvis IMU, `mode_machine`, `mode_pr`, `tick`, the 40 wireless-remote
+//! bytes, the age of each stream, the arm stream's phase and weight), [`command`](Robot::command)
+//! (arm + waist targets, hand targets, base velocity), [`engage`](Robot::engage),
+//! [`release`](Robot::release), [`stop`](Robot::stop), [`stats`](Robot::stats) — and
+//! [`ZenohRobot`], its implementation over Zenoh. The simulator implements the same trait (in
+//! lockstep) or answers on the same keys (as a peer). The message formats are those of the
+//! [`stageact_robot`](crate::robot) crate.
+//!
+//! # Keys
+//!
+//! | key (behind the optional scope) | direction | what the bridge does |
+//! | --- | --- | --- |
+//! | `rt/lowstate` | in | decodes `LowState_`, checks its CRC (a bad frame is dropped and counted), copies it into the snapshot |
+//! | `rt/dex3/{left,right}/state` | in | decodes `HandState_` (fewer than 7 motors is counted as an error) |
+//! | `rt/api/sport/response` | in | matches `Response_` to our requests by `identity.id`; counts ok / failed / unmatched / unanswered |
+//! | `rt/arm_sdk` | out | `LowCmd_` + CRC at **250 Hz** while engaged: the whole waist (12–14) and both arms (15–28), kp/kd 80/3 (wrists 40/1.5, waist 60/1.5), `mode` 1 — as Unitree's arm_sdk examples and xr_teleoperate command them (a slot left out at weight 1 would go out with kp = kd = 0, and an unlocked waist would go limp in roll and pitch); waist roll and pitch are held at the pose measured on engage (the policy drives waist yaw only), and a configuration with zero gains on a commanded slot is refused; leg slots zero; `mode_machine` and `mode_pr` copied from the latest state; the commanded position steps toward the target at ≤ 4 rad/s; the **weight** in `motor_cmd[29].q` ramps 0 → 1 over 1 s on `engage` and 1 → 0 over 2 s on `release`, then the stream stops |
+//! | `rt/dex3/{left,right}/cmd` | out | `HandCmd_` (7 motors, `mode` = slot \| 0x10, kp 1.5, kd 0.2) at **100 Hz** while engaged, for each hand whose state has been seen |
+//! | `rt/api/sport/request` | out | one `SetVelocity` (api 7105, `{"velocity":[vx,vy,ω],"duration":0.3}`) per `command`, sent at once; `stop` sends `StopMove` (velocity 0) |
+//! | `rt/lowcmd` | — | **never published**: it would fight Unitree's locomotion controller |
+//!
+//! The console also reads `rt/sportmodestate` (the locomotion FSM it checks before a start) and
+//! the wireless remote's bytes in `rt/lowstate` (L2+B stops the robot from the state callback;
+//! [`remote`] reads the buttons); the README's "Connecting a real G1" says how both are used on
+//! hardware.
+//!
+//! # Timing and safety
+//!
+//! The `duration` of every `SetVelocity` is a robot-side dead-man: if the console stops sending,
+//! the robot stops walking 0.3 s later. [`Robot::engage`] starts from the **measured** pose
+//! (refused, with the reason, if no `rt/lowstate` is younger than 250 ms), so nothing jumps when
+//! the weight comes up. [`Robot::stop`] holds the measured pose and latches: later commands are
+//! ignored (and counted) until the next `engage`. The caller only copies its targets under a short
+//! lock; the `g1-bridge` thread is woken at once by `command` and `stop`. Rates, gains, ramps, the
+//! velocity limit, the joint set and the dead-man time are all [`BridgeConfig`] fields (set from
+//! the config file's `[bridge]` table, [`settings`]), since several of them are unconfirmed on the
+//! hardware (`shared/reference/g1-interface.md`, "Open questions").
+//!
+//! # The Zenoh session
+//!
+//! A **peer** by default (`--mode client` goes through a router), `--connect`/`--listen`
+//! endpoints, multicast scouting **off** (it would find every robot on the LAN;
+//! `--multicast-scouting` turns it on), an optional `--zenoh-config FILE` (JSON5) that the flags
+//! are applied on top of, and `--scope P` for a bridge started with a scope (`P/rt/lowstate`).
+//! Publishers and subscribers are declared once; command publishers use Zenoh's express,
+//! drop-on-congestion QoS so a slow link loses old commands rather than queueing them. The camera
+//! is not the bridge's: see [`crate::camera`].
 
 use std::time::Duration;
 

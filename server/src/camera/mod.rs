@@ -12,6 +12,18 @@
 //! mailbox — an older undecoded payload is replaced and counted, so a slow decoder shows the
 //! newest frame rather than building a queue — and the `camera-decode` thread decodes it and
 //! publishes an `Arc<CameraFrame>` the control loop picks up with [`CameraFeed::latest`].
+//!
+//! Sources: `--camera zmq://HOST:5555` subscribes to the Unitree image server (ZeroMQ PUB, one JPEG
+//! per message, optional 12-byte `dI` header of capture time and frame id); `--camera zenoh:KEY`
+//! takes one JPEG per Zenoh sample (same optional header; the simulator publishes its head camera
+//! on `rt/camera/head` this way). Frames are decoded with zune-jpeg to **RGB** (a JPEG stores
+//! colours; the image server's BGR arrays are encoded as true colours, so a model trained on RGB
+//! needs no swap, and a contract that says `BGR` gets its swap in pre-processing). A composite
+//! frame keeps the head columns (`head_columns`, default all), and a binocular head (wider than
+//! 2:1, like the image server's 480×1280) keeps one eye (left by default; `--eye right|both` for
+//! the others, and a model with both eyes as views gets the whole head). The original JPEG bytes
+//! are kept for forwarding to browsers and recordings without re-encoding. A slow decoder drops old
+//! frames (counted), never queues them.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, PoisonError};

@@ -11,6 +11,21 @@
 //!
 //! `echo` joins the Zenoh network and prints what flows on the G1 keys, like `ros2 topic echo`:
 //! a table of rates and ages once a second, or one JSON line per decoded sample with `--json`.
+//!
+//! ```sh
+//! stageact bridge decode --type LowState_ FILE.cdr          # JSON with the IDL's field names
+//! stageact bridge encode --type LowCmd_ FILE.json -o OUT.cdr  # the same JSON back to CDR, CRC filled
+//! stageact bridge echo --connect tcp/HOST:7447 [--json] [--count N] [--duration S] [--key TOPIC] [--scope P] \
+//!     [--camera zmq://HOST:5555|zenoh:KEY [--head-columns N] [--eye left|right|both]]
+//! ```
+//!
+//! `decode` refuses a bad CRC unless `--ignore-crc`; `encode` computes the `LowCmd_` / `LowState_`
+//! CRC unless `--keep-crc`, and writes to standard output without `-o`. Error offsets count from
+//! the start of the payload (header included), so they match a hex dump of the file. JSON has no
+//! NaN, so a frame holding NaN does not round-trip through the CLI (it prints `null`, which
+//! `encode` refuses). With `--camera`, `echo` also shows what the policy will see of the camera's
+//! frame, through the console's own decoder, once a second (README, "Connecting a real G1", step
+//! 3). The formats themselves are documented in the [`stageact_robot`](crate::robot) crate.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

@@ -1,6 +1,28 @@
 //! `stageact model …`: inspect, run and benchmark a StageACT ONNX model.
 //!
 //! Run with `cargo run -- model inspect policy/models/fixtures/stageact_tiny.onnx`.
+//!
+//! ```sh
+//! stageact model inspect MODEL [--json] [--sidecar FILE | --no-sidecar]
+//! stageact model run MODEL --image FILE.png --qpos '[29 numbers]' [--stage S3|3] [--bgr] [--threads N]
+//! stageact model bench MODEL [--runs N] [--threads 1,2] [--frame 480x640] [--no-rewrites]
+//!                      [--infer-only] [--gap-ms MS] [--json]
+//! ```
+//!
+//! `model inspect` prints the contract (and a trained model's `stageact.training`). `model run`
+//! prints `{"actions": [[32 floats] × chunk]}`. `model bench` reports load time, and the median and
+//! p99 of pre-processing, inference and both, per thread count; each run pre-processes then
+//! infers, as the console's inference thread does, or with `--infer-only` the inferences run back
+//! to back (the network alone). `--gap-ms 30` idles before each run as a 30 Hz loop leaves the
+//! machine between inferences (caches and idle pool threads go cold: the first run after an idle
+//! period is slower). `--no-rewrites` turns the load-time convolution rewrites off
+//! ([`stageact_policy::tune`]). Every failure exits non-zero with a one-line reason. The contract
+//! the commands check is documented in [`stageact_policy::contract`].
+//!
+//! To compare with onnxruntime on the same file, `policy/train/bench_onnxruntime.py MODEL --tract
+//! target/release/stageact --rounds 40 --runs 50 --threads 1,2 [--gap-ms 30]` alternates short
+//! rounds of onnxruntime (in its own process) and `stageact model bench --infer-only`, so a noisy
+//! machine's drift hits both alike, and reports the median per-round ratio.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};

@@ -1,5 +1,6 @@
 //! `stageact runs`: the recorded runs from the command line — list with filters, show one, print
 //! the paper's Tables I/II as Markdown, build a reference trajectory from demonstration runs.
+//! The commands, and what a run holds, are documented in [`crate::record`].
 
 use std::path::PathBuf;
 

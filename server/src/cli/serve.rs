@@ -580,7 +580,7 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
     if !addr.ip().is_loopback() && args.tls_cert.is_none() {
         eprintln!(
             "warning: serving plain HTTP on {addr}, a non-loopback address: the token, the camera and every command \
-             cross the network unencrypted. Use --tls-cert/--tls-key, or a TLS reverse proxy (README, Threat model)."
+             cross the network unencrypted. Use --tls-cert/--tls-key, or a TLS reverse proxy (docs/security.md)."
         );
     }
     println!("  robot:  {}", console.state().robot);

@@ -24,6 +24,41 @@
 //! Nothing here waits on a socket, a browser or the disk. Abort does not even wait for the tick:
 //! [`ControlHandle::abort`] stops the robot from the caller's thread (non-blocking) and the loop
 //! ends the run on its next tick.
+//!
+//! # Timing
+//!
+//! The thread runs a deadline ticker at the model's rate (30 Hz): a tick that wakes more than a
+//! period late skips ahead and is counted as an overrun; lateness and work per tick are measured
+//! (work both as wall-clock time and as the thread's own CPU time, so preemption by other threads
+//! shows as the difference). Client inputs arrive through a bounded queue; a full queue refuses
+//! the input. The inference thread gets an observation only when the scheduler wants a chunk and
+//! the worker is free, so a model slower than a tick never stalls the loop; late chunks are aligned
+//! by the scheduler ([`stageact_policy::scheduler`]). The safety filter ([`safety`]) applies the G1
+//! joint limits, a per-tick step limit and a velocity bound; non-finite values never reach the
+//! robot. Telemetry goes out through bounded broadcast channels and a 5 Hz status snapshot.
+//!
+//! # Runs
+//!
+//! `idle → arming → running ⇄ paused → finished → releasing → idle`. `start` is refused (with the
+//! reason) without fresh robot state and camera; arming ramps the arm_sdk weight and the policy
+//! acts once it is at 1. The stage comes from the run's stage source ([`run`]: `operator`,
+//! `sequence`, `oracle`, `constant`, `random`). The operator can prompt any stage at any time;
+//! every change is an `event` with its tick, source and previous stage. A stage change flushes the
+//! scheduler's predictions for the old stage. `mark_outcome` ends a running run with the operator's
+//! verdict; `release` (after a run) ramps the weight down and gives the arms back to Unitree's
+//! controller. Who may send which command (the control lease) is in `commands`; the messages
+//! themselves are in [`crate::http`].
+//!
+//! # Safety no client can switch off
+//!
+//! `abort` from any authenticated client (viewers included) stops the robot *from the receiving
+//! task*, before the loop's next tick: velocity 0 + StopMove, arms hold their measured position,
+//! later commands ignored; the run ends `aborted`. Stale robot state or camera → hold and
+//! `faulted`; a non-finite model output → `aborted` by `safety`; the controlling operator's
+//! heartbeat lost → `paused` by `watchdog` (resume is explicit). The remote's L2+B stops the robot
+//! from the bridge and the run ends `aborted` by `remote` on the next tick. An inference result
+//! whose observation is older than the run is dropped (`stale_results_dropped`), so a chunk
+//! computed for the previous run never drives this one.
 
 pub mod actions;
 mod commands;

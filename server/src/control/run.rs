@@ -1,6 +1,13 @@
 //! Stage sources: where a run's stage comes from — the operator's prompts, a sequence program
 //! advanced by "next" or by the simulator oracle, the oracle itself, a constant stage, or random
 //! stages (ablations). The operator can prompt any stage whatever the source.
+//!
+//! - `operator`: prompts only.
+//! - `sequence`: a list, default S1…S5; advanced by `next_stage`, or by the oracle with
+//!   `"advance": "oracle"`.
+//! - `oracle`: the simulator's; edge-triggered, so an operator's prompt stands until the oracle
+//!   sees a new transition.
+//! - `constant`, and `random` (seeded, 1–5 s per stage).
 
 use crate::protocol::{Advance, StageSourceKind};
 use crate::stage::Stage;

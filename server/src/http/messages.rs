@@ -3,7 +3,9 @@
 //! field cannot be renamed in one place and not another. The page's TypeScript types
 //! (`web/src/protocol.ts`) are checked against these: a test here writes one sample of each into
 //! `web/src/fixtures/server-messages.json` (and fails if the committed file differs), and the
-//! Vitest suite parses that file and reads every field the page uses.
+//! Vitest suite parses that file and reads every field the page uses. When the committed file is
+//! stale, regenerate it with `STAGEACT_UPDATE_FIXTURES=1 cargo test --workspace --lib
+//! server_messages`. What each message carries is listed in the [protocol](super#the-protocol-v1).
 
 use serde::Serialize;
 

@@ -15,6 +15,69 @@
 //! Everything the loop publishes reaches clients through bounded broadcast channels and a
 //! latest-wins camera slot, so a slow client only ever delays itself (its lost messages are
 //! counted in `/metrics`), never the control loop or the other clients.
+//!
+//! # The protocol (v1)
+//!
+//! What users script against (DESIGN §10; the message types are in [`crate::protocol`]). Every
+//! route but `/healthz` needs the token ([`auth`]); who may reach the console and how to serve it
+//! over TLS is in `docs/security.md`.
+//!
+//! **`GET /ws`**, server to client:
+//!
+//! - `hello`: server, your id and role, model summary, `simulator` — whether a start may choose
+//!   the door and seed — `state_names`, `action_names`, `stage_names`, and `models`: the models on
+//!   offer, each with its contract's summary or its `error`, the running one `current`; sent again
+//!   after a model switch;
+//! - `status` at 5 Hz: run, control holder and `you`, viewers, loop and stream health, bridge
+//!   counters;
+//! - `tick` at 30 Hz: `tick`, `t`, `stage`, `q`, `action`, `velocity` as sent, `inference_ms`,
+//!   `lateness_ms`;
+//! - `event`s, and `error` replies;
+//! - binary camera frames: byte 0 = 1, u32 LE frame id at 4, f64 LE capture time at 8, then the
+//!   JPEG as received — never re-encoded.
+//!
+//! The text messages are one tagged type, [`messages::ServerMessage`], not JSON built by hand; a
+//! test writes a sample of each into `web/src/fixtures/server-messages.json` (see [`messages`]),
+//! and the Vitest suite parses that file and reads every field the page uses.
+//!
+//! **Client messages** (WebSocket text frames, or the body of `POST /api/commands`):
+//! `acquire_control`, `release_control`, `take_control`, `heartbeat`, `start` (`stage_source`,
+//! `sequence`, `stage`, `advance`, `seed`; with the simulator also `episode_seed` and `door`:
+//! `latched` or `no_latch` — refused on a robot — which the live page offers as a door menu and a
+//! seed field), `prompt_stage`, `next_stage`, `pause`, `resume`, `abort`, `mark_outcome`,
+//! `release`, and `select_model` (`name`, from `hello.models`; the lease holder only, while no run
+//! is in progress; the model is loaded off the control thread, then swapped in with a
+//! `model_changed` event and a new `hello` to every client; runs after it record the new model in
+//! their summary).
+//!
+//! **REST**: `POST /api/commands` takes the same JSON and answers `{"ok": true}`, 400 (malformed,
+//! naming the problem), 409 (refused, with the reason), 503 (the loop's input queue is full, or the
+//! loop has stopped: try again) or 504 (no answer within 1 s; 30 s for `select_model`) — one error
+//! type for the command path ([`crate::control::CommandError`]), whose message is also the
+//! WebSocket's `error` reply; `GET /api/status`, `GET /api/model` (the running model: name, path,
+//! contract), `GET /api/models` (what `hello.models` lists), `GET /metrics` (Prometheus text),
+//! `GET /healthz` (no token). The run-review routes (`/api/runs…`, `/api/tables`) are listed in
+//! [`runs`].
+//!
+//! **The control lease**: one client holds it; `take_control` takes it explicitly and is announced
+//! to everyone; only the holder may start, prompt, pause, resume, mark or release. Anyone may
+//! abort.
+//!
+//! **Limits**: client messages are limited to 16 KiB and 50 per second per connection (burst 100;
+//! abort is exempt); a malformed or refused message gets an `error` reply and the connection stays
+//! up. Each client has its own tasks ([`ws`]): a slow client lags its own broadcast receivers
+//! (lost messages are counted in `/metrics`) and skips camera frames (latest wins), never the
+//! loop. Each client is read and written by two tasks, so a client whose downlink is full — the
+//! server's sends to it waiting on TCP, or a writer draining its backlog — is still heard at once:
+//! its abort stops the robot in milliseconds (`tests/e2e/console.rs`,
+//! `a_client_that_does_not_read_still_aborts_at_once`, which stalls a client with a 4 KiB receive
+//! buffer for 12 s first). The reader never waits for the control loop either: it hands each
+//! message over and reads the next, and a third task per client awaits the loop's answers in order
+//! and queues the refusals as `error` replies. A client at the limit — a heartbeat for nearly every
+//! message it receives, 45/s, and a prompt each second — sees every prompt take effect 1–2 ticks
+//! after it is sent (`prompts_from_a_client_at_the_rate_limit_never_queue_behind_its_heartbeats`;
+//! with the old reader that waited on each answer, the same test saw up to 10 ticks, and a
+//! 15-second session in the field grew to 39).
 
 pub mod auth;
 pub mod guard;

@@ -4,6 +4,23 @@
 //!
 //! Every handler does its file work on tokio's blocking pool; ids are digits only
 //! ([`store::parse_id`]), so no request names a path.
+//!
+//! The routes (same token as the rest):
+//!
+//! | route | answers |
+//! | --- | --- |
+//! | `GET /api/runs?model=&outcome=&since=&until=&tag=` | summaries, newest first (without events; `result` is `success`, `failed`, `aborted`, `faulted`, `interrupted` or `unmarked`) |
+//! | `GET /api/runs/{id}` | the whole summary: events, metrics, recording info |
+//! | `GET /api/runs/{id}/series?width=N` | columnar series (t, tick, stage, state, lateness, inference, velocity, q per joint, model state and action per name), every k-th tick so at most N remain; events and frame times |
+//! | `GET /api/runs/{id}/frame?t=S` | the camera JPEG nearest S seconds into the run (`x-frame-time` says which) |
+//! | `GET /api/runs/{id}/mcap` | the recording, streamed as a download (with `Content-Disposition`) |
+//! | `PATCH /api/runs/{id}` | `{"outcome": {"success", "failed_stage", "note"}, "notes", "tags"}`; a new outcome is also added as an event and the metrics follow it (409 while the run is still recording) |
+//! | `GET /api/tables?runs=1,2,3&group=model` | Tables I/II as JSON and Markdown (default: every run the list filters pass) |
+//!
+//! Finished files are read through their index (only the chunks needed: frames near `t`, not the
+//! whole file); a file without a footer (being written, cut off) is read linearly in recovery mode
+//! up to the first damaged record ([`crate::record::read`]). What a recording holds is documented
+//! in [`crate::record`].
 
 use std::sync::Arc;
 
