@@ -269,6 +269,7 @@ impl Console {
                 Some(m) => format!("--model {}", m.display()),
                 None => "the shipped model".to_owned(),
             })?;
+        #[cfg(feature = "sim")]
         let model_path = model_info.path.clone();
         let contract = policy.contract().clone();
 
