@@ -103,6 +103,10 @@ fn image_server_over_zeromq_mono_binocular_and_garbage() {
     let px = |x: usize, y: usize| &f.rgb[(y * 128 + x) * 3..(y * 128 + x) * 3 + 3];
     assert!(px(127, 50)[0] > 200, "the left eye is red up to its edge: {:?}", px(127, 50));
     assert!(feed.age().unwrap() < Duration::from_secs(1));
+    // The age is taken at the caller's time (the control loop's tick), not read off a clock here.
+    let later = f.received + Duration::from_secs(5);
+    assert_eq!(feed.age_at(later), Some(Duration::from_secs(5)));
+    assert_eq!(feed.age_at(f.received), Some(Duration::ZERO));
 
     // Garbage: counted as decode errors, the last good frame stays.
     phase.store(2, Ordering::Relaxed);

@@ -48,7 +48,7 @@ fn the_bridge_drives_the_simulated_robot() {
     let bridge = ZenohRobot::start(&console, &keys, cfg).unwrap();
     let mut obs = Observation::default();
     wait_for("the simulated state", Duration::from_secs(10), || {
-        bridge.observe(&mut obs);
+        bridge.observe(Instant::now(), &mut obs);
         obs.lowstate_age.is_some() && obs.hand_age.iter().all(Option::is_some)
     });
     assert_eq!(obs.mode_machine, 5);
@@ -78,7 +78,7 @@ fn the_bridge_drives_the_simulated_robot() {
         bridge.command(&cmd);
         std::thread::sleep(Duration::from_millis(33));
     }
-    bridge.observe(&mut obs);
+    bridge.observe(Instant::now(), &mut obs);
     assert_eq!(obs.arm_phase, ArmPhase::Engaged);
     assert!((obs.body_q[15] + 0.8).abs() < 0.05, "the simulated shoulder followed: {}", obs.body_q[15]);
     assert!(obs.imu.rpy[2] - start_yaw > 0.3, "the base turned: {} → {}", start_yaw, obs.imu.rpy[2]);
@@ -88,18 +88,18 @@ fn the_bridge_drives_the_simulated_robot() {
     // Stop: the base stops turning; release: the arms go back to Unitree's default pose.
     bridge.stop();
     std::thread::sleep(Duration::from_millis(600));
-    bridge.observe(&mut obs);
+    bridge.observe(Instant::now(), &mut obs);
     let yaw = obs.imu.rpy[2];
     std::thread::sleep(Duration::from_millis(500));
-    bridge.observe(&mut obs);
+    bridge.observe(Instant::now(), &mut obs);
     assert!((obs.imu.rpy[2] - yaw).abs() < 0.02, "stopped: {yaw} → {}", obs.imu.rpy[2]);
     bridge.release();
     wait_for("release", Duration::from_secs(5), || {
-        bridge.observe(&mut obs);
+        bridge.observe(Instant::now(), &mut obs);
         obs.arm_phase == ArmPhase::Released
     });
     std::thread::sleep(Duration::from_millis(500));
-    bridge.observe(&mut obs);
+    bridge.observe(Instant::now(), &mut obs);
     assert!(obs.body_q[15].abs() < 0.05, "weight 0: back to the default pose, got {}", obs.body_q[15]);
     assert_eq!(sim.stats().rejected.load(std::sync::atomic::Ordering::Relaxed), 0);
     let camera_stats = sim.camera_stats().unwrap();

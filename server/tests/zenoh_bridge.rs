@@ -149,7 +149,7 @@ fn state_in_commands_out_over_two_zenoh_sessions() {
     let mut obs = Observation::default();
 
     // Before any state (the robot has not started publishing), engaging is refused with a reason.
-    bridge.observe(&mut obs);
+    bridge.observe(Instant::now(), &mut obs);
     assert!(obs.lowstate_age.is_none(), "no state has been published yet");
     let e = bridge.engage().unwrap_err().to_string();
     assert!(e.contains("rt/lowstate"), "{e}");
@@ -157,9 +157,18 @@ fn state_in_commands_out_over_two_zenoh_sessions() {
 
     // State reaches the snapshot.
     wait_for("rt/lowstate in the observation", Duration::from_secs(10), || {
-        bridge.observe(&mut obs);
+        bridge.observe(Instant::now(), &mut obs);
         obs.lowstate_age.is_some() && obs.hand_age.iter().all(Option::is_some)
     });
+    // Ages are measured at the time the caller passes (the control loop's tick), not read here.
+    let age = obs.lowstate_age.unwrap();
+    let mut later = Observation::default();
+    bridge.observe(Instant::now() + Duration::from_secs(3), &mut later);
+    let later_age = later.lowstate_age.unwrap();
+    assert!(
+        later_age >= age + Duration::from_secs(3) && later_age < age + Duration::from_secs(4),
+        "{age:?} then {later_age:?}"
+    );
     assert_eq!(obs.mode_machine, 5);
     assert_eq!(obs.body_q[18], 0.5);
     assert!((obs.body_q[3] - 0.03).abs() < 1e-6);
@@ -174,7 +183,7 @@ fn state_in_commands_out_over_two_zenoh_sessions() {
     // Engage: the weight ramps 0 → 1 from the measured pose; every sample has a valid CRC.
     bridge.engage().unwrap();
     wait_for("the weight to reach 1", Duration::from_secs(5), || {
-        bridge.observe(&mut obs);
+        bridge.observe(Instant::now(), &mut obs);
         obs.arm_phase == ArmPhase::Engaged
     });
     std::thread::sleep(Duration::from_millis(50));
@@ -281,10 +290,10 @@ fn state_in_commands_out_over_two_zenoh_sessions() {
     assert_eq!(bridge.stats().lowstate.received, before.lowstate.received, "no bad sample applied");
 
     // Ages grow once the state stops.
-    bridge.observe(&mut obs);
+    bridge.observe(Instant::now(), &mut obs);
     let a0 = obs.lowstate_age.unwrap();
     std::thread::sleep(Duration::from_millis(300));
-    bridge.observe(&mut obs);
+    bridge.observe(Instant::now(), &mut obs);
     assert!(obs.lowstate_age.unwrap() >= a0 + Duration::from_millis(300));
     assert!(obs.hand_age[1].unwrap() >= Duration::from_millis(300));
 
@@ -304,7 +313,7 @@ fn state_in_commands_out_over_two_zenoh_sessions() {
     // Release: the weight ramps to 0, then rt/arm_sdk and the hands go quiet.
     bridge.release();
     wait_for("release", Duration::from_secs(5), || {
-        bridge.observe(&mut obs);
+        bridge.observe(Instant::now(), &mut obs);
         obs.arm_phase == ArmPhase::Released
     });
     std::thread::sleep(Duration::from_millis(100));
@@ -343,7 +352,7 @@ fn state_in_commands_out_over_two_zenoh_sessions() {
     });
     wait_for("engaged again", Duration::from_secs(5), || {
         low.put(lowstate(10_001)).wait().unwrap();
-        bridge.observe(&mut obs);
+        bridge.observe(Instant::now(), &mut obs);
         obs.arm_phase == ArmPhase::Engaged
     });
 
@@ -360,7 +369,7 @@ fn state_in_commands_out_over_two_zenoh_sessions() {
                 && parse_set_velocity(&Request::decode(b).unwrap().parameter).unwrap().0 == [0.0; 3]
         })
     });
-    bridge.observe(&mut obs);
+    bridge.observe(Instant::now(), &mut obs);
     assert!(remote_stop_chord(&obs.wireless_remote), "the observation says the chord is held");
     bridge.command(&cmd);
     assert_eq!(bridge.stats().commands_ignored, ignored + 1, "stopped: the policy's command is ignored");
@@ -402,7 +411,7 @@ fn a_scope_prefixes_every_key() {
     let mut obs = Observation::default();
     wait_for("scoped state", Duration::from_secs(10), || {
         low.put(lowstate(1)).wait().unwrap();
-        bridge.observe(&mut obs);
+        bridge.observe(Instant::now(), &mut obs);
         obs.lowstate_age.is_some()
     });
     bridge.engage().unwrap();

@@ -68,7 +68,7 @@
 //! drop-on-congestion QoS so a slow link loses old commands rather than queueing them. The camera
 //! is not the bridge's: see [`crate::camera`].
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
@@ -336,8 +336,10 @@ pub struct BridgeStats {
 /// the caller's thread. The Zenoh implementation is [`ZenohRobot`]; the simulator's lockstep mode
 /// implements it directly.
 pub trait Robot: Send + Sync {
-    /// Copies the latest state into `out` (ages measured now). Allocation-free.
-    fn observe(&self, out: &mut Observation);
+    /// Copies the latest state into `out`, its ages measured at `now` — the caller's clock (the
+    /// control loop's tick time: the wall clock in real time, the virtual one in lockstep), so that
+    /// nothing the loop decides on reads a clock of its own. Allocation-free.
+    fn observe(&self, now: Instant, out: &mut Observation);
 
     /// Sets new targets and velocity (held until the next call). Ignored — and counted — while the
     /// bridge is stopped (after [`stop`](Self::stop), until [`engage`](Self::engage)).

@@ -398,9 +398,8 @@ impl Drop for ZenohRobot {
 }
 
 impl Robot for ZenohRobot {
-    fn observe(&self, out: &mut Observation) {
+    fn observe(&self, now: Instant, out: &mut Observation) {
         let slot = lock(&self.shared.state);
-        let now = Instant::now();
         out.clone_from(&slot.obs);
         out.lowstate_age = slot.lowstate_at.map(|at| now.saturating_duration_since(at));
         out.remote_stops = self.shared.counters.remote_stops.load(Ordering::Relaxed);

@@ -167,9 +167,15 @@ impl CameraFeed {
         lock(&self.latest).clone()
     }
 
-    /// Age of the newest frame (since it was received).
+    /// Age of the newest frame at `now` (since it was received; zero for a frame received after
+    /// `now`). The control loop passes its tick's time; [`age`](Self::age) is the wall clock's.
+    pub fn age_at(&self, now: Instant) -> Option<Duration> {
+        lock(&self.latest).as_ref().map(|f| now.saturating_duration_since(f.received))
+    }
+
+    /// Age of the newest frame now, on the wall clock (for tools that report it).
     pub fn age(&self) -> Option<Duration> {
-        lock(&self.latest).as_ref().map(|f| f.received.elapsed())
+        self.age_at(Instant::now())
     }
 
     /// The counters.

@@ -26,7 +26,7 @@ struct FakeRobot {
 }
 
 impl Robot for FakeRobot {
-    fn observe(&self, out: &mut Observation) {
+    fn observe(&self, _now: Instant, out: &mut Observation) {
         out.lowstate_age = *lock(&self.state_age);
         out.hand_age = [Some(Duration::ZERO); 2];
         out.fsm = Some((500, 0));

@@ -47,12 +47,11 @@ impl Loop {
         }
     }
 
-    /// The camera frame's age at `now`: on the wall clock in real time; in lockstep on the
-    /// virtual clock, against which lockstep frames are stamped (the wall clock says nothing there:
-    /// a slow machine would fault every episode).
+    /// The camera frame's age at `now`, the tick's time: the wall clock in real time; in lockstep
+    /// the virtual clock, against which lockstep frames are stamped (the wall clock says nothing
+    /// there: a slow machine would fault every episode).
     pub(super) fn camera_age(&self, now: Instant) -> Option<Duration> {
-        let camera = self.camera.as_ref()?;
-        if self.lockstep { camera.latest().map(|f| now.saturating_duration_since(f.received)) } else { camera.age() }
+        self.camera.as_ref()?.age_at(now)
     }
 
     /// The last inference's duration in ticks (at least 1): how far ahead to ask for a chunk.
@@ -99,7 +98,7 @@ impl Loop {
                 Err(_) => break,
             }
         }
-        self.robot.observe(&mut self.obs);
+        self.robot.observe(now, &mut self.obs);
         let frame = self.camera.as_ref().and_then(|c| c.latest());
         let camera_age = self.camera_age(now);
         self.watchdogs(now, camera_age);

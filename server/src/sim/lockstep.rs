@@ -5,7 +5,7 @@
 //! loop in turn, so an episode runs as fast as the machine allows and replays identically.
 
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use crate::bridge::{ArmPhase, BridgeError, BridgeStats, Command, Observation, Robot};
 use crate::control::SimHooks;
@@ -81,7 +81,7 @@ impl LockstepRobot {
 }
 
 impl Robot for LockstepRobot {
-    fn observe(&self, out: &mut Observation) {
+    fn observe(&self, _now: Instant, out: &mut Observation) {
         let mut low = lock(&self.low);
         let mut sim = lock(&self.sim);
         sim.lowstate(&mut low);
@@ -139,7 +139,7 @@ impl Robot for LockstepRobot {
 
     fn stop(&self) {
         let mut obs = Observation::default();
-        self.observe(&mut obs);
+        self.observe(Instant::now(), &mut obs);
         let mut arms = lock(&self.arms);
         arms.stopped = true;
         arms.stops += 1;
