@@ -131,7 +131,7 @@ pub fn start(
     camera: Option<Arc<CameraFeed>>,
     sim: Option<BoxedSimHooks>,
 ) -> Result<ControlHandle, String> {
-    let (mut l, tx, outputs) = build(cfg, policy, Arc::clone(&robot), camera, sim, false)?;
+    let (mut l, tx, outputs) = build(cfg, policy, Arc::clone(&robot), camera, sim, Pacing::RealTime)?;
     let stop = Arc::new(AtomicBool::new(false));
     let thread = {
         let stop = Arc::clone(&stop);

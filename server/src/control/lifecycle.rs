@@ -131,14 +131,7 @@ impl Loop {
     /// Hands a run start, end or mark to the recorder; kept and retried if its queue is full.
     pub(super) fn send_control(&mut self, r: Record) {
         let Some(rec) = &self.cfg.recorder else { return };
-        if self.lockstep {
-            return rec.send_wait(r);
-        }
-        if !self.pending.is_empty() {
-            self.pending.push_back(r);
-        } else if let Some(r) = rec.try_send(r) {
-            self.pending.push_back(r);
-        }
+        self.pacing.record_control(rec, r, &mut self.pending);
     }
 
     pub(super) fn retry_control(&mut self) {

@@ -35,7 +35,7 @@ pub fn lockstep(
     sim: Option<BoxedSimHooks>,
 ) -> Result<Lockstep, String> {
     let period = Duration::try_from_secs_f64(1.0 / cfg.hz).map_err(|e| format!("control rate: {e}"))?;
-    let (mut l, _tx, outputs) = build(cfg, policy, robot, camera, sim, true)?;
+    let (mut l, _tx, outputs) = build(cfg, policy, robot, camera, sim, Pacing::Lockstep)?;
     l.holder = Some((LOCKSTEP_CLIENT, "eval".into()));
     Ok(Lockstep { l, now: outputs.epoch, period, heartbeat: true })
 }

@@ -8,6 +8,7 @@
 //! | `handle` | [`start`], the [`ControlHandle`] the server holds, [`Input`], [`CommandError`] |
 //! | `status` | [`Status`] and its parts, [`Outputs`] (the broadcasts and the 5 Hz snapshot), [`CurrentModel`] |
 //! | `lockstep` | [`Lockstep`]: the same loop stepped on a virtual clock (eval, demos, deterministic tests) |
+//! | `pacing` | `Pacing`: the three points where real time and lockstep differ (recording, camera frames, waiting for a chunk), and where the loop's time comes from |
 //! | this file | the loop's state ([`LoopConfig`], the `Loop` and its run), building it, the simulator hooks |
 //! | [`safety`] | the safety filter (limits, step and velocity bounds) and the watchdog timeouts |
 //! | [`actions`] | model state/action names ⇄ the bridge's observation and command |
@@ -67,6 +68,7 @@ mod handle;
 pub mod inference;
 mod lifecycle;
 mod lockstep;
+mod pacing;
 pub mod run;
 pub mod safety;
 mod status;
@@ -90,6 +92,7 @@ use tokio::sync::{broadcast, oneshot};
 
 use self::actions::{ActionMap, hold_measured};
 use self::inference::Inference;
+use self::pacing::Pacing;
 use self::run::StageSource;
 use self::safety::{SafetyConfig, SafetyFilter};
 use crate::bridge::{ArmPhase, BridgeStats, Command, Observation, Robot};
@@ -206,10 +209,8 @@ struct ActiveRun {
 }
 
 struct Loop {
-    /// Driven by [`Lockstep`]: wait for a requested chunk instead of acting without it, and hand
-    /// every record to the recorder (waiting for room, never dropping: nothing is late on a virtual
-    /// clock), camera frames included.
-    lockstep: bool,
+    /// Real time or lockstep: where the two differ (`pacing`'s docs).
+    pacing: Pacing,
     /// Drives `expert` runs instead of the policy (lockstep only).
     demonstrator: Option<Box<dyn Demonstrator>>,
     /// The last camera frame handed to the recorder (lockstep).
@@ -266,7 +267,7 @@ fn build(
     robot: Arc<dyn Robot>,
     camera: Option<Arc<CameraFeed>>,
     sim: Option<BoxedSimHooks>,
-    lockstep: bool,
+    pacing: Pacing,
 ) -> Result<Built, String> {
     cfg.safety.validate()?;
     if !(cfg.hz > 0.0 && cfg.hz <= 1000.0) {
@@ -310,7 +311,7 @@ fn build(
     });
     let first_run_id = cfg.first_run_id.max(1);
     let l = Loop {
-        lockstep,
+        pacing,
         demonstrator: None,
         recorded_frame: None,
         safety: SafetyFilter::new(cfg.safety, Command::default()),

@@ -84,7 +84,7 @@ impl Loop {
     /// counted), waiting for room in lockstep.
     pub(super) fn record(&self, r: Record) {
         if let Some(rec) = &self.cfg.recorder {
-            if self.lockstep { rec.send_wait(r) } else { rec.send(r) }
+            self.pacing.record(rec, r);
         }
     }
 
@@ -106,7 +106,7 @@ impl Loop {
 
         // In lockstep the recorder has no camera of its own: every new frame goes through its
         // queue, so a run's recording holds each frame a tick saw.
-        if self.lockstep
+        if self.pacing.records_frames()
             && let Some(f) = &frame
             && self.run.as_ref().is_some_and(|r| r.state.in_progress())
             && self.recorded_frame != Some(f.frame_id)
@@ -152,8 +152,7 @@ impl Loop {
                 let reset = self.run.as_mut().is_some_and(|r| std::mem::take(&mut r.needs_reset));
                 let ticket = self.scheduler.ticket(self.tick);
                 self.inference.submit(Some(ticket), self.tick, f, &self.qpos, &self.stage_vec, reset);
-                if self.lockstep {
-                    self.inference.wait(Duration::from_secs(60));
+                if self.pacing.result_now(&self.inference) {
                     self.take_inference(now);
                 }
             }
