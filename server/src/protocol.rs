@@ -1,7 +1,8 @@
 //! The v1 wire protocol users script against (DESIGN §10): client messages (WebSocket text frames
 //! and `POST /api/commands` bodies), and what the server sends back — `hello`, `status`, `tick`,
 //! `event`, `error`, and binary camera frames. Names here are product API: extend, never rename.
-//! The protocol as a whole — routes, fields, replies, limits — is documented in [`crate::http`].
+//! The protocol as a whole — routes, fields, replies, limits — is documented in the `http` module
+//! (above this one: it is not linked from here, so that the layering holds in the docs too).
 
 use serde::{Deserialize, Serialize};
 

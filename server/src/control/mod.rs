@@ -48,7 +48,7 @@
 //! scheduler's predictions for the old stage. `mark_outcome` ends a running run with the operator's
 //! verdict; `release` (after a run) ramps the weight down and gives the arms back to Unitree's
 //! controller. Who may send which command (the control lease) is in `commands`; the messages
-//! themselves are in [`crate::http`].
+//! themselves are in the `http` module (above this one, so not linked from here).
 //!
 //! # Safety no client can switch off
 //!

@@ -84,8 +84,8 @@
 //!
 //! # Reading runs back
 //!
-//! Over HTTP: the review API in [`crate::http::runs`]. From the command line
-//! ([`crate::cli::runs`]):
+//! Over HTTP: the review API (the `http::runs` module, above this one). From the command line
+//! (`stageact runs`, the `cli::runs` module):
 //!
 //! ```sh
 //! stageact runs list [--model M --outcome O --since D --until D --tag T] [--json]
