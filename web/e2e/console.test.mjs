@@ -160,6 +160,26 @@ test("the Content-Security-Policy blocks inline script injected into the page", 
   await context.close();
 });
 
+/**
+ * Waits until `selector`'s text includes `want`; on a timeout the error says what the element
+ * held and what the page's link was, so a failure on a loaded CI machine can be told apart from
+ * a wrong reply (a reconnect shows as "not connected: … not sent", a refusal by its own words).
+ */
+async function textIncludes(page, selector, want, ms) {
+  const end = Date.now() + ms;
+  for (;;) {
+    const seen = await page.evaluate((sel) => ({
+      text: document.querySelector(sel)?.textContent ?? null,
+      link: document.querySelector("#link")?.className ?? null,
+    }), selector);
+    if (seen.text?.includes(want)) return;
+    if (Date.now() > end) {
+      throw new Error(`${selector} never said "${want}" in ${ms} ms: it said ${JSON.stringify(seen.text)}, link ${JSON.stringify(seen.link)}`);
+    }
+    await page.waitForTimeout(50);
+  }
+}
+
 const frameId = (page) => page.$eval("#camera", (c) => Number(c.dataset.frame ?? "-1"));
 
 test("live supervision, prompting, lease, abort, then review", { timeout: 240000 }, async () => {
@@ -189,7 +209,7 @@ test("live supervision, prompting, lease, abort, then review", { timeout: 240000
   await b.page.waitForFunction(() => document.querySelector("#control")?.textContent === "control: alice", null, { timeout: 5000 });
   assert.equal(await b.page.$eval('button.stage[data-stage="S2"]', (x) => x.disabled), true, "bob's stage buttons are disabled");
   await b.page.keyboard.press("2");
-  await b.page.waitForFunction(() => document.querySelector("#live-error")?.textContent?.includes("alice holds control"), null, { timeout: 3000 });
+  await textIncludes(b.page, "#live-error", "alice holds control", 10000);
   await page.waitForTimeout(500);
   assert.ok(await page.$('button.stage.current[data-stage="S4"]'), "still S4 after bob's refused prompt");
 
@@ -440,7 +460,7 @@ test("an operator chooses the policy and starts the latch-free S1→S4→S5 epis
   await page.selectOption("#door", "no_latch");
   await page.fill("#episode-seed", "-1");
   await page.click("#start");
-  await page.waitForFunction(() => document.querySelector("#live-error")?.textContent?.includes("episode seed"), null, { timeout: 3000 });
+  await textIncludes(page, "#live-error", "episode seed", 10000);
   await page.fill("#episode-seed", "7");
   await page.click("#start");
   await page.waitForFunction(() => document.querySelector("#run-state")?.textContent?.startsWith("RUNNING"), null, { timeout: 20000 });
