@@ -1,6 +1,7 @@
 //! `stageact-robot`: the robot side of the G1 bridge — the wire formats of the Unitree messages the
 //! console reads and writes, byte-identical to what the robot's DDS topics carry and `zenoh-bridge-dds` forwards
-//! (one sample = the 4-byte encapsulation header + XCDR1 CDR).
+//! (one sample = the 4-byte encapsulation header + XCDR1 CDR), the G1's joint table, and the
+//! [`Command`] a control tick gives the robot (the console's bridge and the simulator both take it).
 //!
 //! | module | owns |
 //! | --- | --- |
@@ -9,6 +10,7 @@
 //! | [`api`] | the `unitree_api` RPC messages [`Request`] and [`Response`] (LocoClient, MotionSwitcher) |
 //! | [`crc`] | Unitree's CRC-32 over the C struct layout of `LowCmd_` / `LowState_` |
 //! | [`joints`] | the G1 body and Dex-3 joints by name: slots, URDF limits, the arm_sdk joint set |
+//! | [`command`] | [`Command`]: what a control tick asks of the robot (body and hand targets, base velocity), shared by the console's bridge and the simulator |
 //! | [`any`] | [`MessageType`] / [`AnyMessage`]: a type chosen at run time (CLI, fuzzing) |
 //!
 //! # On the wire
@@ -71,6 +73,7 @@
 pub mod any;
 pub mod api;
 pub mod cdr;
+pub mod command;
 pub mod crc;
 pub mod hg;
 pub mod joints;
@@ -80,6 +83,7 @@ pub use api::{
     Request, RequestHeader, RequestIdentity, RequestLease, RequestPolicy, Response, ResponseHeader, ResponseStatus,
 };
 pub use cdr::{CdrStruct, DecodeError, Endian, Message, Reader, Writer};
+pub use command::Command;
 pub use hg::{
     ARM_SDK_WEIGHT_SLOT, HandCmd, HandState, ImuState, LOW_CMD_SIZE, LOW_STATE_SIZE, LowCmd, LowState, MotorCmd,
     MotorState, NUM_MOTORS, PressSensorState, SportModeState,

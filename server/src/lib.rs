@@ -11,10 +11,10 @@
 //! | [`http`] | the axum server: `/ws`, REST, `/metrics`, `/healthz`, token auth, Origin check |
 //! | [`protocol`] | the v1 client/server messages (DESIGN §10) |
 //! | [`record`] | the recorder (one MCAP + summary per run, crash recovery), run review reads, the paper's metrics and tables |
-//! | [`sim`] | the built-in simulated G1 and spring-latched door (feature `sim`, on by default): rapier3d world, robot model, episodes, oracle, scripted expert |
+//! | [`sim`] | the built-in simulated G1 and door behind the robot interface (feature `sim`, on by default): the `stageact-sim` crate re-exported, with the lockstep robot, the episode driver, the expert through the safety filter and the real-time Zenoh peer |
 //! | [`sync`] | the poison-tolerant `lock` helper the threads share |
-//! | [`stage`] | the task's stages S1–S5 |
-//! | [`robot`] | re-export of the `stageact-robot` crate: the Unitree G1 wire formats (CDR codec for the hg / api messages, the LowCmd_/LowState_ CRC) |
+//! | [`stage`] | re-export of the `stageact-task` crate: the task's stages S1–S5 |
+//! | [`robot`] | re-export of the `stageact-robot` crate: the Unitree G1 wire formats (CDR codec for the hg / api messages, the LowCmd_/LowState_ CRC), the joint table, the [`robot::Command`] |
 
 pub mod bridge;
 pub mod camera;
@@ -29,5 +29,6 @@ pub use stageact_robot as robot;
 pub mod record;
 #[cfg(feature = "sim")]
 pub mod sim;
-pub mod stage;
+/// The task's stages, from their own crate (`stageact-task`, shared with the simulator).
+pub use stageact_task as stage;
 pub mod sync;

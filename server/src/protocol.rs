@@ -222,8 +222,8 @@ pub enum EventKind {
     ModelChanged,
 }
 
-/// A simulated door, as a `start` may ask for it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+/// A simulated door, as a `start` may ask for it (and `stageact sim --variant` takes it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Door {
     /// Spring-latched: S1→S2→S3→S4→S5.

@@ -397,8 +397,15 @@ fn logged(log: &Path, event: &str, run: u64) -> Vec<Value> {
         .collect()
 }
 
-/// The one JSON log line for `event` about run `run` (fails unless there is exactly one).
+/// The one JSON log line for `event` about run `run` (fails unless there is exactly one). The
+/// child writes its log on its own thread, so a state the API already shows may be logged a
+/// moment later: the line is waited for (up to 3 s), then a short while more for a second one.
 fn logged_once(log: &Path, event: &str, run: u64) -> Value {
+    let end = Instant::now() + Duration::from_secs(3);
+    while logged(log, event, run).is_empty() && Instant::now() < end {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(100));
     let mut lines = logged(log, event, run);
     assert_eq!(lines.len(), 1, "one {event} line for run {run}: {lines:?}");
     lines.remove(0)

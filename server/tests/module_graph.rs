@@ -78,20 +78,18 @@ fn no_top_level_module_imports_in_a_cycle() {
             }
         }
     }
-    // The layers at the bottom depend on nothing of the crate's.
-    for leaf in ["stage", "sync"] {
-        assert!(g[leaf].is_empty(), "{leaf} depends on {:?}", g[leaf]);
-    }
-    // The robot's wire formats are their own crate, re-exported as `robot`: no module of that name
-    // may grow back here, where it could reach into the server.
+    // The layer at the bottom depends on nothing of the crate's.
+    assert!(g["sync"].is_empty(), "sync depends on {:?}", g["sync"]);
+    // The robot's wire formats and the task's stages are their own crates, re-exported as `robot`
+    // and `stage`: no module of either name may grow back here, where it could reach into the
+    // server.
     assert!(!g.contains_key("robot"), "server/src/robot is back; the wire formats live in robot/ (stageact-robot)");
+    assert!(!g.contains_key("stage"), "server/src/stage is back; the stages live in task/ (stageact-task)");
 }
 
-/// The wire-format crate builds without async or network code: its normal dependencies (not the
-/// dev ones) name none of the server's runtime crates, nor the server itself.
-#[test]
-fn the_robot_crate_has_no_async_or_network_dependency() {
-    let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("../robot/Cargo.toml");
+/// One crate's normal `[dependencies]` (not the dev ones), by name.
+fn dependencies(krate: &str) -> Vec<String> {
+    let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(krate).join("Cargo.toml");
     let text = std::fs::read_to_string(&manifest).unwrap();
     let normal = text
         .split("\n[dependencies]\n")
@@ -100,9 +98,41 @@ fn the_robot_crate_has_no_async_or_network_dependency() {
         .split("\n[")
         .next()
         .unwrap_or_default();
-    let names: Vec<&str> = normal.lines().filter_map(|l| l.split(['=', '.']).next()).map(str::trim).collect();
-    assert!(names.contains(&"serde"), "the scan reads the table: {names:?}");
-    for banned in ["tokio", "zenoh", "axum", "zeromq", "futures", "stageact-server", "wgpu", "rapier3d"] {
-        assert!(!names.contains(&banned), "{}: [dependencies] names {banned}", manifest.display());
+    let names: Vec<String> = normal
+        .lines()
+        .filter(|l| !l.trim_start().starts_with('#'))
+        .filter_map(|l| l.split(['=', '.']).next())
+        .map(|n| n.trim().to_owned())
+        .filter(|n| !n.is_empty())
+        .collect();
+    assert!(names.iter().any(|n| n == "serde"), "{}: the scan reads the table: {names:?}", manifest.display());
+    names
+}
+
+/// The wire-format crate and the task's crate build without async, network, graphics or physics
+/// code, and the simulator without async or network code or the console: their normal
+/// dependencies name none of those crates, nor the server.
+#[test]
+fn the_robot_task_and_simulator_crates_have_no_async_or_network_dependency() {
+    let console = ["tokio", "zenoh", "axum", "zeromq", "futures-util", "stageact-server", "stageact-policy"];
+    for krate in ["robot", "task", "sim"] {
+        let names = dependencies(krate);
+        let banned: Vec<&str> = match krate {
+            "sim" => console.to_vec(),
+            _ => console.iter().copied().chain(["wgpu", "rapier3d", "stageact-sim"]).collect(),
+        };
+        for b in banned {
+            assert!(!names.iter().any(|n| n == b), "{krate}/Cargo.toml: [dependencies] names {b}");
+        }
+    }
+    // The other way round: the simulator's physics and rendering live in stageact-sim only, so
+    // simulator code written into the server would not compile.
+    let server = dependencies("server");
+    assert!(server.iter().any(|n| n == "stageact-sim"), "the scan reads the server's table: {server:?}");
+    for b in ["rapier3d", "wgpu", "pollster", "bytemuck", "stageact-jpeg"] {
+        assert!(
+            !server.iter().any(|n| n == b),
+            "server/Cargo.toml: [dependencies] names {b}, which is the simulator's"
+        );
     }
 }

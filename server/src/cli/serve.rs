@@ -60,8 +60,8 @@ pub struct SimServeArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Simulator door variant.
-    #[arg(long, value_enum, default_value_t = crate::sim::DoorVariant::Latched)]
-    pub variant: crate::sim::DoorVariant,
+    #[arg(long, value_enum, default_value_t = crate::protocol::Door::Latched)]
+    pub variant: crate::protocol::Door,
     /// Tests only: the locomotion FSM id the simulator reports (default 500, walking).
     #[arg(long, default_value_t = 500, hide = true)]
     pub sim_fsm: u32,
@@ -314,7 +314,7 @@ impl Console {
                     .port();
                 let endpoint = format!("tcp/127.0.0.1:{port}");
                 let session = SessionOptions::listen_on(&endpoint).open()?;
-                let params = crate::sim::EpisodeParams::from_seed(args.sim.seed, args.sim.variant);
+                let params = crate::sim::EpisodeParams::from_seed(args.sim.seed, args.sim.variant.into());
                 let peer = crate::sim::SimPeer::start(
                     &session,
                     &keys,

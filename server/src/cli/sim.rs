@@ -9,6 +9,7 @@ use serde::Serialize;
 
 use super::bridge::ZenohArgs;
 use crate::bridge::Keys;
+use crate::protocol::Door;
 use crate::sim::camera::HeadCamera;
 use crate::sim::{DoorVariant, EpisodeParams, Expert, GroundTruth, PeerOptions, Sim, SimPeer, run_observed};
 use crate::stage::Stage;
@@ -24,8 +25,8 @@ pub struct SimArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Door variant.
-    #[arg(long, value_enum, default_value_t = DoorVariant::Latched)]
-    pub variant: DoorVariant,
+    #[arg(long, value_enum, default_value_t = Door::Latched)]
+    pub variant: Door,
     /// Zenoh options. Without --listen/--connect the simulator listens on tcp/127.0.0.1:7447.
     #[command(flatten)]
     pub zenoh: ZenohArgs,
@@ -76,8 +77,8 @@ pub struct EpisodesArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Door variant.
-    #[arg(long, value_enum, default_value_t = DoorVariant::Latched)]
-    pub variant: DoorVariant,
+    #[arg(long, value_enum, default_value_t = Door::Latched)]
+    pub variant: Door,
     /// Episode time limit, s.
     #[arg(long, default_value_t = 40.0)]
     pub timeout: f32,
@@ -108,7 +109,7 @@ fn peer(args: &SimArgs) -> anyhow::Result<()> {
     }
     let keys = Keys::new(args.zenoh.scope.as_deref())?;
     let session = opts.open()?;
-    let params = EpisodeParams::from_seed(args.seed, args.variant);
+    let params = EpisodeParams::from_seed(args.seed, args.variant.into());
     let peer = SimPeer::start(
         &session,
         &keys,
@@ -196,7 +197,7 @@ fn episodes(args: &EpisodesArgs) -> anyhow::Result<()> {
     let mut results = Vec::new();
     let mut truths: Vec<GroundTruth> = Vec::new();
     for seed in args.seed..args.seed + args.n {
-        let params = EpisodeParams::from_seed(seed, args.variant);
+        let params = EpisodeParams::from_seed(seed, args.variant.into());
         let mut tick = 0u64;
         let (truth, _) = run_observed(params, Expert::default(), 30.0, args.timeout, |sim, stage| {
             if let Some((camera, dir)) = camera.as_mut()

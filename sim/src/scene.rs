@@ -9,7 +9,7 @@ use super::Sim;
 use super::kinematics::{FIST_RADIUS, head_camera};
 use super::render::{Block, Part, Scene};
 use super::world::{DOOR_HALF_HEIGHT, DOOR_HALF_THICK, DOOR_HALF_WIDTH, HANDLE_PIVOT_LOCAL, LEVER_LENGTH};
-use crate::robot::joints::Side;
+use stageact_robot::joints::Side;
 
 const ARM: [f32; 3] = [0.22, 0.23, 0.25];
 const FIST: [f32; 3] = [0.12, 0.12, 0.13];

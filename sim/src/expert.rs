@@ -19,9 +19,9 @@ use rapier3d::glamx::Vec3;
 
 use super::kinematics::{self, BasePose};
 use super::world::DoorState;
-use crate::bridge::Command;
-use crate::robot::joints::{BODY_JOINTS, Side};
-use crate::stage::Stage;
+use stageact_robot::Command;
+use stageact_robot::joints::{BODY_JOINTS, Side};
+use stageact_task::Stage;
 
 /// Half the camera's horizontal field of view used for "the handle is in view", rad.
 pub const VIEW_HALF_FOV: f32 = 0.55;

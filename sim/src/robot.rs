@@ -18,8 +18,8 @@ use rapier3d::glamx::Vec3;
 
 use super::kinematics::{self, ArmPose, BasePose, arm_base};
 use super::world::LinkForces;
-use crate::robot::joints::{ARM_SDK_JOINTS, BODY, BODY_JOINTS, HAND_JOINTS, Side, hand_limits};
-use crate::robot::{ARM_SDK_WEIGHT_SLOT, HandCmd, HandState, LowCmd, LowState, MotorState};
+use stageact_robot::joints::{ARM_SDK_JOINTS, BODY, BODY_JOINTS, HAND_JOINTS, Side, hand_limits};
+use stageact_robot::{ARM_SDK_WEIGHT_SLOT, HandCmd, HandState, LowCmd, LowState, MotorState};
 
 const JOINT_TAU: f32 = 0.06;
 const JOINT_RATE: f32 = 4.0;

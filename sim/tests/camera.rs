@@ -6,16 +6,15 @@
 //! question, and look at which pixels changed. A camera that looked the wrong way, a part drawn
 //! inside out, or one hidden behind the wall would fail.
 
-#![cfg(feature = "sim")]
 #![allow(clippy::unwrap_used)] // Test helpers outside #[test] functions panic on purpose.
 
 use std::path::PathBuf;
 
 use rapier3d::glamx::Vec3;
-use stageact_server::bridge::Command;
-use stageact_server::sim::render::{HEIGHT, JpegWriter, Part, Renderer, Scene, WIDTH};
-use stageact_server::sim::world::{DOOR_HALF_HEIGHT, DOOR_HALF_WIDTH};
-use stageact_server::sim::{DoorVariant, EpisodeParams, Sim};
+use stageact_robot::Command;
+use stageact_sim::render::{HEIGHT, JpegWriter, Part, Renderer, Scene, WIDTH};
+use stageact_sim::world::{DOOR_HALF_HEIGHT, DOOR_HALF_WIDTH};
+use stageact_sim::{DoorVariant, EpisodeParams, Sim};
 
 fn artifacts() -> PathBuf {
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sim-frames");

@@ -25,7 +25,7 @@ use rapier3d::prelude::*;
 
 use super::episode::EpisodeParams;
 use super::kinematics::{ArmPose, BasePose, FIST_RADIUS};
-use crate::robot::joints::Side;
+use stageact_robot::joints::Side;
 
 /// Door angle below which the latch bolt is still in the strike plate.
 pub const LATCH_CLEAR: f32 = 0.03;

@@ -12,7 +12,7 @@
 
 use rapier3d::glamx::{Quat, Vec3};
 
-use crate::robot::joints::{BODY, BODY_JOINTS, Side, WAIST_YAW};
+use stageact_robot::joints::{BODY, BODY_JOINTS, Side, WAIST_YAW};
 
 /// Height of the waist-yaw joint above the floor.
 pub const WAIST_HEIGHT: f32 = 0.78;

@@ -1,4 +1,14 @@
-//! The task's five stages (StageACT paper, DESIGN §1), by the names models and operators use.
+//! `stageact-task`: the door-opening task's vocabulary, shared by the console, the simulator and
+//! the tools without either depending on the other — its five stages (StageACT paper, DESIGN §1),
+//! by the names models and operators use.
+//!
+//! ```
+//! use stageact_task::Stage;
+//!
+//! assert_eq!(Stage::parse("s3"), Some(Stage::S3));
+//! assert_eq!(Stage::S3.next(), Some(Stage::S4));
+//! assert_eq!(Stage::S4.index(), 3); // the one-hot position a model's stage input uses
+//! ```
 
 use serde::{Deserialize, Serialize};
 

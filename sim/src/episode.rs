@@ -10,10 +10,10 @@ use rand::{RngExt, SeedableRng};
 use serde::Serialize;
 
 use super::kinematics::BasePose;
-use crate::stage::Stage;
+use stageact_task::Stage;
 
 /// Which door.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DoorVariant {
     /// Spring latch: the handle must be pressed past the unlatch angle (S1→S5).
@@ -21,15 +21,6 @@ pub enum DoorVariant {
     Latched,
     /// Latch disabled: the door opens with a push (S1→S4→S5).
     NoLatch,
-}
-
-impl From<crate::protocol::Door> for DoorVariant {
-    fn from(d: crate::protocol::Door) -> Self {
-        match d {
-            crate::protocol::Door::Latched => DoorVariant::Latched,
-            crate::protocol::Door::NoLatch => DoorVariant::NoLatch,
-        }
-    }
 }
 
 /// Which doors a set of episodes opens: one variant, or a seeded mix.
