@@ -8,7 +8,10 @@
 //! trained on the expert's labels is prompted on the same boundaries it was trained on. A
 //! boundary the oracle put elsewhere would deadlock a faithful policy — e.g. "press" only once
 //! the fist touches the handle, which a policy imitating the expert's approach (the fist stops
-//! above the lever) never does.
+//! above the lever) never does. One boundary is not the expert's: the oracle moves on to S4 once
+//! the latch is released, whatever stage it was in — a policy that pressed the lever on its
+//! approach has done what S3 asks, and a supervisor watching prompts the push (the expert never
+//! presses early, so its demonstrations never show this).
 //!
 //! The expert also falls back as the oracle does: a push on a door that has latched again (the
 //! fist slipped off the handle, or the door swung shut before it was out of the frame) goes back to
@@ -114,15 +117,17 @@ impl Privileged {
 }
 
 /// The stage a human would give now, with hysteresis through `previous`: the expert's stage
-/// boundaries on the true state, with slack (module docs). Falls back when a stage failed: a press
-/// whose fist slipped off the lever (latch still shut) goes back to S2, and so does a push against
-/// a door that is (again) latched.
+/// boundaries on the true state, with slack (module docs). Moves on when a stage's goal is met
+/// early: a latch released during the approach (a fist that pressed the lever before the robot
+/// stood at the press point) is the end of pressing, and a supervisor who sees the handle down
+/// prompts the push. Falls back when a stage failed: a press whose fist slipped off the lever
+/// (latch still shut) goes back to S2, and so does a push against a door that is (again) latched.
 pub fn oracle(p: &Privileged, previous: Stage) -> Stage {
     if p.base.x > S5_X {
         return Stage::S5;
     }
     let released = p.door.door_angle > 0.08 || !p.door.latched || !p.latch_enabled;
-    if released && (previous >= Stage::S3 || !p.latch_enabled) {
+    if released && (previous >= Stage::S2 || !p.latch_enabled) {
         // Out of sequence on a latch-free door: search, then push.
         if !p.latch_enabled
             && previous == Stage::S1

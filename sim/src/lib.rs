@@ -242,6 +242,25 @@ mod tests {
     }
 
     #[test]
+    fn the_oracle_prompts_the_push_once_the_latch_is_released_even_during_the_approach() {
+        let mut sim = Sim::new(EpisodeParams::from_seed(2, DoorVariant::Latched));
+        let mut expert = Expert::default();
+        let dt = 1.0 / 30.0;
+        assert_eq!(oracle(&sim.privileged(), Stage::S2), Stage::S2, "latched, far from the press point: approach");
+        while sim.door().latched {
+            assert!(sim.time() < 30.0, "the expert should unlatch");
+            let cmd = expert.act(&sim.privileged(), dt);
+            sim.apply_command(&cmd, 0.3);
+            sim.advance(dt);
+        }
+        let p = sim.privileged();
+        // Whichever stage was prompted before, a released latch on a shut door means: push.
+        for previous in [Stage::S2, Stage::S3, Stage::S4] {
+            assert_eq!(oracle(&p, previous), Stage::S4, "after {previous}, {:?}", p.door);
+        }
+    }
+
+    #[test]
     fn with_no_command_the_robot_stays_and_the_episode_fails_early() {
         let mut sim = Sim::new(EpisodeParams::from_seed(4, DoorVariant::Latched));
         let start = sim.robot().base;

@@ -158,7 +158,11 @@ impl Loop {
             return;
         }
         run.stage = stage;
-        self.scheduler.stage_changed();
+        // A model without a stage input predicts the same under any stage: its predictions stay
+        // (a prompt relabels the run and changes nothing the baseline does).
+        if self.contract.num_stages > 0 {
+            self.scheduler.stage_changed();
+        }
         self.set_stage_vec(stage);
         self.event(now, EventKind::StageChange, Some(previous), source, String::new());
     }

@@ -45,7 +45,8 @@
 //! acts once it is at 1. The stage comes from the run's stage source ([`run`]: `operator`,
 //! `sequence`, `oracle`, `constant`, `random`). The operator can prompt any stage at any time;
 //! every change is an `event` with its tick, source and previous stage. A stage change flushes the
-//! scheduler's predictions for the old stage. `mark_outcome` ends a running run with the operator's
+//! scheduler's predictions for the old stage — of a model that takes the stage; a baseline
+//! without a stage input keeps them (the prompt relabels the run, nothing it does changes). `mark_outcome` ends a running run with the operator's
 //! verdict; `release` (after a run) ramps the weight down and gives the arms back to Unitree's
 //! controller. Who may send which command (the control lease) is in `commands`; the messages
 //! themselves are in the `http` module (above this one, so not linked from here).

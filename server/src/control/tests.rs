@@ -21,6 +21,8 @@ struct FakeRobot {
     /// L2+B presses seen on the remote.
     remote_stops: AtomicU64,
     commands: AtomicU64,
+    /// Every command sent, in order.
+    sent: Mutex<Vec<Command>>,
     stops: AtomicU64,
     engages: AtomicU32,
 }
@@ -36,8 +38,9 @@ impl Robot for FakeRobot {
         out.arm_weight = if out.arm_phase == ArmPhase::Engaged { 1.0 } else { 0.0 };
     }
 
-    fn command(&self, _cmd: &Command) {
+    fn command(&self, cmd: &Command) {
         self.commands.fetch_add(1, Ordering::Relaxed);
+        lock(&self.sent).push(*cmd);
     }
 
     fn engage(&self) -> Result<(), BridgeError> {
@@ -73,7 +76,12 @@ const ALICE: ClientId = 1;
 const BOB: ClientId = 2;
 
 fn harness() -> Harness {
-    let path = stageact_policy::fixtures_dir().join("stageact_tiny.onnx");
+    harness_with("stageact_tiny.onnx")
+}
+
+/// A harness over one of the policy crate's fixtures.
+fn harness_with(fixture: &str) -> Harness {
+    let path = stageact_policy::fixtures_dir().join(fixture);
     let policy = Policy::load(&path, &LoadOptions::default()).unwrap();
     let cfg = LoopConfig::for_contract(policy.contract());
     let robot = Arc::new(FakeRobot { state_age: Mutex::new(Some(Duration::ZERO)), ..FakeRobot::default() });
@@ -153,6 +161,38 @@ impl Harness {
         assert_eq!(run.state, RunState::Running, "engaged arms: running on the next tick");
         run.id
     }
+}
+
+/// The commands of an operator run of `fixture`, 60 ticks, with `prompts` (tick, stage) given.
+fn commands_with_prompts(fixture: &str, prompts: &[(usize, &str)]) -> Vec<Command> {
+    let mut h = harness_with(fixture);
+    h.running();
+    lock(&h.robot.sent).clear();
+    for tick in 0..60 {
+        for (_, stage) in prompts.iter().filter(|(t, _)| *t == tick) {
+            h.send(ALICE, "alice", json!({"type": "prompt_stage", "stage": stage})).unwrap();
+        }
+        h.step_heartbeating(ALICE, "alice", 1);
+    }
+    let sent = lock(&h.robot.sent).clone();
+    assert!(sent.len() >= 55, "commanded every tick: {}", sent.len());
+    sent
+}
+
+#[test]
+fn stage_prompts_change_nothing_a_model_without_a_stage_input_does() {
+    // A baseline cannot see the stage: a prompt relabels the run and must not touch its actions
+    // (no flush of its ensemble), or the comparison with a stage-conditioned model is unfair.
+    let prompts = [(10, "S2"), (25, "S4"), (26, "S2"), (40, "S5")];
+    let plain = commands_with_prompts("act_tiny.onnx", &[]);
+    let prompted = commands_with_prompts("act_tiny.onnx", &prompts);
+    assert_eq!(plain.len(), prompted.len());
+    let first = plain.iter().zip(&prompted).position(|(a, b)| a != b);
+    assert_eq!(first, None, "ACT's commands differ from tick {first:?} on, with prompts at {prompts:?}");
+    // The same comparison sees a stage-conditioned model change (its stage input and its flush).
+    let plain = commands_with_prompts("stageact_tiny.onnx", &[]);
+    let prompted = commands_with_prompts("stageact_tiny.onnx", &prompts);
+    assert!(plain.iter().zip(&prompted).any(|(a, b)| a != b), "StageACT's commands ignore the prompts");
 }
 
 #[test]
