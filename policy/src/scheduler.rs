@@ -24,7 +24,8 @@
 //! A stage change ([`ActionScheduler::stage_changed`]) flushes every prediction made under the
 //! previous stage and refuses chunks still in flight for it ([`StageChange::Flush`], the default),
 //! or keeps them ([`StageChange::Keep`]). Without the flush, the ensemble would keep blending the
-//! old stage's actions for up to `chunk_size` ticks.
+//! old stage's actions for up to `chunk_size` ticks. The console calls it only for a model that
+//! takes the stage: a baseline's predictions do not depend on it, so they are kept.
 //!
 //! The scheduler never allocates after [`ActionScheduler::new`].
 
