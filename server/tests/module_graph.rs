@@ -91,20 +91,12 @@ fn no_top_level_module_imports_in_a_cycle() {
 fn dependencies(krate: &str) -> Vec<String> {
     let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(krate).join("Cargo.toml");
     let text = std::fs::read_to_string(&manifest).unwrap();
-    let normal = text
-        .split("\n[dependencies]\n")
-        .nth(1)
-        .unwrap_or_else(|| panic!("{}: no [dependencies] table", manifest.display()))
-        .split("\n[")
-        .next()
-        .unwrap_or_default();
-    let names: Vec<String> = normal
-        .lines()
-        .filter(|l| !l.trim_start().starts_with('#'))
-        .filter_map(|l| l.split(['=', '.']).next())
-        .map(|n| n.trim().to_owned())
-        .filter(|n| !n.is_empty())
-        .collect();
+    let table: toml::Table = text.parse().unwrap_or_else(|e| panic!("{}: {e}", manifest.display()));
+    let deps = table
+        .get("dependencies")
+        .and_then(toml::Value::as_table)
+        .unwrap_or_else(|| panic!("{}: no [dependencies] table", manifest.display()));
+    let names: Vec<String> = deps.keys().cloned().collect();
     assert!(names.iter().any(|n| n == "serde"), "{}: the scan reads the table: {names:?}", manifest.display());
     names
 }

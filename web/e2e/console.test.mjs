@@ -166,18 +166,18 @@ test("the Content-Security-Policy blocks inline script injected into the page", 
  * a wrong reply (a reconnect shows as "not connected: … not sent", a refusal by its own words).
  */
 async function textIncludes(page, selector, want, ms) {
-  const end = Date.now() + ms;
-  for (;;) {
-    const seen = await page.evaluate((sel) => ({
-      text: document.querySelector(sel)?.textContent ?? null,
-      link: document.querySelector("#link")?.className ?? null,
-    }), selector);
-    if (seen.text?.includes(want)) return;
-    if (Date.now() > end) {
-      throw new Error(`${selector} never said "${want}" in ${ms} ms: it said ${JSON.stringify(seen.text)}, link ${JSON.stringify(seen.link)}`);
-    }
-    await page.waitForTimeout(50);
-  }
+  let seen;
+  await until(
+    () => `${selector} to say "${want}" (it said ${JSON.stringify(seen?.text)}, link ${JSON.stringify(seen?.link)})`,
+    async () => {
+      seen = await page.evaluate((sel) => ({
+        text: document.querySelector(sel)?.textContent ?? null,
+        link: document.querySelector("#link")?.className ?? null,
+      }), selector);
+      return seen.text?.includes(want);
+    },
+    ms,
+  );
 }
 
 const frameId = (page) => page.$eval("#camera", (c) => Number(c.dataset.frame ?? "-1"));
@@ -360,12 +360,13 @@ async function command(msg) {
   return { status: r.status, body: await r.json() };
 }
 
+/** Polls `f` until it returns something truthy; `what` names it in the timeout (a function: said then). */
 async function until(what, f, ms = 10000) {
   const end = Date.now() + ms;
   for (;;) {
     const v = await f();
     if (v) return v;
-    if (Date.now() > end) throw new Error(`timed out waiting for ${what}`);
+    if (Date.now() > end) throw new Error(`timed out waiting for ${typeof what === "function" ? what() : what} after ${ms} ms`);
     await new Promise((r) => setTimeout(r, 50));
   }
 }

@@ -20,7 +20,6 @@ struct FakeRobot {
     phase: Mutex<ArmPhase>,
     /// L2+B presses seen on the remote.
     remote_stops: AtomicU64,
-    commands: AtomicU64,
     /// Every command sent, in order.
     sent: Mutex<Vec<Command>>,
     stops: AtomicU64,
@@ -39,7 +38,6 @@ impl Robot for FakeRobot {
     }
 
     fn command(&self, cmd: &Command) {
-        self.commands.fetch_add(1, Ordering::Relaxed);
         lock(&self.sent).push(*cmd);
     }
 
@@ -260,10 +258,10 @@ fn a_run_goes_from_arming_to_running_paused_marked_released_and_idle() {
 
     // Paused: the robot is held (commands keep coming, as holds) and the run clock goes on.
     h.send(ALICE, "alice", json!({"type": "pause"})).unwrap();
-    let commands = h.robot.commands.load(Ordering::Relaxed);
+    let commands = lock(&h.robot.sent).len();
     h.step_heartbeating(ALICE, "alice", 5);
     assert_eq!(h.run().state, RunState::Paused);
-    assert_eq!(h.robot.commands.load(Ordering::Relaxed), commands + 5, "a hold every tick while paused");
+    assert_eq!(lock(&h.robot.sent).len(), commands + 5, "a hold every tick while paused");
     h.send(ALICE, "alice", json!({"type": "resume"})).unwrap();
     h.step_heartbeating(ALICE, "alice", 1);
     assert_eq!(h.run().state, RunState::Running);
