@@ -1,6 +1,7 @@
 //! `stageact-task`: the door-opening task's vocabulary, shared by the console, the simulator and
 //! the tools without either depending on the other — its five stages (StageACT paper, DESIGN §1),
-//! by the names models and operators use.
+//! by the names models and operators use — and [`follow`], the hysteresis by which an automatic
+//! stage source moves from one stage to the next on a stream of estimates.
 //!
 //! ```
 //! use stageact_task::Stage;
@@ -9,6 +10,8 @@
 //! assert_eq!(Stage::S3.next(), Some(Stage::S4));
 //! assert_eq!(Stage::S4.index(), 3); // the one-hot position a model's stage input uses
 //! ```
+
+pub mod follow;
 
 use serde::{Deserialize, Serialize};
 
