@@ -174,12 +174,13 @@ fn a_constant_stage_stays_put_the_ablation_is_three_rows_and_bad_input_is_named(
     assert!(String::from_utf8_lossy(&out.stderr).contains("0 ≤ K < N"), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
-/// The shipped models on one fixed latched door (seed 2): StageACT finds the handle, presses it
-/// and pushes the door open (S1, S2 and S3 completed, success in about 9 s); the ACT baseline, the
+/// The shipped models on one fixed latched door (seed 22): StageACT finds the handle, presses it
+/// and pushes the door open (S1, S2 and S3 completed, success in about 10 s); the ACT baseline, the
 /// same network without the stage input, is still in S2 at 15 s, as on most latched doors
 /// (BENCHMARKS.md, Table I). A broken normalisation, stage input, image path or export turns the
-/// first outcome into a failure. The raw camera path keeps the test short (the JPEG path opens
-/// this door too, in 273 ticks against 276).
+/// first outcome into a failure. The raw camera path keeps the test short. (The door was seed 2
+/// until the simulator's 30 Hz tick became 33.3 ms instead of 35 ms, 2026-12-18, which changed
+/// that episode.)
 #[test]
 fn on_a_fixed_latched_door_the_shipped_stageact_opens_it_and_act_does_not() {
     let models = concat!(env!("CARGO_MANIFEST_DIR"), "/../policy/models");
@@ -192,7 +193,7 @@ fn on_a_fixed_latched_door_the_shipped_stageact_opens_it_and_act_does_not() {
         "--n",
         "1",
         "--seed",
-        "2",
+        "22",
         "--timeout",
         "15",
         "--jobs",
@@ -211,11 +212,11 @@ fn on_a_fixed_latched_door_the_shipped_stageact_opens_it_and_act_does_not() {
     };
     let stage_act = of("stageact_door.onnx");
     let done: Vec<bool> = (0..5).map(|i| stage_act["metrics"]["stages"][i]["succeeded"] == true).collect();
-    assert_eq!(stage_act["success"], true, "StageACT on seed 2: {stage_act}");
+    assert_eq!(stage_act["success"], true, "StageACT on seed 22: {stage_act}");
     assert_eq!(&done[..3], [true, true, true], "S1–S3 completed: {stage_act}");
     let ticks = stage_act["metrics"]["ticks"].as_u64().unwrap();
-    assert!((200..=400).contains(&ticks), "opened in {ticks} ticks (276 when measured)");
+    assert!((200..=400).contains(&ticks), "opened in {ticks} ticks (290 when measured)");
     let act = of("act_door.onnx");
-    assert_eq!(act["success"], false, "ACT on seed 2: {act}");
+    assert_eq!(act["success"], false, "ACT on seed 22: {act}");
     assert_eq!(act["metrics"]["stages"][2]["entered"], false, "ACT never reaches S3 here: {act}");
 }

@@ -65,8 +65,17 @@ pub fn ready_to_press(p: &Privileged, slack: f32) -> bool {
 }
 
 /// On a latched door the expert holds the handle down (pushing with that fist) until the door is
-/// open this far, rad: well out of the frame.
-pub const HELD_OPEN: f32 = 0.15;
+/// open this far, rad: far enough that the spring does not swing it back into the latch while the
+/// right arm comes up to push, even when that takes a policy 0.4 s longer than the expert (with
+/// 0.15 rad, 22 of 30 seeds' doors latched again after such a gap; with 0.35, none).
+pub const HELD_OPEN: f32 = 0.35;
+
+/// The base's walk while the left fist holds the handle, m/s: a creep until the door is out of the
+/// latch's reach, then faster, so holding on to [`HELD_OPEN`] costs about a second.
+pub const HOLD_WALK: [f32; 2] = [0.04, 0.12];
+
+/// Holding the handle, the base walks faster once the door is open this far, rad.
+pub const HOLD_WALK_FASTER: f32 = 0.15;
 
 /// After letting go, the expert takes the handle again if the door swings back below this, rad.
 pub const REGRAB_BELOW: f32 = 0.10;
@@ -323,7 +332,8 @@ impl Expert {
                 if holding {
                     let target = p.handle_tip + Vec3::new(-0.02, 0.0, -0.06) - p.door_normal * 0.10;
                     self.reach(&base, &mut q, Side::Left, target, 40);
-                    v = [0.04, 0.0, face_door];
+                    let walk = if p.door.door_angle > HOLD_WALK_FASTER { HOLD_WALK[1] } else { HOLD_WALK[0] };
+                    v = [walk, 0.0, face_door];
                     return Command { body_q: q, hand_q: [[0.0; 7]; 2], velocity: v };
                 }
                 // Bring the right fist up in front of the door first, then push: rising straight to

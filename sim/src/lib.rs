@@ -29,8 +29,9 @@
 //!     sim.apply_command(&cmd, 0.3);
 //!     sim.advance(1.0 / 30.0);
 //! }
-//! // `advance` steps whole physics steps: 1/30 s is 7 steps of 5 ms, so 30 ticks are 1.05 s.
-//! assert!((sim.time() - 30.0 * 7.0 * f64::from(stageact_sim::PHYSICS_DT)).abs() < 1e-6);
+//! // `advance` steps whole physics steps and carries the rest: 1/30 s is 6⅔ steps of 5 ms, so
+//! // ticks take 7, 7, 6, … steps and 30 ticks are 200 steps, one second.
+//! assert!((sim.time() - 1.0).abs() < 1e-6);
 //! assert!(sim.door().latched, "a second in, the latched door is still shut");
 //! ```
 
@@ -67,6 +68,8 @@ pub struct Sim {
     robot: SimRobot,
     truth: GroundTruth,
     oracle_stage: Stage,
+    /// Time asked of [`Sim::advance`] and not yet stepped (under one physics step), s.
+    owed: f64,
 }
 
 impl Sim {
@@ -76,7 +79,7 @@ impl Sim {
         let mut world = World::new(&params, PHYSICS_DT);
         world.set_robot(&robot.base, &robot.arm_poses());
         let truth = GroundTruth { variant: params.variant, ..GroundTruth::default() };
-        let mut sim = Sim { params, world, robot, truth, oracle_stage: Stage::S1 };
+        let mut sim = Sim { params, world, robot, truth, oracle_stage: Stage::S1, owed: 0.0 };
         sim.truth.stage_entered[0] = Some(0.0);
         sim
     }
@@ -170,9 +173,18 @@ impl Sim {
         self.apply_velocity(cmd.velocity, velocity_duration);
     }
 
-    /// Advances by `duration` (whole physics steps), updating the ground truth and the oracle.
+    /// Advances by `duration` in whole physics steps, updating the ground truth and the oracle.
+    /// What is left under a step is carried to the next call, so a run of calls keeps the clock
+    /// they ask for: thirty ticks of 1/30 s are one simulated second (rounding each tick to whole
+    /// steps made every 30 Hz tick 7 steps, 35 ms, and lockstep runs 5 % fast against a live
+    /// one).
     pub fn advance(&mut self, duration: f32) {
-        let steps = (duration / PHYSICS_DT).round().max(1.0) as usize;
+        let dt = f64::from(PHYSICS_DT);
+        self.owed += f64::from(duration);
+        // The epsilon keeps a request of exactly n steps from becoming n - 1 by rounding.
+        let steps = ((self.owed + 1e-9) / dt).floor().max(0.0);
+        self.owed = (self.owed - steps * dt).max(0.0);
+        let steps = steps as usize;
         for _ in 0..steps {
             let now = self.world.time();
             let world = &self.world;
@@ -257,6 +269,48 @@ mod tests {
         // Whichever stage was prompted before, a released latch on a shut door means: push.
         for previous in [Stage::S2, Stage::S3, Stage::S4] {
             assert_eq!(oracle(&p, previous), Stage::S4, "after {previous}, {:?}", p.door);
+        }
+    }
+
+    #[test]
+    fn thirty_ticks_are_one_simulated_second() {
+        let mut sim = Sim::new(EpisodeParams::from_seed(3, DoorVariant::Latched));
+        for _ in 0..3 {
+            sim.advance(1.0 / 30.0);
+        }
+        assert!((sim.time() - 0.1).abs() < 1e-6, "three ticks are 20 physics steps: {}", sim.time());
+        for _ in 0..20 {
+            sim.advance(PHYSICS_DT);
+        }
+        assert!((sim.time() - 0.2).abs() < 1e-6, "and a step is a step: {}", sim.time());
+    }
+
+    #[test]
+    fn a_hand_over_slower_than_the_experts_still_leaves_the_door_out_of_the_latch() {
+        // What a policy's smoothed copy of the hand-over does: from the moment the expert would let
+        // go of the handle, 0.4 s with neither fist on the door (arms down, walking on slowly).
+        // The door must not swing back into the latch meanwhile (with the handle let go at
+        // 0.15 rad it did on 22 of 30 seeds).
+        let dt = 1.0 / 30.0;
+        for seed in 0..10 {
+            let mut sim = Sim::new(EpisodeParams::from_seed(seed, DoorVariant::Latched));
+            let mut expert = Expert::default();
+            let mut gap: Option<f32> = None;
+            while !expert.done() && sim.time() < 30.0 {
+                let p = sim.privileged();
+                let mut cmd = expert.act(&p, dt);
+                if gap.is_none() && expert.stage() == Stage::S4 && p.door.door_angle >= expert::HELD_OPEN {
+                    gap = Some(0.4);
+                }
+                if let Some(left) = gap.as_mut().filter(|left| **left > 0.0) {
+                    *left -= dt;
+                    cmd = Command { body_q: kinematics::default_pose(), velocity: [0.15, 0.0, 0.0], ..Command::default() };
+                }
+                sim.apply_command(&cmd, 0.3);
+                sim.advance(dt);
+                assert!(gap.is_none() || !sim.door().latched, "seed {seed}: latched again at {:.2} s", sim.time());
+            }
+            assert!(gap.is_some() && sim.truth().success, "seed {seed}: {:?}", sim.truth());
         }
     }
 
