@@ -107,6 +107,45 @@ class Pipeline(unittest.TestCase):
                 self.assertEqual((training["steps"], training["data"]["seeds"]), (2, [3]))
                 self.assertIn("git_commit", training)
 
+    def test_the_stage_estimator_reads_the_torques_trains_resumes_and_exports(self):
+        from stageact import estimate
+
+        ep = decode_run(self.run_dir, 60, 80)
+        effort = estimate.decode_effort(self.run_dir)
+        self.assertEqual(effort.shape, (len(ep), len(estimate.EFFORT_NAMES)), "one torque row per acting tick")
+        self.assertTrue(np.isfinite(effort).all())
+        out = Path(self.tmp.name) / "train-estimator"
+        args = ["train", "--data", str(self.data), "--out", str(out), "--batch", "8", "--include-failed",
+                "--cache", str(Path(self.tmp.name) / "cache-e"), "--checkpoint-every", "1", "--history", "4"]
+        self.assertEqual(estimate.main(args + ["--steps", "1"]), 0)
+        self.assertEqual(estimate.main(args + ["--steps", "2"]), 0)
+        meta = json.loads((out / "train.json").read_text())
+        self.assertEqual((meta["step"], len(meta["history"])), (2, 2), "resumed at step 1, not from scratch")
+        onnx_path = out / "estimator.onnx"
+        self.assertEqual(estimate.main(["export", "--checkpoint", str(out / "checkpoint.pt"), "--out", str(onnx_path)]), 0)
+        import onnx
+        import onnxruntime as ort
+
+        props = {p.key: p.value for p in onnx.load(str(onnx_path)).metadata_props}
+        self.assertEqual(props["stageact.role"], "stage_estimator")
+        self.assertEqual(props["stageact.history"], "4")
+        self.assertEqual(json.loads(props["stageact.effort_names"])[0], "left_shoulder_pitch")
+        golden = json.loads((out / "estimator.golden.json").read_text())
+        sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+        for case in golden["cases"]:
+            image = np.asarray(case["image_hwc_u8"], np.uint8).transpose(2, 0, 1)[None].astype(np.float32) / 255.0
+            got = sess.run(["stage_probs"], {"image": image, "state": np.float32([case["state"]]),
+                                             "effort": np.float32([case["effort"]])})[0][0]
+            self.assertAlmostEqual(float(got.sum()), 1.0, places=5)
+            np.testing.assert_allclose(got, case["stage_probs"], atol=1e-5)
+
+    def test_a_run_without_torques_is_named(self):
+        from stageact import estimate
+
+        with self.assertRaises(DataError) as e:
+            estimate.decode_effort(Path(self.tmp.name))
+        self.assertIn("summary.json", str(e.exception))
+
     def test_a_fixed_seed_reproduces_the_batches(self):
         eps = load_episodes([self.data], 120, 160, Path(self.tmp.name) / "cache-c", include_failed=True, workers=1)
         cfg = train.Config(num_stages=5)
