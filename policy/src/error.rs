@@ -94,7 +94,7 @@ pub enum PolicyError {
     /// A raw input handed to the runtime does not fit the contract.
     #[error("observation `{field}`: expected {expected}, found {found}")]
     Observation {
-        /// `frame`, `qpos` or `stage`.
+        /// `frame`, `qpos` or `stage` (a stage estimator's: `image`, `state`, `effort`).
         field: &'static str,
         /// What the contract requires.
         expected: String,

@@ -15,7 +15,9 @@
 //! - [`tiled_conv`]: the direct AVX-512 convolution op `tune` puts in place of tract's im2col for
 //!   the backbone convolutions past the stem;
 //! - [`scheduler`]: [`ActionScheduler`], temporal ensembling or chunked execution with latency
-//!   alignment and stage-change flushes.
+//!   alignment and stage-change flushes;
+//! - [`estimator`]: [`StageEstimator`], the stage estimator's own contract and runner (a second
+//!   small model: frame, state and arm torques to stage probabilities).
 //!
 //! Each module's docs are the reference for its part: the ONNX contract an export must satisfy
 //! (tensors, `stageact.*` keys, sidecar, two head cameras, refusals) is in [`contract`], the
@@ -50,6 +52,7 @@
 
 pub mod contract;
 pub mod error;
+pub mod estimator;
 pub mod norm;
 pub mod preprocess;
 pub mod runner;
@@ -59,6 +62,7 @@ pub mod tune;
 
 pub use contract::{ColorOrder, Contract, ImageSpec, ResizeFilter, View};
 pub use error::{PolicyError, Result};
+pub use estimator::{EstimatorContract, StageEstimator};
 pub use norm::Norm;
 pub use preprocess::{Frame, ImagePreprocessor};
 pub use runner::{LoadOptions, ModelFile, Observation, Policy, Sidecar};

@@ -442,6 +442,6 @@ impl Policy {
 }
 
 #[allow(clippy::needless_pass_by_value)] // Used as `map_err(|e| run_err(path, e))`.
-fn run_err(path: &Path, e: TractError) -> PolicyError {
+pub(crate) fn run_err(path: &Path, e: TractError) -> PolicyError {
     PolicyError::Run { message: format!("{e:#}"), path: path.to_owned() }
 }

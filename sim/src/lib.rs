@@ -304,7 +304,11 @@ mod tests {
                 }
                 if let Some(left) = gap.as_mut().filter(|left| **left > 0.0) {
                     *left -= dt;
-                    cmd = Command { body_q: kinematics::default_pose(), velocity: [0.15, 0.0, 0.0], ..Command::default() };
+                    cmd = Command {
+                        body_q: kinematics::default_pose(),
+                        velocity: [0.15, 0.0, 0.0],
+                        ..Command::default()
+                    };
                 }
                 sim.apply_command(&cmd, 0.3);
                 sim.advance(dt);

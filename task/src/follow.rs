@@ -58,7 +58,9 @@ pub enum RulesError {
         field: &'static str,
     },
     /// Stepping back on weaker evidence than moving forward.
-    #[error("back_confidence ({back}) must be at least forward_confidence ({forward}): a step back needs the stronger evidence")]
+    #[error(
+        "back_confidence ({back}) must be at least forward_confidence ({forward}): a step back needs the stronger evidence"
+    )]
     WeakerBack {
         /// `back_confidence`.
         back: f32,
@@ -71,7 +73,9 @@ impl FollowRules {
     /// Checks the rules: confidences in (0, 1], holds of at least one estimate, and a step back
     /// never easier than a step forward.
     pub fn validate(&self) -> Result<(), RulesError> {
-        for (field, found) in [("forward_confidence", self.forward_confidence), ("back_confidence", self.back_confidence)] {
+        for (field, found) in
+            [("forward_confidence", self.forward_confidence), ("back_confidence", self.back_confidence)]
+        {
             if !(found > 0.0 && found <= 1.0) {
                 return Err(RulesError::Confidence { field, found });
             }
@@ -129,10 +133,8 @@ impl StageFollower {
             self.streak = None;
             return None;
         }
-        let (best, p) = probs
-            .iter()
-            .enumerate()
-            .fold((0, f32::MIN), |(bi, bp), (i, &p)| if p > bp { (i, p) } else { (bi, bp) });
+        let (best, p) =
+            probs.iter().enumerate().fold((0, f32::MIN), |(bi, bp), (i, &p)| if p > bp { (i, p) } else { (bi, bp) });
         let best = Stage::ALL[best];
         let (confidence, hold) = match best.cmp(&self.current) {
             std::cmp::Ordering::Equal => {

@@ -376,23 +376,31 @@ def export_main(argv: list[str]) -> int:
     cache = Path(meta["args"].get("cache") or (Path(meta["data"]["dirs"][0]).resolve().parent / "cache"))
     eps = load_episodes(sorted({r.parent.parent for r in runs}), cfg.height, cfg.width, cache, include_failed=True,
                         log=lambda *_: None)
-    eps = [e for e in eps if e.run in {str(r) for r in runs}][: args.golden_cases]
-    if not eps:
+    eps = [e for e in eps if e.run in {str(r) for r in runs}]
+    # One case per stage in turn (S1, S2, …), each the middle tick of that stage in the first
+    # training episode that has it, so the cases ask for different answers.
+    chosen: list[tuple[Episode, int]] = []
+    for c in range(args.golden_cases):
+        ep = next((e for e in eps if (e.stages == c % len(STAGE_NAMES)).any()), None)
+        if ep is not None:
+            ticks = np.flatnonzero(ep.stages == c % len(STAGE_NAMES))
+            chosen.append((ep, int(ticks[len(ticks) // 2])))
+    if not chosen:
         print("error: the checkpoint's training runs are gone; cannot take golden inputs from them", file=sys.stderr)
         return 1
-    samples = Samples(eps, load_efforts(eps, cache), cfg, 0, 0.0)
+    picked = list({id(e): e for e, _ in chosen}.values())
+    samples = Samples(picked, load_efforts(picked, cache), cfg, 0, 0.0)
+    picks = [(next(i for i, p in enumerate(picked) if p is e), t) for e, t in chosen]
     sess = ort.InferenceSession(str(args.out), providers=["CPUExecutionProvider"])
     cases, worst = [], 0.0
-    for c in range(args.golden_cases):
-        ei = c % len(eps)
-        t = (len(eps[ei]) * (c + 1)) // (args.golden_cases + 1)
+    for ei, t in picks:
         x, s, e, _ = samples.inputs(np.array([[ei, t]]), None)
         with torch.no_grad():
             want = model(x, s, e)[0].numpy()
         got = sess.run(["stage_probs"], {"image": x.numpy(), "state": s.numpy(), "effort": e.numpy()})[0][0]
         worst = max(worst, float(np.abs(got - want).max()))
         # The frame as recorded at model size (u8, H×W×RGB): the input is exactly it / 255.
-        cases.append({"image_hwc_u8": eps[ei].images[t].tolist(), "state": s[0].tolist(), "effort": e[0].tolist(),
+        cases.append({"image_hwc_u8": picked[ei].images[t].tolist(), "state": s[0].tolist(), "effort": e[0].tolist(),
                       "stage_probs": want.tolist()})
     if worst > 1e-5:
         print(f"error: onnxruntime differs from PyTorch by {worst:.2e} (> 1e-5)", file=sys.stderr)
