@@ -215,7 +215,7 @@ fn on_a_fixed_latched_door_the_shipped_stageact_opens_it_and_act_does_not() {
     assert_eq!(stage_act["success"], true, "StageACT on seed 22: {stage_act}");
     assert_eq!(&done[..3], [true, true, true], "S1–S3 completed: {stage_act}");
     let ticks = stage_act["metrics"]["ticks"].as_u64().unwrap();
-    assert!((200..=400).contains(&ticks), "opened in {ticks} ticks (290 when measured)");
+    assert!((200..=400).contains(&ticks), "opened in {ticks} ticks (284 when measured)");
     let act = of("act_door.onnx");
     assert_eq!(act["success"], false, "ACT on seed 22: {act}");
     assert_eq!(act["metrics"]["stages"][2]["entered"], false, "ACT never reaches S3 here: {act}");
