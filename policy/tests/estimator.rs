@@ -2,14 +2,20 @@
 //! the training data), its torque history, and its contract's refusals.
 //!
 //! `fixtures/stage_estimator_tiny.onnx` is a briefly trained estimator (300 steps on 16 of the
-//! expert's demonstrations, `python -m stageact.estimate`): a fixture, not a shipped model.
+//! expert's demonstrations, `python -m stageact.estimate`): a fixture.
+//! `policy/models/estimator/stage_estimator.onnx` is the trained one (3000 steps on the current
+//! demonstrations).
 
 #![allow(clippy::unwrap_used)]
 
 use stageact_policy::{Frame, PolicyError, StageEstimator, fixtures_dir, models_dir};
 
 fn golden() -> serde_json::Value {
-    let text = std::fs::read_to_string(fixtures_dir().join("stage_estimator_tiny.golden.json")).unwrap();
+    golden_in(&fixtures_dir().join("stage_estimator_tiny.golden.json"))
+}
+
+fn golden_in(path: &std::path::Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     serde_json::from_str(&text).unwrap()
 }
 
@@ -32,9 +38,21 @@ fn frame_bytes(case: &serde_json::Value) -> Vec<u8> {
 
 #[test]
 fn tract_reproduces_pytorch_s_probabilities_on_every_golden_case() {
-    let doc = golden();
+    check_golden(&fixtures_dir(), "stage_estimator_tiny");
+}
+
+/// The trained estimator in `policy/models/estimator/` (not yet used by the console).
+#[test]
+fn the_trained_estimator_matches_its_golden_cases_and_names_each_stage_once() {
+    let argmax = check_golden(&models_dir().join("estimator"), "stage_estimator");
+    assert_eq!(argmax, [0, 1, 2, 3, 4], "one case per stage, each estimated right");
+}
+
+/// Runs `dir/<stem>.golden.json` through tract; returns each case's most likely stage.
+fn check_golden(dir: &std::path::Path, stem: &str) -> Vec<usize> {
+    let doc = golden_in(&dir.join(format!("{stem}.golden.json")));
     let tol = doc["tolerance_abs"].as_f64().unwrap() as f32;
-    let mut est = StageEstimator::load(&fixtures_dir().join("stage_estimator_tiny.onnx")).unwrap();
+    let mut est = StageEstimator::load(&dir.join(format!("{stem}.onnx"))).unwrap();
     let c = est.contract().clone();
     assert_eq!((c.height, c.width, c.history, c.stage_names.len(), c.effort_names.len()), (60, 80, 8, 5, 14));
     let cases = doc["cases"].as_array().unwrap();
@@ -57,9 +75,10 @@ fn tract_reproduces_pytorch_s_probabilities_on_every_golden_case() {
         assert!((got.iter().sum::<f32>() - 1.0).abs() < 1e-5, "a probability vector: {got:?}");
         argmax.push(got.iter().enumerate().fold(0, |b, (j, p)| if *p > got[b] { j } else { b }));
     }
-    // The cases are ticks of different episodes and stages: a model that ignored its inputs
-    // would give them all the same answer.
-    assert!(argmax.iter().any(|a| *a != argmax[0]) || cases.len() < 2, "{argmax:?}");
+    // The cases are ticks of different stages: a model that ignored its inputs would give them
+    // all the same answer.
+    assert!(argmax.iter().any(|a| *a != argmax[0]), "{argmax:?}");
+    argmax
 }
 
 #[test]
