@@ -58,11 +58,10 @@ pub struct StageEstimator {
     /// image, state, effort.
     tensors: [Arc<Tensor>; 3],
     image: Vec<f32>,
-    /// The last `history` torque rows, oldest first (a ring with `effort_next` the oldest).
+    /// The last `history` torque rows, oldest first (the `effort` tensor's order).
     effort: Vec<f32>,
-    effort_next: usize,
-    effort_rows: usize,
-    effort_flat: Vec<f32>,
+    /// Whether a row has been pushed since the start or the last reset.
+    effort_started: bool,
     probs: Vec<f32>,
 }
 
@@ -70,6 +69,18 @@ impl std::fmt::Debug for StageEstimator {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("StageEstimator").field("path", &self.path).field("contract", &self.contract).finish()
     }
+}
+
+/// A raw input of `found` values where the contract names `names`.
+fn check_len(field: &'static str, names: &[String], found: usize) -> Result<()> {
+    if found == names.len() {
+        return Ok(());
+    }
+    Err(PolicyError::Observation {
+        field,
+        expected: format!("{} values ({} …)", names.len(), names[0]),
+        found: format!("{found} values"),
+    })
 }
 
 fn prepare_err(path: &Path) -> impl Fn(TractError) -> PolicyError + '_ {
@@ -213,9 +224,7 @@ impl StageEstimator {
         Ok(StageEstimator {
             image: vec![0.0; pre.tensor_len()],
             effort: vec![0.0; contract.history * e],
-            effort_next: 0,
-            effort_rows: 0,
-            effort_flat: vec![0.0; contract.history * e],
+            effort_started: false,
             probs: vec![0.0; n],
             pre,
             tensors,
@@ -232,38 +241,31 @@ impl StageEstimator {
 
     /// Forgets the torque history (a new run).
     pub fn reset(&mut self) {
-        self.effort_rows = 0;
-        self.effort_next = 0;
+        self.effort_started = false;
     }
 
     /// One tick's torques, in `effort_names` order.
     pub fn push_effort(&mut self, row: &[f32]) -> Result<()> {
         let e = self.contract.effort_names.len();
-        if row.len() != e {
-            return Err(PolicyError::Observation {
-                field: "effort",
-                expected: format!("{e} values ({} …)", self.contract.effort_names[0]),
-                found: format!("{} values", row.len()),
-            });
-        }
-        let k = self.contract.history;
-        if self.effort_rows == 0 {
+        check_len("effort", &self.contract.effort_names, row.len())?;
+        if self.effort_started {
+            // Oldest first: drop the oldest row, the new one goes last (k × 14 floats).
+            self.effort.copy_within(e.., 0);
+            let last = self.effort.len() - e;
+            self.effort[last..].copy_from_slice(row);
+        } else {
             // Until k rows have come, the first stands for the ticks before it (as in training).
             for slot in self.effort.chunks_exact_mut(e) {
                 slot.copy_from_slice(row);
             }
-            self.effort_next = 1 % k;
-        } else {
-            self.effort[self.effort_next * e..(self.effort_next + 1) * e].copy_from_slice(row);
-            self.effort_next = (self.effort_next + 1) % k;
+            self.effort_started = true;
         }
-        self.effort_rows += 1;
         Ok(())
     }
 
     /// The stage probabilities for this frame and state with the torque history pushed so far.
     pub fn estimate(&mut self, frame: &Frame<'_>, state: &[f32]) -> Result<&[f32]> {
-        if self.effort_rows == 0 {
+        if !self.effort_started {
             return Err(PolicyError::Observation {
                 field: "effort",
                 expected: "at least one torque row pushed before the first estimate".into(),
@@ -271,19 +273,10 @@ impl StageEstimator {
             });
         }
         let mut image = std::mem::take(&mut self.image);
-        let done = self.pre.process(frame, &mut image);
+        let effort = std::mem::take(&mut self.effort);
+        let loaded = self.pre.process(frame, &mut image).and_then(|()| self.load_inputs(&image, state, &effort));
         self.image = image;
-        done?;
-        let (e, k) = (self.contract.effort_names.len(), self.contract.history);
-        for i in 0..k {
-            let src = (self.effort_next + i) % k;
-            self.effort_flat[i * e..(i + 1) * e].copy_from_slice(&self.effort[src * e..(src + 1) * e]);
-        }
-        let effort = std::mem::take(&mut self.effort_flat);
-        let image = std::mem::take(&mut self.image);
-        let loaded = self.load_inputs(&image, state, &effort);
-        self.effort_flat = effort;
-        self.image = image;
+        self.effort = effort;
         loaded?;
         self.infer()
     }
@@ -296,14 +289,7 @@ impl StageEstimator {
     }
 
     fn load_inputs(&mut self, image: &[f32], state: &[f32], effort: &[f32]) -> Result<()> {
-        let s = self.contract.state_names.len();
-        if state.len() != s {
-            return Err(PolicyError::Observation {
-                field: "state",
-                expected: format!("{s} values ({} …)", self.contract.state_names[0]),
-                found: format!("{} values", state.len()),
-            });
-        }
+        check_len("state", &self.contract.state_names, state.len())?;
         for (field, t, src) in [("image", 0, image), ("state", 1, state), ("effort", 2, effort)] {
             let tensor = Arc::make_mut(&mut self.tensors[t]);
             let mut view = tensor.try_as_plain_ram_mut().map_err(|e| run_err(&self.path, e))?;

@@ -182,7 +182,7 @@ impl Sim {
         let dt = f64::from(PHYSICS_DT);
         self.owed += f64::from(duration);
         // The epsilon keeps a request of exactly n steps from becoming n - 1 by rounding.
-        let steps = ((self.owed + 1e-9) / dt).floor().max(0.0);
+        let steps = ((self.owed + 1e-9) / dt).floor();
         self.owed = (self.owed - steps * dt).max(0.0);
         let steps = steps as usize;
         for _ in 0..steps {
@@ -240,6 +240,45 @@ impl Sim {
     }
 }
 
+/// One latched episode of the expert with a slower hand-over imposed: from the tick it would let go
+/// of the handle (S4, the door at [`expert::HELD_OPEN`]), `gap` seconds with neither fist on the
+/// door (arms down, walking on at 0.15 m/s), then the expert again, until it opens the door or 40 s
+/// pass. What a policy's smoothed copy of the hand-over does; `sim/examples/hand_over_gap.rs`
+/// counts it over seeds.
+pub fn hand_over_gap_episode(seed: u64, gap: f32) -> HandOverGap {
+    let dt = 1.0 / 30.0;
+    let mut sim = Sim::new(EpisodeParams::from_seed(seed, DoorVariant::Latched));
+    let mut expert = Expert::default();
+    let mut left: Option<f32> = None;
+    let mut latched_again = false;
+    while !expert.done() && !sim.truth().success && sim.time() < 40.0 {
+        let p = sim.privileged();
+        let mut cmd = expert.act(&p, dt);
+        if left.is_none() && expert.stage() == Stage::S4 && p.door.door_angle >= expert::HELD_OPEN {
+            left = Some(gap);
+        }
+        if let Some(l) = left.as_mut().filter(|l| **l > 0.0) {
+            *l -= dt;
+            cmd = Command { body_q: kinematics::default_pose(), velocity: [0.15, 0.0, 0.0], ..Command::default() };
+        }
+        sim.apply_command(&cmd, 0.3);
+        sim.advance(dt);
+        latched_again |= left.is_some() && sim.door().latched;
+    }
+    HandOverGap { handed_over: left.is_some(), latched_again, truth: sim.truth().clone() }
+}
+
+/// What [`hand_over_gap_episode`] saw.
+#[derive(Debug, Clone)]
+pub struct HandOverGap {
+    /// Whether the expert reached its let-go (so the gap was imposed).
+    pub handed_over: bool,
+    /// Whether the door latched again at any tick after that.
+    pub latched_again: bool,
+    /// The episode's ground truth.
+    pub truth: GroundTruth,
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -291,30 +330,10 @@ mod tests {
         // go of the handle, 0.4 s with neither fist on the door (arms down, walking on slowly).
         // The door must not swing back into the latch meanwhile (with the handle let go at
         // 0.15 rad it did on 22 of 30 seeds).
-        let dt = 1.0 / 30.0;
         for seed in 0..10 {
-            let mut sim = Sim::new(EpisodeParams::from_seed(seed, DoorVariant::Latched));
-            let mut expert = Expert::default();
-            let mut gap: Option<f32> = None;
-            while !expert.done() && sim.time() < 30.0 {
-                let p = sim.privileged();
-                let mut cmd = expert.act(&p, dt);
-                if gap.is_none() && expert.stage() == Stage::S4 && p.door.door_angle >= expert::HELD_OPEN {
-                    gap = Some(0.4);
-                }
-                if let Some(left) = gap.as_mut().filter(|left| **left > 0.0) {
-                    *left -= dt;
-                    cmd = Command {
-                        body_q: kinematics::default_pose(),
-                        velocity: [0.15, 0.0, 0.0],
-                        ..Command::default()
-                    };
-                }
-                sim.apply_command(&cmd, 0.3);
-                sim.advance(dt);
-                assert!(gap.is_none() || !sim.door().latched, "seed {seed}: latched again at {:.2} s", sim.time());
-            }
-            assert!(gap.is_some() && sim.truth().success, "seed {seed}: {:?}", sim.truth());
+            let run = hand_over_gap_episode(seed, 0.4);
+            assert!(!run.latched_again, "seed {seed}: latched again: {:?}", run.truth);
+            assert!(run.handed_over && run.truth.success, "seed {seed}: {:?}", run.truth);
         }
     }
 

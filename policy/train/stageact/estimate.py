@@ -39,12 +39,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .contract import CONTRACT_VERSION, IMAGENET_MEAN, IMAGENET_STD, STAGE_NAMES, STATE_NAMES
+from .contract import _ARM, CONTRACT_VERSION, IMAGENET_MEAN, IMAGENET_STD, STAGE_NAMES, STATE_NAMES
 from .data import ACTION_TOPIC, DataError, Episode, load_episodes, read_summary
+from .train import git_commit, parse_seeds, random_shift, sampled_ticks
 
 STATE_TOPIC = "/robot/joint_state"
 ROLE = "stage_estimator"
-_ARM = ["shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch", "wrist_yaw"]
 EFFORT_NAMES = [f"left_{j}" for j in _ARM] + [f"right_{j}" for j in _ARM]
 EFFORT_CACHE_VERSION = 1
 
@@ -169,12 +169,7 @@ class Samples:
     def __init__(self, episodes: list[Episode], efforts: list[np.ndarray], cfg: EstimatorConfig, shift: int,
                  stage_balance: float):
         self.eps, self.efforts, self.cfg, self.shift = episodes, efforts, cfg, shift
-        self.ticks = np.concatenate([np.stack([np.full(len(e), i), np.arange(len(e))], 1) for i, e in enumerate(episodes)])
-        stages = np.concatenate([e.stages for e in episodes]).astype(int)
-        counts = np.bincount(stages, minlength=len(STAGE_NAMES)).astype(float)
-        balanced = 1.0 / ((counts > 0).sum() * counts[stages])
-        self.p = (1 - stage_balance) / len(stages) + stage_balance * balanced
-        self.p /= self.p.sum()
+        self.ticks, self.p = sampled_ticks(episodes, stage_balance)
 
     def inputs(self, picks: np.ndarray, rng: np.random.Generator | None) -> tuple[torch.Tensor, ...]:
         k = self.cfg.history
@@ -187,12 +182,8 @@ class Samples:
             efforts.append(self.efforts[ei][window])
             labels.append(int(e.stages[t]))
         x = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).float().div_(255.0)
-        if rng is not None and self.shift > 0:
-            n, _, h, w = x.shape
-            s = self.shift
-            padded = F.pad(x, (s, s, s, s), mode="replicate")
-            dx, dy = rng.integers(0, 2 * s + 1, n), rng.integers(0, 2 * s + 1, n)
-            x = torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(n)])
+        if rng is not None:
+            x = random_shift(x, self.shift, rng)
         return x, torch.from_numpy(np.stack(states)), torch.from_numpy(np.stack(efforts)), torch.tensor(labels)
 
     def draw(self, seed: int, step: int, batch: int) -> tuple[torch.Tensor, ...]:
@@ -225,8 +216,6 @@ def _checkpoint(path: Path, net: StageEstimator, opt, step: int, meta: dict) -> 
 
 
 def train_main(argv: list[str]) -> int:
-    from .train import git_commit, parse_seeds
-
     p = argparse.ArgumentParser(prog="python -m stageact.estimate train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, action="append", required=True, help="a data directory (DIR/runs/<id>); repeatable")

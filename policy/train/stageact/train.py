@@ -129,6 +129,28 @@ def compute_stats(episodes: list[Episode], floor: float, num_stages: int) -> Sta
     )
 
 
+def sampled_ticks(episodes: list[Episode], stage_balance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every tick as (episode, t), with its sampling probability: a mix of uniform over ticks and
+    uniform over the stages present (then over the ticks of the stage)."""
+    ticks = np.concatenate([np.stack([np.full(len(e), i), np.arange(len(e))], 1) for i, e in enumerate(episodes)])
+    stages = np.concatenate([e.stages for e in episodes]).astype(int)
+    counts = np.bincount(stages, minlength=len(STAGE_NAMES)).astype(float)
+    balanced = 1.0 / ((counts > 0).sum() * counts[stages])
+    p = (1 - stage_balance) / len(stages) + stage_balance * balanced
+    return ticks, p / p.sum()
+
+
+def random_shift(x: torch.Tensor, shift: int, rng: np.random.Generator) -> torch.Tensor:
+    """[N, 3, H, W] images, each shifted by up to ``shift`` px (edges replicated); 0: unchanged."""
+    if shift <= 0:
+        return x
+    n, _, h, w = x.shape
+    padded = F.pad(x, (shift, shift, shift, shift), mode="replicate")
+    dx = rng.integers(0, 2 * shift + 1, n)
+    dy = rng.integers(0, 2 * shift + 1, n)
+    return torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(n)])
+
+
 class Batches:
     """Draws batches from the episodes, normalised, as tensors. A batch is drawn from
     ``(seed, step)`` alone, so it is the same after a resume."""
@@ -142,13 +164,7 @@ class Batches:
         # Every tick, with its sampling weight: a mix of uniform over ticks and uniform over stages
         # (then over the ticks of the stage). The labels steer the sampling of every kind alike,
         # the baselines' included; they are an input only to StageACT.
-        self.ticks = np.concatenate([np.stack([np.full(len(e), i), np.arange(len(e))], 1) for i, e in enumerate(episodes)])
-        stages = np.concatenate([e.stages for e in episodes]).astype(int)
-        counts = np.bincount(stages, minlength=5).astype(float)
-        present = (counts > 0).sum()
-        balanced = 1.0 / (present * counts[stages])
-        self.p = (1 - stage_balance) / len(stages) + stage_balance * balanced
-        self.p /= self.p.sum()
+        self.ticks, self.p = sampled_ticks(episodes, stage_balance)
         self.qmean = np.float32(stats.qpos.mean)
         self.qstd = np.float32(stats.qpos.std)
         self.amean = np.float32(stats.action.mean)
@@ -159,14 +175,7 @@ class Batches:
     def _images(self, frames: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
         """[N, H, W, 3] u8 -> [N, 3, H, W] normalised, each shifted by up to ``shift`` px."""
         x = torch.from_numpy(frames).to(self.device).permute(0, 3, 1, 2).float().div_(255.0)
-        if self.shift > 0:
-            n, _, h, w = x.shape
-            s = self.shift
-            padded = F.pad(x, (s, s, s, s), mode="replicate")
-            dx = rng.integers(0, 2 * s + 1, n)
-            dy = rng.integers(0, 2 * s + 1, n)
-            x = torch.stack([padded[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(n)])
-        return (x - self.img_mean) / self.img_std
+        return (random_shift(x, self.shift, rng) - self.img_mean) / self.img_std
 
     def chunk(self, e: Episode, t: int) -> tuple[np.ndarray, np.ndarray]:
         k = self.cfg.chunk_size
