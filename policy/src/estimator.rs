@@ -165,6 +165,12 @@ impl StageEstimator {
     pub fn load(path: &Path) -> Result<StageEstimator> {
         let bytes =
             std::fs::read(path).map_err(|source| PolicyError::Io { what: "model", source, path: path.to_owned() })?;
+        StageEstimator::from_bytes(&bytes, path)
+    }
+
+    /// [`load`](Self::load) from the file's bytes (e.g. compiled into the binary); `path` names it
+    /// in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<StageEstimator> {
         let proto = onnx()
             .proto_model_for_read(&mut &bytes[..])
             .map_err(|e| PolicyError::Onnx { message: format!("{e:#}"), path: path.to_owned() })?;
@@ -237,6 +243,11 @@ impl StageEstimator {
     /// What the file declares.
     pub fn contract(&self) -> &EstimatorContract {
         &self.contract
+    }
+
+    /// The file it was loaded from (as given).
+    pub fn path(&self) -> &Path {
+        &self.path
     }
 
     /// Forgets the torque history (a new run).

@@ -10,6 +10,10 @@ Writes into ``policy/models/fixtures/`` (the runtime's test fixtures):
                                head_right (image [1, 2, 3, H, W]); its golden frames are whole
                                binocular images, 2W x H, that the runtime cuts in two
 * ``broken_qpos28.onnx``       qpos input is [1, 28] while its metadata says state_dim 29
+* ``stage_estimator_scripted.onnx``   a stage estimator (its contract) whose answer a test picks
+                               by the frame's brightness: mean 0.1 -> S1, 0.3 -> S2, 0.5 -> S3,
+                               0.7 -> S4, 0.9 -> S5, each with probability > 0.99 (written with
+                               onnx.helper, no weights: the control loop's suggest/auto tests)
 * ``<model>.golden.json`` + ``<model>.golden.<i>.png``   raw inputs and the raw expected chunk
 * ``resize.golden.*``          a 480x640 frame and PIL's bilinear resize of it to 120x160
 
@@ -248,8 +252,69 @@ def main() -> None:
     export_(stereo, cfg_s, out / "stageact_stereo.onnx", metadata(cfg_s, stats_s, source))
     golden_(Pipeline(stereo, cfg_s, stats_s), cfg_s, out, "stageact_stereo", rng_s, stages=[2, 4])
 
+    if want(out / "stage_estimator_scripted"):
+        scripted_estimator(out / "stage_estimator_scripted.onnx")
+
     if want(out / "resize"):
         resize_golden(out, rng)
+
+
+def scripted_estimator(path: Path) -> None:
+    """P(stage i) = softmax(-200 (mean(image) - c_i)^2), c = 0.1, 0.3, …, 0.9: a test sets the
+    stage the estimate names by painting its frame (state and effort are read, weighted 0)."""
+    from onnx import TensorProto, helper
+
+    from stageact.contract import CONTRACT_VERSION, STAGE_NAMES, STATE_NAMES
+    from stageact.estimate import EFFORT_NAMES
+
+    h, w, k = 24, 32, 4
+    c = np.array([[0.1, 0.3, 0.5, 0.7, 0.9]], np.float32)
+    consts = [
+        helper.make_tensor("centres", TensorProto.FLOAT, [1, 5], c.ravel()),
+        helper.make_tensor("sharp", TensorProto.FLOAT, [1], [-200.0]),
+        helper.make_tensor("zero", TensorProto.FLOAT, [1], [0.0]),
+    ]
+    nodes = [
+        helper.make_node("ReduceMean", ["image"], ["b4"], axes=[1, 2, 3], keepdims=1),
+        helper.make_node("Reshape", ["b4", "shape11"], ["b"]),
+        helper.make_node("Sub", ["b", "centres"], ["d"]),
+        helper.make_node("Mul", ["d", "d"], ["d2"]),
+        helper.make_node("Mul", ["d2", "sharp"], ["logits0"]),
+        helper.make_node("ReduceSum", ["state"], ["s"], axes=[1], keepdims=1),
+        helper.make_node("ReduceSum", ["effort"], ["e3"], axes=[1, 2], keepdims=0),
+        helper.make_node("Reshape", ["e3", "shape11"], ["e"]),
+        helper.make_node("Add", ["s", "e"], ["se"]),
+        helper.make_node("Mul", ["se", "zero"], ["nothing"]),
+        helper.make_node("Add", ["logits0", "nothing"], ["logits"]),
+        helper.make_node("Softmax", ["logits"], ["stage_probs"], axis=1),
+    ]
+    consts.append(helper.make_tensor("shape11", TensorProto.INT64, [2], [1, 1]))
+    graph = helper.make_graph(
+        nodes,
+        "stage_estimator_scripted",
+        [
+            helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, h, w]),
+            helper.make_tensor_value_info("state", TensorProto.FLOAT, [1, len(STATE_NAMES)]),
+            helper.make_tensor_value_info("effort", TensorProto.FLOAT, [1, k, len(EFFORT_NAMES)]),
+        ],
+        [helper.make_tensor_value_info("stage_probs", TensorProto.FLOAT, [1, 5])],
+        initializer=consts,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 11)], producer_name="stageact fixtures")
+    model.ir_version = 8
+    helper.set_model_props(model, {
+        "stageact.role": "stage_estimator",
+        "stageact.contract_version": CONTRACT_VERSION,
+        "stageact.stage_names": json.dumps(STAGE_NAMES),
+        "stageact.state_names": json.dumps(STATE_NAMES),
+        "stageact.effort_names": json.dumps(EFFORT_NAMES),
+        "stageact.history": str(k),
+        "stageact.image_size": json.dumps([h, w]),
+        "stageact.image_input": "RGB, 0-1; the answer is picked by the mean brightness (a test fixture)",
+        "stageact.training": json.dumps({"scripted": "no weights: softmax(-200 (mean(image) - c)^2)"}),
+    })
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
 
 
 if __name__ == "__main__":

@@ -20,6 +20,11 @@ pub const STAGEACT_DOOR: &[u8] = include_bytes!("../../policy/models/stageact_do
 /// input.
 pub const ACT_DOOR: &[u8] = include_bytes!("../../policy/models/act_door.onnx");
 
+/// The shipped stage estimator (`policy/models/estimator/stage_estimator.onnx`), trained on the
+/// same demonstrations: what `suggest` and `auto` runs follow in the simulator. A real robot gets
+/// its own `--estimator` (this one has only seen the simulator's door).
+pub const STAGE_ESTIMATOR: &[u8] = include_bytes!("../../policy/models/estimator/stage_estimator.onnx");
+
 /// The shipped models, in the order they are listed: (name, bytes).
 pub const SHIPPED: [(&str, &[u8]); 2] = [("stageact_door", STAGEACT_DOOR), ("act_door", ACT_DOOR)];
 

@@ -52,6 +52,8 @@ pub enum ClientMessage {
     },
     /// Go to the next stage (of the sequence, or S(n+1)).
     NextStage,
+    /// `suggest` runs: take the stage the estimator suggests (the live page's Enter or N).
+    AcceptSuggestion,
     /// Hold (velocity 0, arms at their last target) until `resume`.
     Pause,
     /// Continue after a pause.
@@ -91,6 +93,7 @@ impl ClientMessage {
             ClientMessage::Start { .. } => "start",
             ClientMessage::PromptStage { .. } => "prompt_stage",
             ClientMessage::NextStage => "next_stage",
+            ClientMessage::AcceptSuggestion => "accept_suggestion",
             ClientMessage::Pause => "pause",
             ClientMessage::Resume => "resume",
             ClientMessage::Abort => "abort",
@@ -131,6 +134,19 @@ pub enum StageSourceKind {
     /// A demonstrator's own stage labels: the simulator's scripted expert drives the robot and
     /// labels its stages (`stageact demos`; lockstep only).
     Expert,
+    /// The stage estimator suggests, the operator accepts (`accept_suggestion`) or prompts
+    /// another stage; nothing changes by itself. Needs a stage estimator.
+    Suggest,
+    /// The stage follows the stage estimator with hysteresis (`stageact_task::follow`); the
+    /// operator can still prompt any stage. Needs a stage estimator.
+    Auto,
+}
+
+impl StageSourceKind {
+    /// Whether runs with this source need the stage estimator.
+    pub fn needs_estimator(self) -> bool {
+        matches!(self, StageSourceKind::Suggest | StageSourceKind::Auto)
+    }
 }
 
 /// What advances a sequence.
@@ -220,6 +236,10 @@ pub enum EventKind {
     RecordingFault,
     /// The operator switched the model (`select_model`).
     ModelChanged,
+    /// `suggest` runs: the estimator's suggestion changed (the detail gives the stage and its
+    /// probability); the operator's answer is the next `stage_change` (detail `accepted` or
+    /// `override`).
+    Suggestion,
 }
 
 /// A simulated door, as a `start` may ask for it (and `stageact sim --variant` takes it).
@@ -297,13 +317,18 @@ pub struct Tick {
     pub inference_ms: f64,
     /// How late this tick started, ms.
     pub lateness_ms: f64,
+    /// The stage estimator's latest P(S1) … P(S5) in this run (none without an estimator).
+    pub estimate: Option<[f32; 5]>,
+    /// What the estimate, followed with hysteresis, says the stage is: the suggestion of a
+    /// `suggest` run, the stage an `auto` run follows (none for other sources).
+    pub suggestion: Option<Stage>,
 }
 
 impl Serialize for Tick {
     fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
         use serde::ser::SerializeStruct;
         // The `"type": "tick"` tag is added by `http::messages::ServerMessage`.
-        let mut m = s.serialize_struct("Tick", 10)?;
+        let mut m = s.serialize_struct("Tick", 12)?;
         m.serialize_field("tick", &self.tick)?;
         m.serialize_field("t", &self.t)?;
         m.serialize_field("run", &self.run)?;
@@ -314,6 +339,8 @@ impl Serialize for Tick {
         m.serialize_field("velocity", &self.velocity)?;
         m.serialize_field("inference_ms", &self.inference_ms)?;
         m.serialize_field("lateness_ms", &self.lateness_ms)?;
+        m.serialize_field("estimate", &self.estimate)?;
+        m.serialize_field("suggestion", &self.suggestion)?;
         m.end()
     }
 }

@@ -93,7 +93,7 @@ impl FollowRules {
 }
 
 /// The stage an automatic source gives, from a stream of estimates (module docs).
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct StageFollower {
     rules: FollowRules,
     current: Stage,

@@ -86,7 +86,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "outvote the few turning ticks and a model predicts 0 yaw in S1 whatever it sees")
     p.add_argument("--init-from", type=Path, default=None,
                    help="start from the weights of another run's checkpoint.pt (same kind and configuration; a fresh "
-                        "optimiser); recorded in the metadata")
+                        "optimiser); recorded in the metadata. An act-history run may start from an act run of the "
+                        "same configuration: its weights are widened so that the model starts as that ACT, reading "
+                        "only the newest observation (see widen_to_history)")
     p.add_argument("--no-progress", action="store_true", help="one line per checkpoint instead of a bar")
     return p.parse_args(argv)
 
@@ -270,6 +272,27 @@ class Trainer(torch.nn.Module):
         return total, {"loss": total.item(), "l1": l1.item(), "kl": kl.item()}
 
 
+def widen_to_history(state: dict[str, torch.Tensor], cfg: Config) -> dict[str, torch.Tensor]:
+    """An ACT's trained weights (history 1) as an ACT-with-history model that computes exactly what
+    the ACT did: the history mix passes the newest frame's tokens through (identity on the last
+    block, zero on the older frames) and the qpos projection reads only the newest state. Training
+    then decides what the older observations are worth, from the ACT's behaviour rather than from
+    random weights. Every other weight is the ACT's, shape for shape."""
+    k, d, s = cfg.history, cfg.d_model, cfg.state_dim
+    out = dict(state)
+    w = state["policy.qpos_proj.weight"]
+    if w.shape != (d, s):
+        raise ValueError(f"policy.qpos_proj.weight: expected an ACT's [{d}, {s}], found {list(w.shape)}")
+    wide = torch.zeros(d, s * k, dtype=w.dtype)
+    wide[:, (k - 1) * s :] = w  # the newest observation is the last block (oldest first)
+    out["policy.qpos_proj.weight"] = wide
+    mix = torch.zeros(d, d * k, dtype=w.dtype)
+    mix[:, (k - 1) * d :] = torch.eye(d, dtype=w.dtype)
+    out["policy.history_mix.weight"] = mix
+    out["policy.history_mix.bias"] = torch.zeros(d, dtype=w.dtype)
+    return out
+
+
 def lr_at(step: int, args: argparse.Namespace) -> float:
     if step < args.warmup:
         return args.lr * (step + 1) / args.warmup
@@ -332,7 +355,11 @@ def main(argv: list[str] | None = None) -> int:
         init = None
         if args.init_from is not None:
             init = torch.load(args.init_from, map_location=device, weights_only=False)
-            if init["meta"]["kind"] != args.kind or init["meta"]["config"] != asdict(cfg):
+            widen = args.kind == "act-history" and init["meta"]["kind"] == "act" and {
+                **init["meta"]["config"], "history": cfg.history} == asdict(cfg)
+            if widen:
+                init["model"] = widen_to_history(init["model"], cfg)
+            elif init["meta"]["kind"] != args.kind or init["meta"]["config"] != asdict(cfg):
                 print(f"error: --init-from {args.init_from} is a {init['meta']['kind']} run with another configuration",
                       file=sys.stderr)
                 return 2
@@ -375,7 +402,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"resuming {ckpt_path} at step {step}", file=sys.stderr)
     elif init is not None:
         trainer.load_state_dict(init["model"])
-        meta["init_from"] = {"checkpoint": str(args.init_from), "step": init["step"], "args": init["meta"].get("args")}
+        meta["init_from"] = {"checkpoint": str(args.init_from), "step": init["step"], "args": init["meta"].get("args"),
+                             "kind": init["meta"]["kind"]}
         print(f"starting from the weights of {args.init_from} (step {init['step']})", file=sys.stderr)
     batches = Batches(episodes, cfg, stats, args.augment_shift, device, args.stage_balance)
     stop = {"now": False}

@@ -161,3 +161,32 @@ class Pipeline(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class WidenToHistory(unittest.TestCase):
+    def test_a_widened_act_computes_what_the_act_did_whatever_the_older_observations(self):
+        import dataclasses
+
+        import torch
+
+        from stageact.model import Config
+
+        torch.manual_seed(0)
+        act_cfg = Config(height=24, width=32, d_model=32, num_stages=0, backbone_channels=(8, 16), n_encoder_layers=1)
+        hist_cfg = dataclasses.replace(act_cfg, history=3)
+        act = train.Trainer(act_cfg).eval()
+        hist = train.Trainer(hist_cfg).eval()
+        hist.load_state_dict(train.widen_to_history(act.state_dict(), hist_cfg))  # strict: every weight
+        image = torch.rand(2, 3, 3, 24, 32)
+        qpos = torch.randn(2, 3, 29)
+        with torch.no_grad():
+            want = act.policy(image[:, -1], qpos[:, -1])
+            got = hist.policy(image, qpos)
+            self.assertTrue(torch.allclose(got, want, atol=1e-5), float((got - want).abs().max()))
+            # The older observations carry no weight yet; training gives them one.
+            other = hist.policy(torch.cat([torch.rand(2, 2, 3, 24, 32), image[:, -1:]], 1),
+                                torch.cat([torch.randn(2, 2, 29), qpos[:, -1:]], 1))
+            self.assertTrue(torch.allclose(other, want, atol=1e-5))
+        with self.assertRaises(ValueError) as e:
+            train.widen_to_history(hist.state_dict(), hist_cfg)
+        self.assertIn("policy.qpos_proj.weight", str(e.exception))

@@ -22,6 +22,7 @@ use serde_json::json;
 use super::progress;
 use crate::control::LoopConfig;
 use crate::protocol::{Advance, ClientMessage, EventKind, StageSourceKind};
+use crate::record::estimation::{EstimationScore, ScoredTick};
 use crate::record::metrics::{self, Reference, RunInput, RunMetrics, Sample, TableRow};
 use crate::record::store::stage_entries;
 use crate::sim::driver::{CameraPath, DriverConfig, Episode, EpisodeDriver, Injection, end_on_success};
@@ -48,10 +49,15 @@ pub struct EvalArgs {
     /// alone, half of them latch-free).
     #[arg(long, value_enum, value_delimiter = ',', default_value = "latched")]
     pub variant: Vec<Doors>,
-    /// Where stages come from, comma-separated: oracle (the paper's "Stage GT"), constant, random,
-    /// sequence; `ablation` is oracle,constant,random (Table III).
+    /// Where stages come from, comma-separated: oracle (the paper's "Stage GT"), auto (the stage
+    /// estimator followed with hysteresis), constant, random, sequence; `ablation` is
+    /// oracle,auto,constant,random (Table III with the estimated row).
     #[arg(long, value_enum, value_delimiter = ',', default_value = "oracle")]
     pub stage_source: Vec<EvalSource>,
+    /// The stage estimator for `auto` cells (default: the bundled one). Given, it also runs beside
+    /// every other cell's policy, so that its estimates are scored against the oracle there too.
+    #[arg(long, value_name = "FILE")]
+    pub estimator: Option<PathBuf>,
     /// For constant: the stage; for the others: the first stage.
     #[arg(long, default_value = "S1")]
     pub stage: String,
@@ -128,13 +134,15 @@ pub struct MergeArgs {
 pub enum EvalSource {
     /// The simulator's oracle.
     Oracle,
+    /// The stage estimator, followed with hysteresis.
+    Auto,
     /// One stage throughout.
     Constant,
     /// Random stages.
     Random,
     /// A sequence advanced by the oracle.
     Sequence,
-    /// Oracle, constant and random (the paper's Table III).
+    /// Oracle, auto, constant and random (the paper's Table III, with the estimated row).
     Ablation,
 }
 
@@ -219,6 +227,9 @@ pub struct EpisodeResult {
     /// When an injected disturbance happened, s since the run started.
     #[serde(default)]
     pub injected_at: Option<f64>,
+    /// The stage estimate scored against the oracle, when the estimator ran.
+    #[serde(default)]
+    pub estimation: Option<EstimationScore>,
 }
 
 fn stage_source_start(args: &EvalArgs, source: EvalSource, seed: u64) -> anyhow::Result<ClientMessage> {
@@ -234,6 +245,7 @@ fn stage_source_start(args: &EvalArgs, source: EvalSource, seed: u64) -> anyhow:
     };
     let stage_source = match source {
         EvalSource::Oracle => StageSourceKind::Oracle,
+        EvalSource::Auto => StageSourceKind::Auto,
         EvalSource::Constant => StageSourceKind::Constant,
         EvalSource::Random => StageSourceKind::Random,
         EvalSource::Sequence => StageSourceKind::Sequence,
@@ -301,6 +313,13 @@ fn result_of(cell: &Cell, e: Episode, references: &References, state_names: &[St
         .collect();
     let entries = stage_entries(&e.events);
     let success = e.run.outcome.as_ref().is_some_and(|o| o.success);
+    let scored: Vec<ScoredTick> = e
+        .ticks
+        .iter()
+        .zip(&e.oracle)
+        .map(|(t, &oracle)| ScoredTick { oracle, estimate: t.estimate, followed: t.suggestion })
+        .collect();
+    let estimation = scored.iter().any(|t| t.estimate.is_some()).then(|| EstimationScore::of_run(&scored));
     let m = metrics::run_metrics(&RunInput {
         samples: &samples,
         stages_entered: &entries,
@@ -330,6 +349,7 @@ fn result_of(cell: &Cell, e: Episode, references: &References, state_names: &[St
         metrics: m,
         realtime_factor: e.run.elapsed_s / e.wall.as_secs_f64().max(1e-9),
         injected_at: e.injected_at,
+        estimation,
     }
 }
 
@@ -376,7 +396,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let mut sources: Vec<EvalSource> = Vec::new();
     for s in &args.stage_source {
         let expanded = match s {
-            EvalSource::Ablation => vec![EvalSource::Oracle, EvalSource::Constant, EvalSource::Random],
+            EvalSource::Ablation => {
+                vec![EvalSource::Oracle, EvalSource::Auto, EvalSource::Constant, EvalSource::Random]
+            }
             s => vec![*s],
         };
         for e in expanded {
@@ -486,6 +508,9 @@ fn run_block(
     let seeds = work.seeds.clone();
     let (policy, model_path, sha256) = super::serve::load_model(model.as_deref())?;
     let mut cfg = LoopConfig::for_contract(policy.contract());
+    if args.estimator.is_some() || cell.source == EvalSource::Auto {
+        cfg.estimator = Some(super::serve::load_estimator(args.estimator.as_deref())?);
+    }
     if let Some(json) = &args.scheduler {
         cfg.scheduler = serde_json::from_str(json)
             .with_context(|| format!("--scheduler {json}: expected {{\"mode\":\"ensemble\",\"k\":…}} or {{\"mode\":\"chunk\",\"n_action_steps\":…}}"))?;
@@ -583,10 +608,15 @@ fn report(cells: &[Cell], results: &[EpisodeResult]) -> serde_json::Value {
             let fallback_ok = rs.iter().filter(|r| has_fallback(r) && r.success).count();
             let injected = rs.iter().filter(|r| r.injected_at.is_some()).count();
             let injected_ok = rs.iter().filter(|r| r.injected_at.is_some() && r.success).count();
+            let mut estimation = None::<EstimationScore>;
+            for r in rs.iter().filter_map(|r| r.estimation.as_ref()) {
+                estimation.get_or_insert_with(EstimationScore::default).add(r);
+            }
             json!({"label": l, "model": c.model, "stage_source": c.source, "doors": c.doors, "episodes": rs.len(),
                    "successes": rs.iter().filter(|r| r.success).count(),
                    "fallbacks": {"episodes": fallbacks, "succeeded": fallback_ok},
-                   "injected": {"episodes": injected, "succeeded": injected_ok}})
+                   "injected": {"episodes": injected, "succeeded": injected_ok},
+                   "estimation": estimation.map(|s| s.summary(rs.len()))})
         })
         .collect();
     json!({
@@ -635,6 +665,33 @@ fn emit(out: &serde_json::Value, file: Option<&std::path::Path>, as_json: bool) 
                     inj["episodes"],
                     inj["succeeded"]
                 );
+            }
+            let est = &c["estimation"];
+            if let Some(acc) = est["accuracy"].as_f64() {
+                let pct =
+                    |v: &serde_json::Value| v.as_f64().map_or("–".to_owned(), |x| format!("{:.1} %", 100.0 * x));
+                let per: Vec<String> =
+                    Stage::ALL.iter().map(|s| format!("{} {}", s.name(), pct(&est["per_stage"][s.name()]))).collect();
+                println!(
+                    "{}: the stage estimate agreed with the oracle on {:.1} % of {} ticks ({})",
+                    c["label"].as_str().unwrap_or(""),
+                    100.0 * acc,
+                    est["ticks"],
+                    per.join(", ")
+                );
+                if est["transitions"].as_u64().unwrap_or(0) > 0 {
+                    println!(
+                        "{}: followed, it made {} of the oracle's {} transitions (median delay {} ticks) and {} wrong \
+                         moves: {} overrides needed ({:.2} per episode)",
+                        c["label"].as_str().unwrap_or(""),
+                        est["transitions_made"],
+                        est["transitions"],
+                        est["median_delay_ticks"],
+                        est["wrong_moves"],
+                        est["overrides_needed"],
+                        est["overrides_per_episode"].as_f64().unwrap_or(0.0)
+                    );
+                }
             }
             let fb = &c["fallbacks"];
             if fb["episodes"].as_u64().unwrap_or(0) > 0 {

@@ -301,6 +301,8 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
             velocity: [0.1, 0.0, 0.05],
             inference_ms: 9.0,
             lateness_ms: 0.2,
+            estimate: None,
+            suggestion: None,
         };
         let mut state = [0.0f32; MAX_ACTION];
         state[..29].fill(0.3);

@@ -18,6 +18,7 @@ use super::bridge::ZenohArgs;
 use crate::bridge::SessionOptions;
 use crate::bridge::{BridgeConfig, Keys, Robot, ZenohRobot};
 use crate::camera::{Camera, CameraLayout, CameraSpec};
+use crate::control::estimation::EstimatorFile;
 use crate::control::safety::{Profile, SafetyConfig};
 use crate::control::{self, BoxedSimHooks, LoopConfig};
 use crate::http::{self, AppState, ServerStats, auth};
@@ -92,6 +93,14 @@ pub struct ServeArgs {
     /// The StageACT ONNX model to start with (default: the shipped stageact_door).
     #[arg(long, value_name = "FILE")]
     pub model: Option<PathBuf>,
+    /// The stage estimator run beside the policy (its estimates are recorded with every run; the
+    /// `suggest` and `auto` stage sources follow them). Default: the shipped one with the
+    /// simulator, none with a robot (it has only seen the simulator's door).
+    #[arg(long, value_name = "FILE", conflicts_with = "no_estimator")]
+    pub estimator: Option<PathBuf>,
+    /// Run without a stage estimator (`suggest` and `auto` are then refused).
+    #[arg(long)]
+    pub no_estimator: bool,
     /// More models the operator may switch to from the page while no run is in progress (every
     /// `*.onnx` file here), besides the shipped stageact_door and act_door.
     #[arg(long, value_name = "DIR")]
@@ -187,6 +196,19 @@ pub fn load_model(model: Option<&std::path::Path>) -> anyhow::Result<(Policy, St
             Ok((policy, BUNDLED_MODEL_NAME.to_owned(), sha256_hex(BUNDLED_MODEL)))
         }
     }
+}
+
+/// The `--estimator` file, or the shipped stage estimator.
+pub fn load_estimator(path: Option<&std::path::Path>) -> anyhow::Result<EstimatorFile> {
+    Ok(match path {
+        Some(p) => EstimatorFile {
+            name: p.display().to_string(),
+            bytes: std::fs::read(p).with_context(|| format!("reading --estimator {}", p.display()))?.into(),
+        },
+        None => {
+            EstimatorFile { name: "bundled:stage_estimator.onnx".into(), bytes: crate::catalog::STAGE_ESTIMATOR.into() }
+        }
+    })
 }
 
 pub use crate::catalog::sha256_hex;
@@ -357,11 +379,22 @@ impl Console {
         rec_cfg.reference = reference;
         rec_cfg.fail_after_bytes = args.inject_record_failure;
         let recorder = Recorder::start(rec_cfg, Some(Arc::clone(camera.feed()))).context("starting the recorder")?;
+        #[cfg(feature = "sim")]
+        let simulated = matches!(args.robot, RobotKind::Sim);
+        #[cfg(not(feature = "sim"))]
+        let simulated = false;
+        let estimator = match (&args.estimator, args.no_estimator) {
+            (_, true) => None,
+            (Some(p), false) => Some(load_estimator(Some(p))?),
+            (None, false) if simulated => Some(load_estimator(None)?),
+            (None, false) => None,
+        };
         let cfg = LoopConfig {
             safety,
             recorder: recorder.sender(),
             first_run_id: store.next_id()?,
             model_name: Some(model_name),
+            estimator,
             ..LoopConfig::for_contract(&contract)
         };
         let handle = control::start(cfg, policy, Arc::clone(&robot), Some(Arc::clone(camera.feed())), hooks)
@@ -586,6 +619,9 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
     }
     println!("  robot:  {}", console.state().robot);
     println!("  model:  {}", console.state().control.outputs().model().path);
+    if let Some(e) = &console.state().control.outputs().estimator {
+        println!("  stage estimator: {e}");
+    }
     println!("  runs:   {}", console.runs().dir().display());
     for line in console.recovered() {
         println!("  recovered {line}");

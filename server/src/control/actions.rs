@@ -27,14 +27,7 @@ pub struct ActionMap {
 impl ActionMap {
     /// Builds the mapping; every name must be a G1 joint (or a velocity action).
     pub fn new(contract: &Contract) -> Result<ActionMap, String> {
-        let state = contract
-            .state_names
-            .iter()
-            .enumerate()
-            .map(|(i, n)| {
-                lookup(n).ok_or_else(|| format!("state_names[{i}] = {n:?}: expected a G1 joint name (e.g. left_elbow)"))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
+        let state = joint_refs("state_names", &contract.state_names)?;
         let action = contract
             .action_names
             .iter()
@@ -51,12 +44,7 @@ impl ActionMap {
 
     /// Fills the model's `qpos` from an observation.
     pub fn fill_state(&self, obs: &Observation, qpos: &mut [f32]) {
-        for (dst, j) in qpos.iter_mut().zip(&self.state) {
-            *dst = match *j {
-                JointRef::Body(i) => obs.body_q[i],
-                JointRef::Hand(side, slot) => obs.hand_q[side.index()][slot],
-            };
-        }
+        fill_positions(&self.state, obs, qpos);
     }
 
     /// Writes an action into `cmd`, on top of what it holds (joints the model does not drive keep
@@ -84,6 +72,27 @@ impl ActionMap {
                 Slot::Velocity(k) => cmd.velocity[k],
             };
         }
+    }
+}
+
+/// Each of `names` (a model's `field`) as a G1 joint, or an error naming the first that is not one.
+pub fn joint_refs(field: &str, names: &[String]) -> Result<Vec<JointRef>, String> {
+    names
+        .iter()
+        .enumerate()
+        .map(|(i, n)| {
+            lookup(n).ok_or_else(|| format!("{field}[{i}] = {n:?}: expected a G1 joint name (e.g. left_elbow)"))
+        })
+        .collect()
+}
+
+/// The measured position of each joint of `joints`, in that order, into `out`.
+pub fn fill_positions(joints: &[JointRef], obs: &Observation, out: &mut [f32]) {
+    for (dst, j) in out.iter_mut().zip(joints) {
+        *dst = match *j {
+            JointRef::Body(i) => obs.body_q[i],
+            JointRef::Hand(side, slot) => obs.hand_q[side.index()][slot],
+        };
     }
 }
 

@@ -175,6 +175,12 @@ impl Loop {
                                 robot, whose door is the one in front of it"
                         .into());
                 }
+                if stage_source.needs_estimator() && self.estimation.is_none() {
+                    return Err(format!(
+                        "start: stage_source {}: this console has no stage estimator (serve --estimator FILE)",
+                        format!("{stage_source:?}").to_lowercase()
+                    ));
+                }
                 if stage_source == StageSourceKind::Expert && self.demonstrator.is_none() {
                     return Err(
                         "start: stage_source expert: this console has no demonstrator (stageact demos has)".into()
@@ -208,6 +214,10 @@ impl Loop {
                     self.safety.reset(hold);
                 }
                 self.scheduler.reset();
+                if let Some(e) = self.estimation.as_mut() {
+                    e.reset();
+                }
+                self.estimate = None;
                 self.heartbeat = now;
                 self.next_run_id += 1;
                 self.run = Some(ActiveRun {
@@ -252,8 +262,36 @@ impl Loop {
             }
             ClientMessage::PromptStage { stage } => {
                 let run = self.active("prompt_stage")?;
+                // A `suggest` run: the prompt answers a pending suggestion (the same stage) or
+                // overrides it.
+                let detail = match run.source.suggestion() {
+                    Some(s) if run.source.kind() == StageSourceKind::Suggest && s != run.stage => {
+                        if s == stage {
+                            "accepted".to_owned()
+                        } else {
+                            format!("override (suggested {s})")
+                        }
+                    }
+                    _ => String::new(),
+                };
                 run.source.prompted(stage);
-                self.change_stage(now, stage, &by);
+                self.change_stage_with(now, stage, &by, detail);
+                Ok(())
+            }
+            ClientMessage::AcceptSuggestion => {
+                let run = self.active("accept_suggestion")?;
+                if run.source.kind() != StageSourceKind::Suggest {
+                    return Err(format!(
+                        "accept_suggestion: the run's stage source is {:?}; only suggest runs have suggestions",
+                        run.source.kind()
+                    ));
+                }
+                let current = run.stage;
+                let Some(s) = run.source.suggestion().filter(|s| *s != current) else {
+                    return Err(format!("accept_suggestion: nothing to accept (the estimate agrees with {current})"));
+                };
+                run.source.prompted(s);
+                self.change_stage_with(now, s, &by, "accepted".into());
                 Ok(())
             }
             ClientMessage::NextStage => {

@@ -152,6 +152,12 @@ impl Loop {
     }
 
     pub(super) fn change_stage(&mut self, now: Instant, stage: Stage, source: &str) {
+        self.change_stage_with(now, stage, source, String::new());
+    }
+
+    /// [`change_stage`](Self::change_stage) with the event's detail (a `suggest` run's
+    /// `accepted` or `override`).
+    pub(super) fn change_stage_with(&mut self, now: Instant, stage: Stage, source: &str, detail: String) {
         let Some(run) = self.run.as_mut() else { return };
         let previous = run.stage;
         if previous == stage {
@@ -164,7 +170,7 @@ impl Loop {
             self.scheduler.stage_changed();
         }
         self.set_stage_vec(stage);
-        self.event(now, EventKind::StageChange, Some(previous), source, String::new());
+        self.event(now, EventKind::StageChange, Some(previous), source, detail);
     }
 
     pub(super) fn finish(&mut self, now: Instant, end: RunEnd, kind: EventKind, source: &str, detail: String) {

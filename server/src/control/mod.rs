@@ -14,7 +14,8 @@
 //! | [`actions`] | model state/action names ⇄ the bridge's observation and command |
 //! | [`event_log`] | every control event as one log line (a task on the runtime, not the control thread) |
 //! | [`inference`] | the `inference` thread that runs the policy off the control thread |
-//! | [`run`] | stage sources: operator, sequence programs, oracle, constant, random |
+//! | [`estimation`] | the `estimator` thread that runs the stage estimator off the control thread, and the torque rows it is fed |
+//! | [`run`] | stage sources: operator, sequence programs, oracle, constant, random, suggest, auto |
 //!
 //! Each tick: drain client inputs (bounded, non-blocking), observe the robot and the camera, run
 //! the watchdogs, step the run state machine (idle → arming → running ⇄ paused → finished →
@@ -64,6 +65,7 @@
 
 pub mod actions;
 mod commands;
+pub mod estimation;
 pub mod event_log;
 mod handle;
 pub mod inference;
@@ -92,9 +94,10 @@ use stageact_policy::{ActionScheduler, Contract, Policy, SchedulerConfig};
 use tokio::sync::{broadcast, oneshot};
 
 use self::actions::{ActionMap, hold_measured};
+use self::estimation::{Estimation, EstimatorFile};
 use self::inference::Inference;
 use self::pacing::Pacing;
-use self::run::StageSource;
+use self::run::{EstimateMove, StageSource};
 use self::safety::{SafetyConfig, SafetyFilter};
 use crate::bridge::{ArmPhase, BridgeStats, Command, Observation, Robot};
 use crate::camera::CameraFeed;
@@ -167,6 +170,9 @@ pub struct LoopConfig {
     pub first_run_id: u64,
     /// The model's name as the server lists it (default: its file's stem).
     pub model_name: Option<String>,
+    /// The stage estimator, run beside the policy in every run (its estimates are recorded; the
+    /// `suggest` and `auto` sources act on them). None: those sources are refused.
+    pub estimator: Option<EstimatorFile>,
 }
 
 impl LoopConfig {
@@ -185,6 +191,7 @@ impl LoopConfig {
             recorder: None,
             first_run_id: 1,
             model_name: None,
+            estimator: None,
         }
     }
 }
@@ -225,6 +232,10 @@ struct Loop {
     contract: Contract,
     map: ActionMap,
     inference: Inference,
+    /// The stage estimator's thread, if the loop has one.
+    estimation: Option<Estimation>,
+    /// Its latest estimate in this run.
+    estimate: Option<[f32; 5]>,
     scheduler: ActionScheduler,
     safety: SafetyFilter,
     obs: Observation,
@@ -293,6 +304,7 @@ fn build(
         version: 0,
     };
     let inference = Inference::start(policy).map_err(|e| format!("starting the inference thread: {e}"))?;
+    let estimation = cfg.estimator.as_ref().map(Estimation::start).transpose()?;
     let (tx, rx) = std::sync::mpsc::sync_channel(cfg.queue);
     let outputs = Arc::new(Outputs {
         ticks: broadcast::channel(64).0,
@@ -309,6 +321,7 @@ fn build(
         epoch: Instant::now(),
         epoch_unix: crate::record::store::unix_now(),
         model: Mutex::new(Arc::new(current)),
+        estimator: estimation.as_ref().map(|e| e.name().to_owned()),
     });
     let first_run_id = cfg.first_run_id.max(1);
     let l = Loop {
@@ -328,6 +341,8 @@ fn build(
         contract,
         map,
         inference,
+        estimation,
+        estimate: None,
         scheduler,
         obs: Observation::default(),
         run: None,

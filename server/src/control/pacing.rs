@@ -9,6 +9,7 @@
 //! | a run start, end or mark, queue full | kept and retried next tick | waits for room |
 //! | camera frames into the recording | the recorder polls the camera itself | handed over by the tick, each new frame once (the recorder has no camera of its own) |
 //! | a chunk just asked for | used when it arrives, ticks later (the scheduler aligns it) | waited for and used in the same tick, so an episode is the same on any machine |
+//! | a stage estimate just asked for | used when it arrives | waited for and used in the same tick |
 //!
 //! Time itself comes from the driver too: every tick is given its `now` (the wall clock's instant
 //! in real time, the virtual clock's in lockstep), and everything the loop decides on — watchdogs,
@@ -18,6 +19,7 @@
 use std::collections::VecDeque;
 use std::time::Duration;
 
+use super::estimation::Estimation;
 use super::inference::Inference;
 use crate::record::recorder::{Record, RecorderTx};
 
@@ -67,6 +69,14 @@ impl Pacing {
         match self {
             Pacing::RealTime => false,
             Pacing::Lockstep => inference.wait(LOCKSTEP_INFERENCE_WAIT),
+        }
+    }
+
+    /// The same for a stage estimate just asked for.
+    pub(super) fn estimate_now(self, estimation: &Estimation) -> bool {
+        match self {
+            Pacing::RealTime => false,
+            Pacing::Lockstep => estimation.wait(LOCKSTEP_INFERENCE_WAIT),
         }
     }
 }

@@ -8,9 +8,23 @@
 //! - `oracle`: the simulator's; edge-triggered, so an operator's prompt stands until the oracle
 //!   sees a new transition.
 //! - `constant`, and `random` (seeded, 1–5 s per stage).
+//! - `suggest` and `auto`: the stage estimator's estimates followed with hysteresis
+//!   ([`stageact_task::follow`]); `suggest` only shows where that says the run is (the operator
+//!   accepts or prompts), `auto` moves the stage there. A prompt resets the follower to the
+//!   prompted stage, so the estimate has to make its case again.
 
 use crate::protocol::{Advance, StageSourceKind};
 use crate::stage::Stage;
+use crate::stage::follow::{FollowRules, StageFollower};
+
+/// What an estimate did to a run's stage source.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EstimateMove {
+    /// `auto`: the stage moves here.
+    Stage(Stage),
+    /// `suggest`: the suggestion is now this stage.
+    Suggestion(Stage),
+}
 
 /// A run's stage source.
 #[derive(Debug, Clone, PartialEq)]
@@ -24,6 +38,8 @@ pub struct StageSource {
     /// The oracle's last opinion: it acts on changes, so an operator's prompt stands until the
     /// oracle sees a new transition.
     last_oracle: Option<Stage>,
+    /// `suggest` and `auto`: the estimate followed with hysteresis.
+    follower: Option<StageFollower>,
 }
 
 /// The canonical program.
@@ -69,7 +85,10 @@ impl StageSource {
         };
         let mut rng = seed.unwrap_or(0x5EED);
         let next_random_tick = RANDOM_DWELL.0 + splitmix(&mut rng) % (RANDOM_DWELL.1 - RANDOM_DWELL.0);
-        let mut s = StageSource { kind, sequence, index: 0, advance, rng, next_random_tick, last_oracle: None };
+        let follower =
+            kind.needs_estimator().then(|| StageFollower::new(FollowRules::default(), stage.unwrap_or(Stage::S1)));
+        let mut s =
+            StageSource { kind, sequence, index: 0, advance, rng, next_random_tick, last_oracle: None, follower };
         if let (StageSourceKind::Sequence, Some(first)) = (kind, stage) {
             s.index = s.sequence.iter().position(|x| *x == first).ok_or_else(|| {
                 format!(
@@ -113,11 +132,34 @@ impl StageSource {
         }
     }
 
-    /// Keeps the sequence position in step with an operator prompt.
+    /// Keeps the sequence position (and the estimate's follower) in step with an operator prompt.
     pub fn prompted(&mut self, stage: Stage) {
         if let Some(i) = self.sequence.iter().position(|s| *s == stage) {
             self.index = i;
         }
+        if let Some(f) = self.follower.as_mut() {
+            f.prompt(stage);
+        }
+    }
+
+    /// `suggest` and `auto`: where the estimate, followed with hysteresis, says the run is.
+    pub fn suggestion(&self) -> Option<Stage> {
+        self.follower.as_ref().map(StageFollower::current)
+    }
+
+    /// Estimates the follower refused as not a probability vector.
+    pub fn rejected_estimates(&self) -> u64 {
+        self.follower.as_ref().map_or(0, StageFollower::rejected)
+    }
+
+    /// One stage estimate (P(S1) … P(S5)): what it changes, if anything.
+    pub fn on_estimate(&mut self, probs: &[f32; 5]) -> Option<EstimateMove> {
+        let moved = self.follower.as_mut()?.update(probs)?;
+        Some(if self.kind == StageSourceKind::Auto {
+            EstimateMove::Stage(moved)
+        } else {
+            EstimateMove::Suggestion(moved)
+        })
     }
 
     /// Per tick: a stage change this source makes by itself, with its source name. The oracle
@@ -148,6 +190,33 @@ impl StageSource {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    const SURE_S2: [f32; 5] = [0.05, 0.9, 0.05, 0.0, 0.0];
+
+    #[test]
+    fn auto_moves_the_stage_and_suggest_only_suggests_after_the_hold() {
+        for (kind, moved) in [
+            (StageSourceKind::Auto, EstimateMove::Stage(Stage::S2)),
+            (StageSourceKind::Suggest, EstimateMove::Suggestion(Stage::S2)),
+        ] {
+            let mut s = StageSource::new(kind, None, None, Advance::Operator, None, false).unwrap();
+            assert_eq!(s.suggestion(), Some(Stage::S1));
+            let moves: Vec<_> = (0..5).map(|_| s.on_estimate(&SURE_S2)).collect();
+            assert_eq!(moves, [None, None, None, None, Some(moved)], "{kind:?}");
+            assert_eq!(s.suggestion(), Some(Stage::S2));
+            // A prompt puts the follower where the operator says; the estimate starts over.
+            s.prompted(Stage::S4);
+            assert_eq!(s.suggestion(), Some(Stage::S4));
+            assert_eq!(s.on_estimate(&SURE_S2), None);
+            // Not a probability vector: refused and counted.
+            assert_eq!(s.on_estimate(&[f32::NAN, 1.0, 0.0, 0.0, 0.0]), None);
+            assert_eq!(s.rejected_estimates(), 1);
+        }
+        // The other sources take no notice of estimates.
+        let mut s = StageSource::new(StageSourceKind::Operator, None, None, Advance::Operator, None, false).unwrap();
+        assert!((0..20).all(|_| s.on_estimate(&SURE_S2).is_none()));
+        assert_eq!(s.suggestion(), None);
+    }
 
     #[test]
     fn skip_latch_sequence_advances_on_next() {

@@ -88,6 +88,11 @@ pub struct LoopHealth {
     pub stale_results_dropped: u64,
     /// Inputs refused because the queue was full.
     pub inputs_dropped: u64,
+    /// The stage estimator's last estimate, ms (0: no estimator, or none yet).
+    pub estimator_ms: f64,
+    /// Estimates that failed (in a run whose stage does not depend on them; a `suggest` or `auto`
+    /// run faults instead) or that the follower refused as not probabilities.
+    pub estimator_errors: u64,
 }
 
 /// Stream ages.
@@ -150,6 +155,9 @@ pub struct Outputs {
     pub epoch_unix: f64,
     /// The model the loop runs (replaced on `select_model`).
     pub model: Mutex<Arc<CurrentModel>>,
+    /// The stage estimator the loop runs beside it (its name), if any: what `suggest` and `auto`
+    /// runs need.
+    pub estimator: Option<String>,
 }
 
 impl Outputs {

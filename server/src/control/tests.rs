@@ -68,6 +68,8 @@ struct Harness {
     /// Publish a camera frame before each tick.
     camera_on: bool,
     frames: u64,
+    /// Every pixel of the published frames (the scripted estimator reads it as the stage).
+    brightness: u8,
 }
 
 const ALICE: ClientId = 1;
@@ -79,15 +81,24 @@ fn harness() -> Harness {
 
 /// A harness over one of the policy crate's fixtures.
 fn harness_with(fixture: &str) -> Harness {
+    harness_estimating(fixture, None)
+}
+
+/// A harness with a stage estimator (a fixture of the policy crate) beside the policy.
+fn harness_estimating(fixture: &str, estimator: Option<&str>) -> Harness {
     let path = stageact_policy::fixtures_dir().join(fixture);
     let policy = Policy::load(&path, &LoadOptions::default()).unwrap();
-    let cfg = LoopConfig::for_contract(policy.contract());
+    let mut cfg = LoopConfig::for_contract(policy.contract());
+    cfg.estimator = estimator.map(|f| {
+        let path = stageact_policy::fixtures_dir().join(f);
+        EstimatorFile { name: path.display().to_string(), bytes: std::fs::read(&path).unwrap().into() }
+    });
     let robot = Arc::new(FakeRobot { state_age: Mutex::new(Some(Duration::ZERO)), ..FakeRobot::default() });
     let feed = CameraFeed::local("test camera");
     let robot_dyn: Arc<dyn Robot> = robot.clone();
     let ls = lockstep(cfg, policy, robot_dyn, Some(Arc::clone(&feed)), None).unwrap();
     let events = ls.outputs().events.subscribe();
-    let mut h = Harness { ls, robot, feed, events, camera_on: true, frames: 0 };
+    let mut h = Harness { ls, robot, feed, events, camera_on: true, frames: 0, brightness: 90 };
     // The driver's own lease goes: the tests play the operators.
     h.ls.message(ClientMessage::ReleaseControl).unwrap();
     h.ls.keep_heartbeat(false);
@@ -111,7 +122,7 @@ impl Harness {
                     decode_time: Duration::ZERO,
                     width: 64,
                     height: 48,
-                    rgb: vec![90; 64 * 48 * 3],
+                    rgb: vec![self.brightness; 64 * 48 * 3],
                     color: stageact_policy::ColorOrder::Rgb,
                     jpeg: bytes::Bytes::new(),
                     source_size: (64, 48),
@@ -356,4 +367,115 @@ fn each_watchdog_ends_or_pauses_the_run_at_its_limit_and_no_sooner() {
     h.robot.remote_stops.fetch_add(1, Ordering::Relaxed);
     h.step_heartbeating(ALICE, "alice", 1);
     assert_eq!(h.run().end, Some(RunEnd::Aborted { reason: "L2+B pressed on the Unitree remote".into() }));
+}
+
+/// The scripted estimator's frame brightness for each stage (`stage_estimator_scripted.onnx`:
+/// mean 0.1 → S1, 0.3 → S2, … 0.9 → S5).
+fn looks_like(stage: Stage) -> u8 {
+    [26, 77, 128, 178, 230][stage.index()]
+}
+
+/// Alice starts a run with `source` over the scripted estimator; returns once it runs.
+fn estimating(source: &str) -> Harness {
+    let mut h = harness_estimating("stageact_tiny.onnx", Some("stage_estimator_scripted.onnx"));
+    h.brightness = looks_like(Stage::S1);
+    h.send(ALICE, "alice", json!({"type": "acquire_control"})).unwrap();
+    h.send(ALICE, "alice", json!({"type": "start", "stage_source": source})).unwrap();
+    h.step_heartbeating(ALICE, "alice", 2);
+    assert_eq!(h.run().state, RunState::Running);
+    h.events();
+    h
+}
+
+fn stage_changes(events: &[Event]) -> Vec<(Stage, String, String)> {
+    events
+        .iter()
+        .filter(|e| e.kind == EventKind::StageChange)
+        .map(|e| (e.stage.unwrap(), e.source.clone(), e.detail.clone()))
+        .collect()
+}
+
+#[test]
+fn suggest_shows_the_estimate_and_the_operator_accepts_or_overrides() {
+    let mut h = estimating("suggest");
+    let mut ticks = h.ls.outputs().ticks.subscribe();
+    h.brightness = looks_like(Stage::S2);
+    h.step_heartbeating(ALICE, "alice", 8);
+    let events = h.events();
+    let suggestions: Vec<_> = events.iter().filter(|e| e.kind == EventKind::Suggestion).collect();
+    assert_eq!(suggestions.len(), 1, "{events:?}");
+    assert!(suggestions[0].detail.starts_with("S2 (p 1.00)"), "{}", suggestions[0].detail);
+    assert_eq!(h.run().stage, Stage::S1, "a suggestion changes nothing by itself");
+    let mut last = None;
+    while let Ok(t) = ticks.try_recv() {
+        last = Some(t);
+    }
+    let last = last.unwrap();
+    assert_eq!(last.suggestion, Some(Stage::S2));
+    assert!(last.estimate.is_some_and(|p| p[1] > 0.99), "{:?}", last.estimate);
+
+    h.send(ALICE, "alice", json!({"type": "accept_suggestion"})).unwrap();
+    assert_eq!(h.run().stage, Stage::S2);
+    let e = h.send(ALICE, "alice", json!({"type": "accept_suggestion"})).unwrap_err();
+    assert!(e.contains("nothing to accept"), "{e}");
+
+    // The estimate says S3; the operator prompts S4 instead: an override, recorded as one.
+    h.brightness = looks_like(Stage::S3);
+    h.step_heartbeating(ALICE, "alice", 8);
+    h.send(ALICE, "alice", json!({"type": "prompt_stage", "stage": "S4"})).unwrap();
+    let changes = stage_changes(&h.events());
+    assert_eq!(
+        changes,
+        [
+            (Stage::S2, "operator:alice".to_owned(), "accepted".to_owned()),
+            (Stage::S4, "operator:alice".to_owned(), "override (suggested S3)".to_owned()),
+        ]
+    );
+    // Viewers may not accept.
+    let e = h.send(BOB, "bob", json!({"type": "accept_suggestion"})).unwrap_err();
+    assert_eq!(e, "accept_suggestion: alice holds control; send take_control first");
+}
+
+#[test]
+fn auto_follows_the_estimate_after_its_hold_and_a_prompt_wins() {
+    let mut h = estimating("auto");
+    h.brightness = looks_like(Stage::S2);
+    h.step_heartbeating(ALICE, "alice", 4);
+    assert_eq!(h.run().stage, Stage::S1, "4 estimates are not yet the 5 a move forward needs");
+    h.step_heartbeating(ALICE, "alice", 1);
+    assert_eq!(h.run().stage, Stage::S2);
+    // The operator sends it back; the estimate must make its case again from the prompt on.
+    h.send(ALICE, "alice", json!({"type": "prompt_stage", "stage": "S1"})).unwrap();
+    h.step_heartbeating(ALICE, "alice", 4);
+    assert_eq!(h.run().stage, Stage::S1);
+    h.step_heartbeating(ALICE, "alice", 1);
+    assert_eq!(h.run().stage, Stage::S2);
+    // A step back needs 0.9 held 15 estimates.
+    h.brightness = looks_like(Stage::S1);
+    h.step_heartbeating(ALICE, "alice", 14);
+    assert_eq!(h.run().stage, Stage::S2);
+    h.step_heartbeating(ALICE, "alice", 1);
+    assert_eq!(h.run().stage, Stage::S1);
+    let changes = stage_changes(&h.events());
+    let sources: Vec<&str> = changes.iter().map(|c| c.1.as_str()).collect();
+    assert_eq!(sources, ["estimator", "operator:alice", "estimator", "estimator"]);
+    assert!(h.ls.status().control_loop.estimator_ms > 0.0);
+}
+
+#[test]
+fn suggest_and_auto_are_refused_without_an_estimator() {
+    let mut h = harness();
+    h.send(ALICE, "alice", json!({"type": "acquire_control"})).unwrap();
+    for source in ["suggest", "auto"] {
+        let e = h.send(ALICE, "alice", json!({"type": "start", "stage_source": source})).unwrap_err();
+        assert_eq!(
+            e,
+            format!("start: stage_source {source}: this console has no stage estimator (serve --estimator FILE)")
+        );
+    }
+    // An operator run has no suggestion to accept.
+    h.send(ALICE, "alice", json!({"type": "start", "stage_source": "operator"})).unwrap();
+    h.step_heartbeating(ALICE, "alice", 2);
+    let e = h.send(ALICE, "alice", json!({"type": "accept_suggestion"})).unwrap_err();
+    assert!(e.contains("only suggest runs have suggestions"), "{e}");
 }

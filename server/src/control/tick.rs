@@ -140,6 +140,8 @@ impl Loop {
         } else if let Some(run) = &self.run
             && run.state == RunState::Running
         {
+            // The estimate first: a stage it moves an `auto` run to is this tick's policy input.
+            self.run_estimator(now, frame.as_ref());
             self.take_inference(now);
             // (Not after the result just taken ended the run: its request would be the next
             // run's first result.)
@@ -204,6 +206,8 @@ impl Loop {
             velocity: self.last_velocity,
             inference_ms: self.health.inference_ms,
             lateness_ms,
+            estimate: active.and(self.estimate),
+            suggestion: active.and_then(|r| r.source.suggestion()),
         };
         if self.cfg.recorder.is_some() {
             if active.is_some_and(|r| r.state.in_progress()) {
@@ -274,6 +278,43 @@ impl Loop {
             if let Some(r) = self.cfg.recorder.as_ref().and_then(RecorderTx::status) {
                 s.recorder = Some(r);
             }
+        }
+    }
+
+    /// One running tick's torques to the estimator, a new estimate asked for when it is free (in
+    /// lockstep waited for), and the newest finished one taken.
+    pub(super) fn run_estimator(&mut self, now: Instant, frame: Option<&Arc<crate::camera::CameraFrame>>) {
+        let Some(est) = self.estimation.as_mut() else { return };
+        est.push_effort(&self.obs);
+        if let Some(f) = frame
+            && est.submit(self.tick, f, &self.obs)
+        {
+            let _ = self.pacing.estimate_now(est);
+        }
+        let Some(result) = est.poll() else { return };
+        let Some(run) = self.run.as_mut() else { return };
+        match result {
+            // An estimate of an earlier run's observation says nothing about this one.
+            Ok(e) if e.tick < run.first_tick => {}
+            Ok(e) => {
+                self.health.estimator_ms = ms(e.elapsed);
+                self.estimate = Some(e.probs);
+                let rejected = run.source.rejected_estimates();
+                let moved = run.source.on_estimate(&e.probs);
+                self.health.estimator_errors += run.source.rejected_estimates() - rejected;
+                match moved {
+                    Some(EstimateMove::Stage(s)) => self.change_stage(now, s, "estimator"),
+                    Some(EstimateMove::Suggestion(s)) => {
+                        let detail = format!("{s} (p {:.2})", e.probs[s.index()]);
+                        self.event(now, EventKind::Suggestion, None, "estimator", detail);
+                    }
+                    None => {}
+                }
+            }
+            Err(msg) if run.source.kind().needs_estimator() => {
+                self.fault(now, format!("the stage estimator failed: {msg}"));
+            }
+            Err(_) => self.health.estimator_errors += 1,
         }
     }
 

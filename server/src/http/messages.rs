@@ -97,6 +97,9 @@ pub struct Hello {
     pub simulator: bool,
     /// The running model.
     pub model: HelloModel,
+    /// The stage estimator beside it (its file), if the console has one: `suggest` and `auto`
+    /// runs need it.
+    pub estimator: Option<String>,
     /// `qpos` names.
     pub state_names: Vec<String>,
     /// The names of `tick.q` (the 29 body joints in slot order).
@@ -162,6 +165,7 @@ mod tests {
             role: "controller",
             robot: "simulator (seed 0, Mixed) on tcp/127.0.0.1:7447; camera zenoh:rt/camera/head".into(),
             simulator: true,
+            estimator: Some("bundled:stage_estimator.onnx".into()),
             model: HelloModel {
                 name: "stageact_door".into(),
                 path: "bundled:stageact_door.onnx".into(),
@@ -226,6 +230,8 @@ mod tests {
             velocity: [0.1, 0.0, -0.2],
             inference_ms: 6.5,
             lateness_ms: 0.4,
+            estimate: Some([0.9, 0.06, 0.0, 0.04, 0.0]),
+            suggestion: Some(Stage::S1),
         };
         tick.action[31] = 0.25;
         let event = Event {

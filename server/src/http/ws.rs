@@ -269,6 +269,7 @@ fn hello(
         role: if holder.as_ref().is_some_and(|h| h.0 == id) { "controller" } else { "viewer" },
         robot: state.robot.clone(),
         simulator: state.simulator,
+        estimator: state.control.outputs().estimator.clone(),
         model: messages::HelloModel {
             name: model.name.clone(),
             path: model.path.clone(),

@@ -7,6 +7,7 @@
 //! | [`schema`] | the recording's topics and schemas (Foxglove `CompressedImage` in protobuf, JSON Schema for the rest) |
 //! | [`store`] | the run directory: summaries (atomic), listing and filters, ids, edits, crash recovery at start |
 //! | [`read`] | reading a recording back: through its index, or in recovery mode when it has no footer |
+//! | [`estimation`] | a stage estimate scored against the simulator's oracle: accuracy, confusion, transition delay, overrides needed |
 //! | [`metrics`] | per-run metrics (outcome, time, per-stage results, E_upper/E_root, timing percentiles) and the paper's Tables I/II |
 //!
 //! # The run store
@@ -96,6 +97,7 @@
 //!
 //! All take `--data-dir`.
 
+pub mod estimation;
 pub mod metrics;
 pub mod read;
 pub mod recorder;

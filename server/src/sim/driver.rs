@@ -241,6 +241,8 @@ pub struct Episode {
     pub run: RunStatus,
     /// The ticks while running.
     pub ticks: Vec<Tick>,
+    /// The oracle's stage at each of `ticks` (what an estimate is scored against).
+    pub oracle: Vec<Stage>,
     /// The run's events.
     pub events: Vec<Event>,
     /// An abort or fault that ended it, in words.
@@ -356,7 +358,7 @@ impl EpisodeDriver {
         self.next_seed += 1;
         self.publish()?;
         self.lockstep.message(start).map_err(|e| anyhow::anyhow!("episode {seed}: {e}"))?;
-        let (mut ticks, mut events) = (Vec::new(), Vec::new());
+        let (mut ticks, mut events, mut oracle) = (Vec::new(), Vec::new(), Vec::new());
         let mut ended_by = None;
         let wall = Instant::now();
         let mut stage_since = (Stage::S1, 0.0);
@@ -374,6 +376,7 @@ impl EpisodeDriver {
             while let Ok(t) = self.ticks.try_recv() {
                 if t.state == RunState::Running {
                     ticks.push(t);
+                    oracle.push(lock(&self.sim).oracle_stage());
                 }
             }
             let status = self.lockstep.status();
@@ -424,6 +427,6 @@ impl EpisodeDriver {
         }
         while self.events.try_recv().is_ok() {}
         while self.ticks.try_recv().is_ok() {}
-        Ok(Episode { seed, run, ticks, events, ended_by, wall: wall.elapsed(), injected_at })
+        Ok(Episode { seed, run, ticks, oracle, events, ended_by, wall: wall.elapsed(), injected_at })
     }
 }

@@ -1,0 +1,222 @@
+//! How a stage estimate is scored against the simulator's oracle (issue 19): per tick, whether the
+//! estimate's most likely stage is the oracle's (accuracy, per stage, and the confusion matrix);
+//! for the estimate followed with hysteresis (the stage an `auto` run follows, a `suggest` run's
+//! suggestion), how many ticks after each of the oracle's transitions it got there (the transition
+//! delay), and how often an operator would have had to step in: a transition it did not make
+//! within [`OVERRIDE_AFTER`] ticks, or a move to a stage the oracle was not in.
+
+use serde::{Deserialize, Serialize};
+
+use crate::stage::Stage;
+
+/// Ticks a followed estimate may lag the oracle before an operator would have overridden it
+/// (0.5 s at 30 Hz).
+pub const OVERRIDE_AFTER: u64 = 15;
+
+/// One tick as scored: the oracle's stage, the estimate, and the stage the estimate was followed
+/// to (if the run's source follows it).
+#[derive(Debug, Clone, Copy)]
+pub struct ScoredTick {
+    /// The oracle's stage.
+    pub oracle: Stage,
+    /// P(S1) … P(S5), if there was an estimate.
+    pub estimate: Option<[f32; 5]>,
+    /// The followed stage, if the source follows the estimate.
+    pub followed: Option<Stage>,
+}
+
+/// One run's (or, added up, many runs') score.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct EstimationScore {
+    /// Ticks with an estimate.
+    pub ticks: u64,
+    /// Of them, the estimate's most likely stage was the oracle's.
+    pub agree: u64,
+    /// `confusion[oracle][estimate]`, S1 first.
+    pub confusion: [[u64; 5]; 5],
+    /// Ticks with a followed stage, and of them those where it was the oracle's.
+    pub followed_ticks: u64,
+    /// See `followed_ticks`.
+    pub followed_agree: u64,
+    /// For each of the oracle's transitions while the estimate was followed: ticks until the
+    /// followed stage reached the oracle's new stage (None: it did not before the oracle moved
+    /// on or the run ended).
+    pub delays: Vec<Option<u64>>,
+    /// Moves of the followed stage to a stage the oracle was not in.
+    pub wrong_moves: u64,
+}
+
+fn argmax(p: &[f32; 5]) -> usize {
+    let mut best = 0;
+    for i in 1..5 {
+        if p[i] > p[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+impl EstimationScore {
+    /// Scores one run's ticks, in order.
+    pub fn of_run(ticks: &[ScoredTick]) -> EstimationScore {
+        let mut s = EstimationScore::default();
+        // The oracle's transition being waited for: (its stage, ticks since).
+        let mut waiting: Option<(Stage, u64)> = None;
+        let mut last_oracle: Option<Stage> = None;
+        let mut last_followed: Option<Stage> = None;
+        for t in ticks {
+            if let Some(p) = &t.estimate {
+                let e = argmax(p);
+                s.ticks += 1;
+                s.agree += u64::from(e == t.oracle.index());
+                s.confusion[t.oracle.index()][e] += 1;
+            }
+            let Some(followed) = t.followed else {
+                last_oracle = Some(t.oracle);
+                continue;
+            };
+            if last_oracle.is_some_and(|o| o != t.oracle) {
+                if waiting.take().is_some() {
+                    s.delays.push(None);
+                }
+                waiting = Some((t.oracle, 0));
+            }
+            if last_followed.is_some_and(|f| f != followed) && followed != t.oracle {
+                s.wrong_moves += 1;
+            }
+            if let Some((target, n)) = waiting {
+                if followed == target {
+                    s.delays.push(Some(n));
+                    waiting = None;
+                } else {
+                    waiting = Some((target, n + 1));
+                }
+            }
+            s.followed_ticks += 1;
+            s.followed_agree += u64::from(followed == t.oracle);
+            last_oracle = Some(t.oracle);
+            last_followed = Some(followed);
+        }
+        if waiting.is_some() {
+            s.delays.push(None);
+        }
+        s
+    }
+
+    /// Adds another score to this one.
+    pub fn add(&mut self, o: &EstimationScore) {
+        self.ticks += o.ticks;
+        self.agree += o.agree;
+        for (row, orow) in self.confusion.iter_mut().zip(&o.confusion) {
+            for (c, oc) in row.iter_mut().zip(orow) {
+                *c += oc;
+            }
+        }
+        self.followed_ticks += o.followed_ticks;
+        self.followed_agree += o.followed_agree;
+        self.delays.extend_from_slice(&o.delays);
+        self.wrong_moves += o.wrong_moves;
+    }
+
+    /// Transitions an operator would have had to make by hand, and wrong moves to undo.
+    pub fn overrides_needed(&self) -> u64 {
+        self.delays.iter().filter(|d| d.is_none_or(|n| n > OVERRIDE_AFTER)).count() as u64 + self.wrong_moves
+    }
+
+    /// The median delay of the transitions that were made, ticks.
+    pub fn median_delay(&self) -> Option<u64> {
+        let mut d: Vec<u64> = self.delays.iter().flatten().copied().collect();
+        d.sort_unstable();
+        d.get(d.len() / 2).copied().filter(|_| !d.is_empty())
+    }
+
+    /// The summary `stageact eval` reports: accuracy overall and per stage (of the oracle's
+    /// ticks in it), the followed stage's agreement, delays, misses and overrides.
+    pub fn summary(&self, episodes: usize) -> serde_json::Value {
+        let ratio = |a: u64, n: u64| if n > 0 { Some(a as f64 / n as f64) } else { None };
+        let per_stage: serde_json::Map<String, serde_json::Value> = Stage::ALL
+            .iter()
+            .map(|st| {
+                let row = &self.confusion[st.index()];
+                (st.name().to_owned(), serde_json::json!(ratio(row[st.index()], row.iter().sum())))
+            })
+            .collect();
+        let made = self.delays.iter().flatten().count();
+        serde_json::json!({
+            "ticks": self.ticks,
+            "accuracy": ratio(self.agree, self.ticks),
+            "per_stage": per_stage,
+            "confusion": self.confusion,
+            "followed_agreement": ratio(self.followed_agree, self.followed_ticks),
+            "transitions": self.delays.len(),
+            "transitions_made": made,
+            "median_delay_ticks": self.median_delay(),
+            "wrong_moves": self.wrong_moves,
+            "overrides_needed": self.overrides_needed(),
+            "overrides_per_episode": if episodes > 0 { Some(self.overrides_needed() as f64 / episodes as f64) } else { None },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use Stage::*;
+
+    fn tick(oracle: Stage, best: Stage, followed: Option<Stage>) -> ScoredTick {
+        let mut p = [0.0; 5];
+        p[best.index()] = 1.0;
+        ScoredTick { oracle, estimate: Some(p), followed }
+    }
+
+    #[test]
+    fn accuracy_confusion_and_delays_are_counted_against_the_oracle() {
+        // The oracle goes S1 → S2 at tick 2; the estimate sees it at tick 3, the follower at 5.
+        let ticks = [
+            tick(S1, S1, Some(S1)),
+            tick(S1, S1, Some(S1)),
+            tick(S2, S1, Some(S1)),
+            tick(S2, S2, Some(S1)),
+            tick(S2, S2, Some(S1)),
+            tick(S2, S2, Some(S2)),
+            tick(S2, S2, Some(S2)),
+        ];
+        let s = EstimationScore::of_run(&ticks);
+        assert_eq!((s.ticks, s.agree), (7, 6));
+        assert_eq!(s.confusion[S2.index()][S1.index()], 1);
+        assert_eq!(s.delays, [Some(3)]);
+        assert_eq!((s.followed_ticks, s.followed_agree), (7, 4));
+        assert_eq!((s.wrong_moves, s.overrides_needed()), (0, 0));
+        assert_eq!(s.median_delay(), Some(3));
+    }
+
+    #[test]
+    fn a_missed_transition_and_a_wrong_move_each_need_an_override() {
+        // The oracle goes S1 → S4 → S5; the follower never reaches S4 and wanders into S3.
+        let mut ticks = vec![tick(S1, S1, Some(S1)); 3];
+        ticks.extend([tick(S4, S3, Some(S3)); 4]);
+        ticks.extend([tick(S5, S5, Some(S5)); 2]);
+        let s = EstimationScore::of_run(&ticks);
+        assert_eq!(s.delays, [None, Some(0)]);
+        assert_eq!(s.wrong_moves, 1, "S1 → S3 while the oracle was in S4");
+        assert_eq!(s.overrides_needed(), 2);
+        // A late transition (over OVERRIDE_AFTER ticks) needs one too.
+        let mut late = vec![tick(S1, S1, Some(S1))];
+        late.extend(vec![tick(S2, S1, Some(S1)); OVERRIDE_AFTER as usize + 1]);
+        late.push(tick(S2, S2, Some(S2)));
+        let l = EstimationScore::of_run(&late);
+        assert_eq!(l.delays, [Some(OVERRIDE_AFTER + 1)]);
+        assert_eq!(l.overrides_needed(), 1);
+    }
+
+    #[test]
+    fn ticks_without_a_follower_are_scored_for_accuracy_only() {
+        let ticks = [tick(S1, S1, None), tick(S2, S2, None), ScoredTick { oracle: S2, estimate: None, followed: None }];
+        let mut s = EstimationScore::of_run(&ticks);
+        assert_eq!((s.ticks, s.agree, s.followed_ticks), (2, 2, 0));
+        assert!(s.delays.is_empty());
+        let copy = s.clone();
+        s.add(&copy);
+        assert_eq!((s.ticks, s.confusion[S2.index()][S2.index()]), (4, 2));
+    }
+}
