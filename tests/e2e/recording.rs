@@ -140,6 +140,7 @@ fn a_simulator_run_is_recorded_to_mcap_and_reads_back_in_rust_python_and_the_rev
         "/robot/joint_state",
         "/run/events",
         "/run/stage",
+        "/stage/estimate",
     ];
     assert_eq!(ours.iter().map(|t| t.as_str()).collect::<Vec<_>>(), documented, "the topics the summary counts");
     assert_eq!(ours, theirs, "the topics the summary counts and the ones the Python reader finds");

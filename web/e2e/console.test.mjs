@@ -484,3 +484,74 @@ test("an operator chooses the policy and starts the latch-free S1→S4→S5 epis
   assert.deepEqual(errors, []);
   await context.close();
 });
+
+test("a suggest run: the stage bar shows the estimate and the suggestion, Enter accepts it", { timeout: 120000 }, async () => {
+  const { context, page, errors } = await open("erin");
+  await page.click("#take");
+  await page.waitForFunction(() => document.querySelector("#control")?.textContent?.includes("you (erin) hold control"));
+  // The simulator console runs the shipped estimator, so both estimate sources are on offer.
+  assert.equal(await page.$eval('#preset option[value="suggest"]', (o) => o.disabled), false, "suggest is offered");
+  await page.selectOption("#preset", "suggest");
+  await page.selectOption("#door", "latched");
+  await page.fill("#episode-seed", "10000");
+  await page.click("#start");
+  await page.waitForFunction(() => document.querySelector("#run-state")?.textContent?.startsWith("RUNNING"), null, { timeout: 20000 });
+  // The estimate fills the stage buttons' meters; at the start the policy turns towards the door
+  // and the estimator soon says S2 while the run is still in S1.
+  await page.waitForSelector(".stage.suggested", { timeout: 30000 });
+  const meters = await page.$$eval(".stage .stage-p", (ms) => ms.map((m) => parseFloat(m.style.width) || 0));
+  assert.ok(meters.some((w) => w > 50), `the estimate's meters: ${meters}`);
+  const suggested = await page.$eval(".stage.suggested", (b) => b.dataset.stage);
+  await page.screenshot({ path: join(artifacts, "live-suggest.png") });
+  await page.keyboard.press("Enter");
+  await textIncludes(page, "#events", "accepted", 5000);
+  const run = (await status()).run;
+  assert.equal(run.stage_source, "suggest", JSON.stringify(run));
+  assert.ok(Number(run.stage.slice(1)) >= Number(suggested.slice(1)), `accepted ${suggested}, run in ${run.stage}`);
+  await page.keyboard.press("Escape");
+  await page.waitForFunction(() => /FINISHED/.test(document.querySelector("#run-state")?.textContent ?? ""), null, { timeout: 5000 });
+  assert.deepEqual(errors, []);
+  await context.close();
+});
+
+// Not in CI (a door opened in real time takes a release build and quiet cores): STAGEACT_LIVE_DOOR=1
+// with STAGEACT_BIN=target/release/stageact runs a whole suggest run, accepted key by key, to the
+// open door, and leaves its screenshots and the key log in tests/artifacts/.
+test("a live suggest run accepted key by key opens the simulator's door", { timeout: 180000, skip: !process.env.STAGEACT_LIVE_DOOR }, async () => {
+  const { context, page, errors } = await open("frank");
+  await page.setViewportSize({ width: 1440, height: 1000 });
+  await page.click("#take");
+  await page.waitForFunction(() => document.querySelector("#control")?.textContent?.includes("you (frank) hold control"));
+  await page.selectOption("#preset", "suggest");
+  await page.selectOption("#door", process.env.STAGEACT_LIVE_DOOR_VARIANT ?? "latched");
+  await page.fill("#episode-seed", process.env.STAGEACT_LIVE_DOOR_SEED ?? "10000");
+  await page.click("#start");
+  await page.waitForFunction(() => document.querySelector("#run-state")?.textContent?.startsWith("RUNNING"), null, { timeout: 20000 });
+  const started = Date.now();
+  const keys = [];
+  let shots = 0;
+  let done = null;
+  while (Date.now() - started < 90000) {
+    const r = (await status()).run;
+    if (r?.truth?.success) {
+      done = r;
+      break;
+    }
+    if (r && r.state !== "running") break;
+    const suggested = await page.$eval(".stage.suggested", (b) => b.dataset.stage).catch(() => null);
+    if (suggested) {
+      await page.screenshot({ path: join(artifacts, `live-door-${++shots}-${suggested}.png`) });
+      await page.keyboard.press("Enter");
+      keys.push({ at_s: (Date.now() - started) / 1000, accepted: suggested });
+      await page.waitForTimeout(300);
+    }
+    await page.waitForTimeout(100);
+  }
+  await page.screenshot({ path: join(artifacts, "live-door-end.png") });
+  writeFileSync(join(artifacts, "live-door-keys.json"), JSON.stringify({ keys, run: done ?? (await status()).run }, null, 2));
+  assert.ok(done, `the door did not open: keys ${JSON.stringify(keys)}, run ${JSON.stringify((await status()).run)}`);
+  await page.click("#mark-success").catch(() => {});
+  await page.keyboard.press("Escape");
+  assert.deepEqual(errors, []);
+  await context.close();
+});

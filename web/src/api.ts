@@ -77,4 +77,13 @@ export interface Series {
   action: Record<string, (number | null)[]>;
   events: { kind: string; t: number; stage: string | null; source: string; detail: string }[];
   frames: number[];
+  /** The stage estimator's probability of each stage per row (null where it did not run). */
+  estimate?: Record<string, (number | null)[]>;
+  /** The suggestion per row (suggest and auto runs). */
+  suggestion?: (string | null)[];
+}
+
+/** Whether a run's series holds stage estimates (the viewer then draws their band). */
+export function hasEstimates(s: Series): boolean {
+  return Object.values(s.estimate ?? {}).some((col) => col.some((p) => p !== null));
 }

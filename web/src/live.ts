@@ -1,5 +1,6 @@
 // The live page: the head camera (drawn as frames arrive, with their age), the stage bar (click or
-// 1–5 to prompt), run controls (sequence presets, next, pause/resume, release), outcome marking,
+// 1–5 to prompt; with a stage estimator, each stage's estimated probability and the suggestion,
+// Enter or N to accept it), run controls (sequence presets, next, pause/resume, release), outcome marking,
 // uPlot plots redrawn on animation frames, link health and the event log. A stale connection greys
 // the whole page and says so.
 
@@ -29,6 +30,8 @@ export class LivePage {
   private readonly cameraInfo: HTMLElement;
   private readonly stageButtons = new Map<Stage, HTMLButtonElement>();
   private readonly stageNote: HTMLElement;
+  private readonly stageMeters = new Map<Stage, HTMLElement>();
+  private readonly preset: HTMLSelectElement;
   private readonly modelLine: HTMLElement;
   private readonly modelSelect: HTMLSelectElement;
   private readonly modelContract: HTMLElement;
@@ -84,7 +87,9 @@ export class LivePage {
     const bar = el("div", { class: "stage-bar", id: "stage-bar" });
     for (const [i, s] of STAGES.entries()) {
       const b = el("button", { class: "stage", "data-stage": s, title: `Prompt ${s} (${i + 1})` });
-      b.append(el("span", { class: "stage-name" }, `${s}`), el("span", { class: "stage-text" }, STAGE_TEXT[s]), el("kbd", {}, `${i + 1}`));
+      const meter = el("span", { class: "stage-p", title: "the estimator's probability" });
+      b.append(el("span", { class: "stage-name" }, `${s}`), el("span", { class: "stage-text" }, STAGE_TEXT[s]), el("kbd", {}, `${i + 1}`), meter);
+      this.stageMeters.set(s, meter);
       b.addEventListener("click", () => this.command({ type: "prompt_stage", stage: s }));
       this.stageButtons.set(s, b);
       bar.append(b);
@@ -103,6 +108,8 @@ export class LivePage {
       ["skip", "Skip latch S1→S4→S5"],
       ["custom", "Custom sequence…"],
       ["oracle", "Simulator oracle"],
+      ["suggest", "Estimator suggests, Enter accepts"],
+      ["auto", "Estimator decides (auto)"],
       ["constant", "Constant stage (ablation)"],
       ["random", "Random stages (ablation)"],
     ] as const) {
@@ -111,6 +118,7 @@ export class LivePage {
     const custom = el("input", { id: "custom-seq", placeholder: "S1 S3 S4 S5", size: "14", hidden: "" });
     const advance = el("select", { id: "advance", title: "What advances a sequence" });
     advance.append(el("option", { value: "operator" }, "advance on Next"), el("option", { value: "oracle" }, "advance on the oracle"));
+    this.preset = preset;
     preset.addEventListener("change", () => {
       custom.hidden = preset.value !== "custom";
     });
@@ -171,7 +179,8 @@ export class LivePage {
     );
     this.outcome.append(el("span", {}, "Outcome: "), ok, failedAt, bad, note);
     const keys = el("div", { class: "keys muted" });
-    keys.innerHTML = "Keys: <kbd>1</kbd>–<kbd>5</kbd> prompt stage · <kbd>N</kbd> next · <kbd>Space</kbd> pause/resume · <kbd>Esc</kbd> abort (any page)";
+    keys.innerHTML =
+      "Keys: <kbd>1</kbd>–<kbd>5</kbd> prompt stage · <kbd>N</kbd> next (accept, in a suggest run) · <kbd>Enter</kbd> accept the suggestion · <kbd>Space</kbd> pause/resume · <kbd>Esc</kbd> abort (any page)";
     this.controls.append(this.runLine, row0, this.modelContract, row1, this.episodeRow, row2, this.outcome, this.errorLine, keys);
 
     // Plots.
@@ -241,6 +250,9 @@ export class LivePage {
         return { type: "start", stage_source: "sequence", sequence: parseSequence(custom), advance };
       case "oracle":
         return { type: "start", stage_source: "oracle" };
+      case "suggest":
+      case "auto":
+        return { type: "start", stage_source: preset };
       case "constant":
         return { type: "start", stage_source: "constant", stage: this.lastTick?.stage ?? "S1" };
       case "random":
@@ -270,13 +282,21 @@ export class LivePage {
     if (Number.isInteger(n) && n >= 1 && n <= 5) {
       e.preventDefault();
       this.command({ type: "prompt_stage", stage: STAGES[n - 1]! });
+    } else if (e.key === "Enter" && this.suggesting()) {
+      e.preventDefault();
+      this.command({ type: "accept_suggestion" });
     } else if (e.key === "n" || e.key === "N") {
       e.preventDefault();
-      this.command({ type: "next_stage" });
+      this.command({ type: this.suggesting() ? "accept_suggestion" : "next_stage" });
     } else if (e.key === " ") {
       e.preventDefault();
       this.togglePause();
     }
+  }
+
+  /** Whether the run is a `suggest` run (Enter and N accept its suggestion). */
+  private suggesting(): boolean {
+    return this.conn.status?.run?.stage_source === "suggest";
   }
 
   link(s: LinkState): void {
@@ -305,6 +325,10 @@ export class LivePage {
         if (current) this.modelSelect.value = current.name;
         this.modelContract.textContent = current ? describeModel(current) : "";
         this.episodeRow.hidden = m.simulator !== true;
+        for (const o of this.preset.querySelectorAll<HTMLOptionElement>('option[value="suggest"], option[value="auto"]')) {
+          o.disabled = !m.estimator;
+          o.title = m.estimator ? `stage estimator: ${m.estimator}` : "this console has no stage estimator (serve --estimator FILE)";
+        }
         this.jointSelect.innerHTML = "";
         const joints = m.action_names.filter((a) => !a.startsWith("base_"));
         for (const a of joints) this.jointSelect.append(el("option", { value: a }, a));
@@ -344,7 +368,14 @@ export class LivePage {
     this.rings[2]!.push(t.t, [t.inference_ms, t.lateness_ms]);
     this.dirty = true;
     // The stage bar follows ticks (30 Hz) so a prompt shows on the next tick.
-    for (const [s, b] of this.stageButtons) b.classList.toggle("current", s === t.stage);
+    for (const [i, s] of STAGES.entries()) {
+      const b = this.stageButtons.get(s)!;
+      b.classList.toggle("current", s === t.stage);
+      // The suggestion stands out only while it differs from the stage (it is what Enter takes).
+      b.classList.toggle("suggested", t.suggestion === s && s !== t.stage);
+      const p = t.estimate?.[i];
+      this.stageMeters.get(s)!.style.width = p === undefined ? "0" : `${Math.round(100 * p)}%`;
+    }
     this.root.dataset.stage = t.stage ?? "";
   }
 

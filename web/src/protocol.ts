@@ -15,6 +15,8 @@ export interface Hello {
   robot: string;
   /** The robot is the built-in simulator: a start may choose the door and the episode seed. */
   simulator?: boolean;
+  /** The stage estimator beside the policy, if any: the `suggest` and `auto` sources need it. */
+  estimator?: string | null;
   model: { path: string; control_hz: number; chunk_size: number; [k: string]: unknown };
   state_names: string[];
   action_names: string[];
@@ -115,6 +117,10 @@ export interface Tick {
   velocity: [number, number, number];
   inference_ms: number;
   lateness_ms: number;
+  /** The stage estimator's latest P(S1) … P(S5) in this run (null without one). */
+  estimate?: number[] | null;
+  /** Where the estimate, followed with hysteresis, says the run is (suggest and auto runs). */
+  suggestion?: Stage | null;
 }
 
 export interface ServerEvent {
@@ -208,7 +214,7 @@ export function decodeCamera(buf: ArrayBuffer): CameraFrame {
 /** Client messages (a subset of fields; the server checks the rest). */
 export type ClientMessage =
   | { type: "acquire_control" | "release_control" | "take_control" | "heartbeat" }
-  | { type: "next_stage" | "pause" | "resume" | "abort" | "release" }
+  | { type: "next_stage" | "accept_suggestion" | "pause" | "resume" | "abort" | "release" }
   | { type: "prompt_stage"; stage: Stage }
   | {
       type: "start";

@@ -4,7 +4,7 @@
 // Deep links: #/runs/<id>?t=<seconds>.
 
 import uPlot from "uplot";
-import { RunSummary, Series, getJson, patchJson } from "./api";
+import { RunSummary, Series, getJson, hasEstimates, patchJson } from "./api";
 import { STAGES } from "./protocol";
 import { fillWidth, yRange } from "./plot";
 import { el, fmt } from "./dom";
@@ -124,7 +124,9 @@ export class RunsPage {
     left.append(img, frameInfo);
 
     // Timeline: stage bands and events on the run's time axis, and the scrubber under it.
-    const timeline = el("canvas", { id: "timeline", width: "900", height: "60" });
+    // With stage estimates, a band under the stages shows them (each column stacks P(S1)…P(S5)
+    // in the stages' colours), so an operator sees where the estimate and the run disagreed.
+    const timeline = el("canvas", { id: "timeline", width: "900", height: hasEstimates(series) ? "96" : "60" });
     const scrub = el("input", { id: "scrub", type: "range", min: "0", max: String(duration), step: "any", value: String(t0) });
     const timeLabel = el("span", { id: "scrub-time" }, "");
     const tl = el("div", { class: "panel timeline" });
@@ -258,10 +260,31 @@ export class RunsPage {
         start = i;
       }
     }
+    let eventsAt = 38;
+    if (hasEstimates(series) && series.estimate) {
+      const top = 40;
+      const h = 30;
+      for (let i = 0; i < series.t.length; i++) {
+        const x0 = x(series.t[i] ?? 0);
+        const x1 = i + 1 < series.t.length ? x(series.t[i + 1] ?? duration) : x0 + 1;
+        let y = top + h;
+        for (const st of ["S1", "S2", "S3", "S4", "S5"]) {
+          const p = series.estimate[st]?.[i];
+          if (p === null || p === undefined) continue;
+          ctx.fillStyle = STAGE_COLOURS[st] ?? "#333";
+          ctx.fillRect(x0, y - p * h, Math.max(1, x1 - x0), p * h);
+          y -= p * h;
+        }
+      }
+      ctx.fillStyle = "#aab";
+      ctx.font = "10px sans-serif";
+      ctx.fillText("estimate", 4, top + 10);
+      eventsAt = top + h + 4;
+    }
     // Events as ticks below the bands.
     for (const e of series.events) {
       ctx.fillStyle = e.kind === "abort" || e.kind === "fault" ? "#ff5252" : e.kind === "stage_change" ? "#fff" : "#90a4ae";
-      ctx.fillRect(x(e.t) - 1, 38, 2, 18);
+      ctx.fillRect(x(e.t) - 1, eventsAt, 2, 18);
     }
     if (cursor !== undefined) {
       ctx.fillStyle = "#ffeb3b";

@@ -11,7 +11,7 @@
 //! | --- | --- |
 //! | `GET /api/runs?model=&outcome=&since=&until=&tag=` | summaries, newest first (without events; `result` is `success`, `failed`, `aborted`, `faulted`, `interrupted` or `unmarked`) |
 //! | `GET /api/runs/{id}` | the whole summary: events, metrics, recording info |
-//! | `GET /api/runs/{id}/series?width=N` | columnar series (t, tick, stage, state, lateness, inference, velocity, q per joint, model state and action per name), every k-th tick so at most N remain; events and frame times |
+//! | `GET /api/runs/{id}/series?width=N` | columnar series (t, tick, stage, state, lateness, inference, velocity, q per joint, model state and action per name, the stage estimate per stage and the suggestion), every k-th tick so at most N remain; events and frame times |
 //! | `GET /api/runs/{id}/frame?t=S` | the camera JPEG nearest S seconds into the run (`x-frame-time` says which) |
 //! | `GET /api/runs/{id}/mcap` | the recording, streamed as a download (with `Content-Disposition`) |
 //! | `PATCH /api/runs/{id}` | `{"outcome": {"success", "failed_stage", "note"}, "notes", "tags"}`; a new outcome is also added as an event and the metrics follow it (409 while the run is still recording) |
@@ -190,6 +190,12 @@ pub fn series_json(d: &read::RunData, width: usize) -> serde_json::Value {
         "q": per(&d.joint_names, &|r| &r.q),
         "model_state": per(&d.state_names, &|r| &r.model_state),
         "action": per(&d.action_names, &|r| &r.action),
+        // The stage estimator's probabilities per stage (null on ticks without an estimate), and
+        // the suggestion: the viewer's band under the stage timeline.
+        "estimate": crate::stage::Stage::ALL.iter().map(|s| {
+            (s.name().to_owned(), json!(rows.iter().map(|r| r.estimate.map(|p| p[s.index()])).collect::<Vec<_>>()))
+        }).collect::<serde_json::Map<_, _>>(),
+        "suggestion": col(&|r| json!(r.suggestion)),
         // Event times as seconds into the run, like `t` (recorded events count from server start).
         "events": d.events.iter().map(|e| {
             let mut v = serde_json::to_value(e).unwrap_or_default();

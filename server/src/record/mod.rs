@@ -46,10 +46,11 @@
 //! | `/run/stage` | JSON | the stage at the start and on every change, with its source |
 //! | `/run/events` | JSON | every run event (stage changes, prompts, pause/resume, abort, faults, outcome) |
 //! | `/loop/timing` | JSON | run state, tick lateness and inference latency per tick |
+//! | `/stage/estimate` | JSON | the stage estimator's P(S1) … P(S5) and the suggestion, on every tick with an estimate (a console with an estimator) |
 //!
 //! JSON channels carry a JSON Schema (Foxglove's plot panel reads e.g.
 //! `/robot/joint_state.position[15]`); the camera is protobuf so the bytes stay JPEG (no base64)
-//! and both Foxglove and Rerun decode it ([`schema`]). `tests/e2e/recording.rs` checks these eight
+//! and both Foxglove and Rerun decode it ([`schema`]). `tests/e2e/recording.rs` checks these nine
 //! topics, spelt out, against both our reader and the Python `mcap` package.
 //!
 //! # Durability

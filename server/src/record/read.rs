@@ -42,6 +42,10 @@ pub struct TickRow {
     pub inference_ms: f64,
     /// Tick lateness, ms.
     pub lateness_ms: f64,
+    /// The stage estimator's P(S1) … P(S5), if it ran.
+    pub estimate: Option<[f32; 5]>,
+    /// The suggestion (suggest and auto runs).
+    pub suggestion: Option<Stage>,
 }
 
 /// A run's series and events as read from its MCAP.
@@ -131,6 +135,12 @@ struct Action {
     state: Vec<f32>,
     action_names: Vec<String>,
     action: Vec<f32>,
+}
+#[derive(Deserialize)]
+struct Estimate {
+    stage_names: Vec<String>,
+    probs: [f32; 5],
+    suggestion: Option<Stage>,
 }
 #[derive(Deserialize)]
 struct Velocity {
@@ -312,7 +322,8 @@ pub fn run_data(path: &Path) -> Result<RunData, String> {
     let mut rows: BTreeMap<u64, TickRow> = BTreeMap::new();
     let mut d = RunData::default();
     let mut first_ns = None;
-    let topics = [topic::JOINTS, topic::ACTION, topic::VELOCITY, topic::TIMING, topic::EVENTS, topic::CAMERA];
+    let topics =
+        [topic::JOINTS, topic::ACTION, topic::VELOCITY, topic::TIMING, topic::EVENTS, topic::CAMERA, topic::ESTIMATE];
     let mut frames_ns = Vec::new();
     let (recovery, stopped) = for_each_message(path, Some(&topics), None, |t, ns, seq, data| {
         *d.messages.entry(t.to_owned()).or_insert(0) += 1;
@@ -355,6 +366,17 @@ pub fn run_data(path: &Path) -> Result<RunData, String> {
             topic::VELOCITY => {
                 let v: Velocity = serde_json::from_slice(data).map_err(bad)?;
                 row.velocity = [v.vx, v.vy, v.yaw_rate];
+            }
+            topic::ESTIMATE => {
+                let e: Estimate = serde_json::from_slice(data).map_err(bad)?;
+                if e.stage_names != ["S1", "S2", "S3", "S4", "S5"] {
+                    return Err(format!(
+                        "{t} at {ns} ns: stage_names: expected S1…S5 in order, found {:?}",
+                        e.stage_names
+                    ));
+                }
+                row.estimate = Some(e.probs);
+                row.suggestion = e.suggestion;
             }
             _ => {
                 let m: Timing = serde_json::from_slice(data).map_err(bad)?;

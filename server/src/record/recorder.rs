@@ -338,6 +338,7 @@ struct Channels {
     stage: u16,
     events: u16,
     timing: u16,
+    estimate: u16,
 }
 
 struct Open {
@@ -474,6 +475,7 @@ fn topic_of(c: &Channels, id: u16) -> &'static str {
         _ if id == c.velocity => topic::VELOCITY,
         _ if id == c.stage => topic::STAGE,
         _ if id == c.events => topic::EVENTS,
+        _ if id == c.estimate => topic::ESTIMATE,
         _ => topic::TIMING,
     }
 }
@@ -515,6 +517,7 @@ fn open_writer(
         stage: json(topic::STAGE)?,
         events: json(topic::EVENTS)?,
         timing: json(topic::TIMING)?,
+        estimate: json(topic::ESTIMATE)?,
     };
     Ok((w, ch))
 }
@@ -542,6 +545,15 @@ struct ActionMsg<'a> {
     state: &'a [f32],
     action_names: &'a [String],
     action: &'a [f32],
+}
+
+#[derive(Serialize)]
+struct EstimateMsg {
+    timestamp: Stamp,
+    tick: u64,
+    stage_names: [&'static str; 5],
+    probs: [f32; 5],
+    suggestion: Option<Stage>,
 }
 
 #[derive(Serialize)]
@@ -683,7 +695,17 @@ impl Worker {
         let mut open = Open {
             summary,
             writer: None,
-            ch: Channels { camera: 0, joints: 0, action: 0, chunk: 0, velocity: 0, stage: 0, events: 0, timing: 0 },
+            ch: Channels {
+                camera: 0,
+                joints: 0,
+                action: 0,
+                chunk: 0,
+                velocity: 0,
+                stage: 0,
+                events: 0,
+                timing: 0,
+                estimate: 0,
+            },
             seq: BTreeMap::new(),
             last_flush: Instant::now(),
             last_frame: None,
@@ -790,6 +812,19 @@ impl Worker {
                 inference_ms: t.inference_ms,
             },
         );
+        if let Some(probs) = t.estimate {
+            emit(
+                open,
+                ch.estimate,
+                &EstimateMsg {
+                    timestamp: stamp(ns),
+                    tick: t.tick,
+                    stage_names: ["S1", "S2", "S3", "S4", "S5"],
+                    probs,
+                    suggestion: t.suggestion,
+                },
+            );
+        }
         if let Err(e) = result {
             self.fault("writing", &e);
         }

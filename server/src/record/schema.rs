@@ -24,6 +24,9 @@ pub mod topic {
     pub const EVENTS: &str = "/run/events";
     /// Loop timing per tick: lateness, inference latency, run state (JSON).
     pub const TIMING: &str = "/loop/timing";
+    /// The stage estimator's probabilities and the suggestion, on every tick with an estimate
+    /// (JSON; only when the console runs an estimator).
+    pub const ESTIMATE: &str = "/stage/estimate";
 }
 
 /// The camera schema's name.
@@ -228,6 +231,10 @@ pub fn json_schema(topic: &str) -> serde_json::Value {
             "stageact.Event",
             json!({"timestamp": time, "kind": {"type": "string"}, "t": num, "tick": num, "stage": stage,
                    "previous": stage, "source": {"type": "string"}, "detail": {"type": "string"}}),
+        ),
+        topic::ESTIMATE => (
+            "stageact.StageEstimate",
+            json!({"timestamp": time, "tick": num, "stage_names": strs, "probs": nums, "suggestion": stage}),
         ),
         _ => (
             "stageact.LoopTiming",
