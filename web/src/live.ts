@@ -489,6 +489,7 @@ export class LivePage {
       ["tick work p99", fmt(s.loop.tick_p99_ms, "ms")],
       ["overruns / starved", `${s.loop.overruns} / ${s.loop.starved}`],
       ["inference", fmt(s.loop.inference_ms, "ms")],
+      ["stage estimator", this.conn.hello?.estimator ? `${fmt(s.loop.estimator_ms as number | undefined, "ms")} · ${s.loop.estimator_errors ?? 0} failed` : "none"],
       ["arms", `${s.streams.arm_phase} (weight ${s.streams.arm_weight.toFixed(2)})`],
       ["locomotion", describeLocomotion(s.streams)],
       ["frames skipped here", String(this.framesDropped)],

@@ -44,7 +44,10 @@
 //! `idle → arming → running ⇄ paused → finished → releasing → idle`. `start` is refused (with the
 //! reason) without fresh robot state and camera; arming ramps the arm_sdk weight and the policy
 //! acts once it is at 1. The stage comes from the run's stage source ([`run`]: `operator`,
-//! `sequence`, `oracle`, `constant`, `random`). The operator can prompt any stage at any time;
+//! `sequence`, `oracle`, `constant`, `random`, and — with a stage estimator ([`estimation`]) —
+//! `suggest` and `auto`). The estimator, when the loop has one, runs in every running tick before
+//! the policy's hand-off (so a stage `auto` moves to is that tick's policy input); its latest
+//! probabilities and the suggestion go out on every tick. The operator can prompt any stage at any time;
 //! every change is an `event` with its tick, source and previous stage. A stage change flushes the
 //! scheduler's predictions for the old stage — of a model that takes the stage; a baseline
 //! without a stage input keeps them (the prompt relabels the run, nothing it does changes). `mark_outcome` ends a running run with the operator's

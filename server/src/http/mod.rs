@@ -44,7 +44,11 @@
 //! `acquire_control`, `release_control`, `take_control`, `heartbeat`, `start` (`stage_source`,
 //! `sequence`, `stage`, `advance`, `seed`; with the simulator also `episode_seed` and `door`:
 //! `latched` or `no_latch` — refused on a robot — which the live page offers as a door menu and a
-//! seed field), `prompt_stage`, `next_stage`, `pause`, `resume`, `abort`, `mark_outcome`,
+//! seed field; `stage_source` is `operator`, `sequence`, `oracle` and `expert` in the simulator,
+//! `constant`, `random`, and `suggest` or `auto` when the console runs a stage estimator —
+//! `hello.estimator` names it), `prompt_stage`, `next_stage`, `accept_suggestion` (a `suggest`
+//! run: take the suggested stage; recorded as a `stage_change` with detail `accepted`, where a
+//! prompt of another stage says `override (suggested Sn)`), `pause`, `resume`, `abort`, `mark_outcome`,
 //! `release`, and `select_model` (`name`, from `hello.models`; the lease holder only, while no run
 //! is in progress; the model is loaded off the control thread, then swapped in with a
 //! `model_changed` event and a new `hello` to every client; runs after it record the new model in

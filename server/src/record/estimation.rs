@@ -4,10 +4,18 @@
 //! suggestion), how many ticks after each of the oracle's transitions it got there (the transition
 //! delay), and how often an operator would have had to step in: a transition it did not make
 //! within [`OVERRIDE_AFTER`] ticks, or a move to a stage the oracle was not in.
+//!
+//! A run whose stage did not follow the estimate (an oracle run with the estimator beside it) is
+//! scored as a `suggest` run would have gone with an operator who watches the oracle: the
+//! estimate followed with the same hysteresis, and each transition it has not made within
+//! [`OVERRIDE_AFTER`] ticks prompted by the operator (an override, and the follower starts again
+//! there). That is the "how often would `suggest` have needed an override" figure, on runs whose
+//! stage was right throughout.
 
 use serde::{Deserialize, Serialize};
 
 use crate::stage::Stage;
+use crate::stage::follow::{FollowRules, StageFollower};
 
 /// Ticks a followed estimate may lag the oracle before an operator would have overridden it
 /// (0.5 s at 30 Hz).
@@ -44,6 +52,10 @@ pub struct EstimationScore {
     pub delays: Vec<Option<u64>>,
     /// Moves of the followed stage to a stage the oracle was not in.
     pub wrong_moves: u64,
+    /// Ticks whose followed stage was simulated (a suggest run with an operator watching the
+    /// oracle, over a run that did not follow the estimate).
+    #[serde(default)]
+    pub simulated_ticks: u64,
 }
 
 fn argmax(p: &[f32; 5]) -> usize {
@@ -60,6 +72,8 @@ impl EstimationScore {
     /// Scores one run's ticks, in order.
     pub fn of_run(ticks: &[ScoredTick]) -> EstimationScore {
         let mut s = EstimationScore::default();
+        // Without a followed stage of its own, the suggestion an operator would have seen.
+        let mut simulated = StageFollower::new(FollowRules::default(), ticks.first().map_or(Stage::S1, |t| t.oracle));
         // The oracle's transition being waited for: (its stage, ticks since).
         let mut waiting: Option<(Stage, u64)> = None;
         let mut last_oracle: Option<Stage> = None;
@@ -71,9 +85,24 @@ impl EstimationScore {
                 s.agree += u64::from(e == t.oracle.index());
                 s.confusion[t.oracle.index()][e] += 1;
             }
-            let Some(followed) = t.followed else {
-                last_oracle = Some(t.oracle);
-                continue;
+            let followed = match (t.followed, &t.estimate) {
+                (Some(f), _) => f,
+                (None, Some(p)) => {
+                    let _ = simulated.update(p);
+                    // The operator steps in for a transition the suggestion has not made in time.
+                    if let Some((target, n)) = waiting
+                        && n > OVERRIDE_AFTER
+                        && simulated.current() != target
+                    {
+                        simulated.prompt(target);
+                    }
+                    s.simulated_ticks += 1;
+                    simulated.current()
+                }
+                (None, None) => {
+                    last_oracle = Some(t.oracle);
+                    continue;
+                }
             };
             if last_oracle.is_some_and(|o| o != t.oracle) {
                 if waiting.take().is_some() {
@@ -116,6 +145,7 @@ impl EstimationScore {
         self.followed_agree += o.followed_agree;
         self.delays.extend_from_slice(&o.delays);
         self.wrong_moves += o.wrong_moves;
+        self.simulated_ticks += o.simulated_ticks;
     }
 
     /// Transitions an operator would have had to make by hand, and wrong moves to undo.
@@ -154,6 +184,7 @@ impl EstimationScore {
             "wrong_moves": self.wrong_moves,
             "overrides_needed": self.overrides_needed(),
             "overrides_per_episode": if episodes > 0 { Some(self.overrides_needed() as f64 / episodes as f64) } else { None },
+            "followed": if self.simulated_ticks > 0 { "a simulated suggest run (operator prompts what the suggestion misses)" } else { "the run's stage" },
         })
     }
 }
@@ -210,13 +241,27 @@ mod tests {
     }
 
     #[test]
-    fn ticks_without_a_follower_are_scored_for_accuracy_only() {
-        let ticks = [tick(S1, S1, None), tick(S2, S2, None), ScoredTick { oracle: S2, estimate: None, followed: None }];
-        let mut s = EstimationScore::of_run(&ticks);
-        assert_eq!((s.ticks, s.agree, s.followed_ticks), (2, 2, 0));
-        assert!(s.delays.is_empty());
-        let copy = s.clone();
-        s.add(&copy);
-        assert_eq!((s.ticks, s.confusion[S2.index()][S2.index()]), (4, 2));
+    fn a_run_that_did_not_follow_the_estimate_is_scored_as_a_suggest_run_would_have_gone() {
+        // The oracle goes S1 → S2 at tick 3; the estimate agrees at once: the simulated suggestion
+        // follows after the 5 estimates a move forward needs (delay 4), no override.
+        let mut ticks = vec![tick(S1, S1, None); 3];
+        ticks.extend(vec![tick(S2, S2, None); 8]);
+        let s = EstimationScore::of_run(&ticks);
+        assert_eq!((s.ticks, s.agree, s.simulated_ticks), (11, 11, 11));
+        assert_eq!(s.delays, [Some(4)]);
+        assert_eq!(s.overrides_needed(), 0);
+        // The estimate never sees S4: the operator prompts it after OVERRIDE_AFTER ticks (one
+        // override), and the suggestion is S4 from then on.
+        let mut missed = vec![tick(S1, S1, None); 2];
+        missed.extend(vec![tick(S4, S1, None); OVERRIDE_AFTER as usize + 3]);
+        let m = EstimationScore::of_run(&missed);
+        assert_eq!(m.delays, [Some(OVERRIDE_AFTER + 1)]);
+        assert_eq!(m.overrides_needed(), 1);
+        assert_eq!(m.followed_agree, 2 + 2, "S1 twice, then S4 from the prompt on");
+        // Ticks without an estimate are not scored at all.
+        let mut s2 = EstimationScore::of_run(&[ScoredTick { oracle: S2, estimate: None, followed: None }]);
+        assert_eq!((s2.ticks, s2.followed_ticks), (0, 0));
+        s2.add(&s);
+        assert_eq!((s2.ticks, s2.confusion[S2.index()][S2.index()]), (11, 8));
     }
 }
