@@ -47,10 +47,11 @@ pub struct EstimationScore {
     /// See `followed_ticks`.
     pub followed_agree: u64,
     /// For each of the oracle's transitions while the estimate was followed: ticks until the
-    /// followed stage reached the oracle's new stage (None: it did not before the oracle moved
-    /// on or the run ended).
-    pub delays: Vec<Option<u64>>,
-    /// Moves of the followed stage to a stage the oracle was not in.
+    /// followed stage reached the oracle's new stage, negative when it got there first (by at
+    /// most OVERRIDE_AFTER ticks); None: it did not before the oracle moved on or the run ended.
+    pub delays: Vec<Option<i64>>,
+    /// Moves of the followed stage to a stage the oracle did not reach within OVERRIDE_AFTER
+    /// ticks.
     pub wrong_moves: u64,
     /// Ticks whose followed stage was simulated (a suggest run with an operator watching the
     /// oracle, over a run that did not follow the estimate).
@@ -76,6 +77,10 @@ impl EstimationScore {
         let mut simulated = StageFollower::new(FollowRules::default(), ticks.first().map_or(Stage::S1, |t| t.oracle));
         // The oracle's transition being waited for: (its stage, ticks since).
         let mut waiting: Option<(Stage, u64)> = None;
+        // A move of the followed stage ahead of the oracle: (its stage, ticks since). The oracle
+        // getting there within OVERRIDE_AFTER ticks makes it an early transition (a negative
+        // delay); otherwise it was a wrong move.
+        let mut early: Option<(Stage, u64)> = None;
         let mut last_oracle: Option<Stage> = None;
         let mut last_followed: Option<Stage> = None;
         for t in ticks {
@@ -89,12 +94,14 @@ impl EstimationScore {
                 (Some(f), _) => f,
                 (None, Some(p)) => {
                     let _ = simulated.update(p);
-                    // The operator steps in for a transition the suggestion has not made in time.
-                    if let Some((target, n)) = waiting
-                        && n > OVERRIDE_AFTER
-                        && simulated.current() != target
-                    {
+                    // The operator steps in for a transition the suggestion has not made in time,
+                    // and for a wrong suggestion once it is one.
+                    let late = waiting.filter(|(target, n)| *n > OVERRIDE_AFTER && simulated.current() != *target);
+                    let wrong = early.filter(|(_, age)| *age >= OVERRIDE_AFTER);
+                    if let Some((target, _)) = late {
                         simulated.prompt(target);
+                    } else if wrong.is_some() {
+                        simulated.prompt(t.oracle);
                     }
                     s.simulated_ticks += 1;
                     simulated.current()
@@ -108,17 +115,36 @@ impl EstimationScore {
                 if waiting.take().is_some() {
                     s.delays.push(None);
                 }
-                waiting = Some((t.oracle, 0));
+                match early {
+                    Some((x, age)) if x == t.oracle => {
+                        s.delays.push(Some(-(age as i64)));
+                        early = None;
+                    }
+                    _ => waiting = Some((t.oracle, 0)),
+                }
             }
-            if last_followed.is_some_and(|f| f != followed) && followed != t.oracle {
-                s.wrong_moves += 1;
+            if last_followed.is_some_and(|f| f != followed) {
+                if early.take().is_some() {
+                    s.wrong_moves += 1;
+                }
+                if followed != t.oracle {
+                    early = Some((followed, 0));
+                }
             }
             if let Some((target, n)) = waiting {
                 if followed == target {
-                    s.delays.push(Some(n));
+                    s.delays.push(Some(n as i64));
                     waiting = None;
                 } else {
                     waiting = Some((target, n + 1));
+                }
+            }
+            if let Some((x, age)) = early {
+                if age >= OVERRIDE_AFTER {
+                    s.wrong_moves += 1;
+                    early = None;
+                } else {
+                    early = Some((x, age + 1));
                 }
             }
             s.followed_ticks += 1;
@@ -129,6 +155,7 @@ impl EstimationScore {
         if waiting.is_some() {
             s.delays.push(None);
         }
+        s.wrong_moves += u64::from(early.is_some());
         s
     }
 
@@ -150,12 +177,12 @@ impl EstimationScore {
 
     /// Transitions an operator would have had to make by hand, and wrong moves to undo.
     pub fn overrides_needed(&self) -> u64 {
-        self.delays.iter().filter(|d| d.is_none_or(|n| n > OVERRIDE_AFTER)).count() as u64 + self.wrong_moves
+        self.delays.iter().filter(|d| d.is_none_or(|n| n > OVERRIDE_AFTER as i64)).count() as u64 + self.wrong_moves
     }
 
     /// The median delay of the transitions that were made, ticks.
-    pub fn median_delay(&self) -> Option<u64> {
-        let mut d: Vec<u64> = self.delays.iter().flatten().copied().collect();
+    pub fn median_delay(&self) -> Option<i64> {
+        let mut d: Vec<i64> = self.delays.iter().flatten().copied().collect();
         d.sort_unstable();
         d.get(d.len() / 2).copied().filter(|_| !d.is_empty())
     }
@@ -222,6 +249,23 @@ mod tests {
     }
 
     #[test]
+    fn a_move_a_few_ticks_ahead_of_the_oracle_is_an_early_transition_not_a_wrong_move() {
+        let mut ticks = vec![tick(S1, S1, Some(S1)); 3];
+        ticks.extend([tick(S1, S2, Some(S2)); 2]);
+        ticks.extend([tick(S2, S2, Some(S2)); 3]);
+        let s = EstimationScore::of_run(&ticks);
+        assert_eq!(s.delays, [Some(-2)]);
+        assert_eq!((s.wrong_moves, s.overrides_needed()), (0, 0));
+        // Ahead by more than OVERRIDE_AFTER ticks: a wrong move, and the transition still counts.
+        let mut far = vec![tick(S1, S1, Some(S1))];
+        far.extend(vec![tick(S1, S2, Some(S2)); OVERRIDE_AFTER as usize + 2]);
+        far.push(tick(S2, S2, Some(S2)));
+        let f = EstimationScore::of_run(&far);
+        assert_eq!((f.wrong_moves, f.delays.clone()), (1, vec![Some(0)]));
+        assert_eq!(f.overrides_needed(), 1);
+    }
+
+    #[test]
     fn a_missed_transition_and_a_wrong_move_each_need_an_override() {
         // The oracle goes S1 → S4 → S5; the follower never reaches S4 and wanders into S3.
         let mut ticks = vec![tick(S1, S1, Some(S1)); 3];
@@ -236,7 +280,7 @@ mod tests {
         late.extend(vec![tick(S2, S1, Some(S1)); OVERRIDE_AFTER as usize + 1]);
         late.push(tick(S2, S2, Some(S2)));
         let l = EstimationScore::of_run(&late);
-        assert_eq!(l.delays, [Some(OVERRIDE_AFTER + 1)]);
+        assert_eq!(l.delays, [Some(OVERRIDE_AFTER as i64 + 1)]);
         assert_eq!(l.overrides_needed(), 1);
     }
 
@@ -255,7 +299,7 @@ mod tests {
         let mut missed = vec![tick(S1, S1, None); 2];
         missed.extend(vec![tick(S4, S1, None); OVERRIDE_AFTER as usize + 3]);
         let m = EstimationScore::of_run(&missed);
-        assert_eq!(m.delays, [Some(OVERRIDE_AFTER + 1)]);
+        assert_eq!(m.delays, [Some(OVERRIDE_AFTER as i64 + 1)]);
         assert_eq!(m.overrides_needed(), 1);
         assert_eq!(m.followed_agree, 2 + 2, "S1 twice, then S4 from the prompt on");
         // Ticks without an estimate are not scored at all.
