@@ -141,7 +141,7 @@ fn shards_merge_into_the_unsharded_result() {
 }
 
 #[test]
-fn a_constant_stage_stays_put_the_ablation_is_three_rows_and_bad_input_is_named() {
+fn a_constant_stage_stays_put_the_ablation_is_four_rows_and_bad_input_is_named() {
     let c = eval(&["--n", "1", "--stage-source", "constant", "--stage", "S3", "--timeout", "1.5"]);
     let stages = &c["results"][0]["metrics"]["stages"];
     let entered: Vec<bool> = (0..5).map(|i| stages[i]["entered"].as_bool().unwrap()).collect();
@@ -149,8 +149,8 @@ fn a_constant_stage_stays_put_the_ablation_is_three_rows_and_bad_input_is_named(
     let ab = eval(&["--n", "1", "--stage-source", "ablation", "--timeout", "1"]);
     let labels: Vec<&str> =
         ab["table_one"]["rows"].as_array().unwrap().iter().map(|r| r["label"].as_str().unwrap()).collect();
-    assert_eq!(labels.len(), 3, "{labels:?}");
-    for (l, s) in labels.iter().zip(["oracle", "constant", "random"]) {
+    assert_eq!(labels.len(), 4, "{labels:?}");
+    for (l, s) in labels.iter().zip(["oracle", "auto", "constant", "random"]) {
         assert!(l.ends_with(s), "{l} is the {s} row");
     }
     let out = Command::new(env!("CARGO_BIN_EXE_stageact"))
@@ -219,4 +219,45 @@ fn on_a_fixed_latched_door_the_shipped_stageact_opens_it_and_act_does_not() {
     let act = of("act_door.onnx");
     assert_eq!(act["success"], false, "ACT on seed 22: {act}");
     assert_eq!(act["metrics"]["stages"][2]["entered"], false, "ACT never reaches S3 here: {act}");
+}
+
+/// `--stage-source auto` on one fixed latched door (seed 10000): the shipped stage estimator,
+/// followed with hysteresis, moves the shipped StageACT through S2, S3, S4 and S5 by itself and the
+/// door opens (250 ticks when measured); the episode's estimate is scored against the oracle and
+/// the cell sums it. With the estimator not followed (the stage stuck in S1), or its torque or
+/// image inputs broken, the policy never presses the handle.
+#[test]
+fn on_a_fixed_latched_door_the_auto_source_follows_the_estimator_to_the_open_door() {
+    let v = eval(&[
+        "--stage-source",
+        "auto",
+        "--variant",
+        "latched",
+        "--n",
+        "1",
+        "--seed",
+        "10000",
+        "--timeout",
+        "15",
+        "--jobs",
+        "1",
+        "--camera-path",
+        "raw",
+    ]);
+    let r = &v["results"][0];
+    assert_eq!(r["success"], true, "auto on seed 10000: {r}");
+    let changes: Vec<(&str, &str)> = r["stage_changes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| (c[2].as_str().unwrap(), c[3].as_str().unwrap()))
+        .collect();
+    assert_eq!(changes, [("S2", "estimator"), ("S3", "estimator"), ("S4", "estimator"), ("S5", "estimator")], "{r}");
+    let e = &r["estimation"];
+    let ticks = r["metrics"]["ticks"].as_u64().unwrap();
+    assert_eq!(e["ticks"].as_u64().unwrap(), e["followed_ticks"].as_u64().unwrap(), "{e}");
+    assert!(e["ticks"].as_u64().unwrap() + 2 >= ticks, "an estimate on every running tick: {e} of {ticks}");
+    let cell = &v["cells"][0]["estimation"];
+    assert_eq!(cell["ticks"], e["ticks"], "{cell}");
+    assert!(cell["accuracy"].as_f64().unwrap() > 0.5, "{cell}");
 }
