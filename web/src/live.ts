@@ -110,6 +110,8 @@ export class LivePage {
       ["oracle", "Simulator oracle"],
       ["suggest", "Estimator suggests, Enter accepts"],
       ["auto", "Estimator decides (auto)"],
+      ["auto-latched", "Estimator decides along S1→S5 (latched door)"],
+      ["auto-free", "Estimator decides along S1→S4→S5 (latch-free)"],
       ["constant", "Constant stage (ablation)"],
       ["random", "Random stages (ablation)"],
     ] as const) {
@@ -253,6 +255,10 @@ export class LivePage {
       case "suggest":
       case "auto":
         return { type: "start", stage_source: preset };
+      case "auto-latched":
+        return { type: "start", stage_source: "auto", sequence: ["S1", "S2", "S3", "S4", "S5"] };
+      case "auto-free":
+        return { type: "start", stage_source: "auto", sequence: ["S1", "S4", "S5"] };
       case "constant":
         return { type: "start", stage_source: "constant", stage: this.lastTick?.stage ?? "S1" };
       case "random":
@@ -325,7 +331,7 @@ export class LivePage {
         if (current) this.modelSelect.value = current.name;
         this.modelContract.textContent = current ? describeModel(current) : "";
         this.episodeRow.hidden = m.simulator !== true;
-        for (const o of this.preset.querySelectorAll<HTMLOptionElement>('option[value="suggest"], option[value="auto"]')) {
+        for (const o of this.preset.querySelectorAll<HTMLOptionElement>('option[value^="suggest"], option[value^="auto"]')) {
           o.disabled = !m.estimator;
           o.title = m.estimator ? `stage estimator: ${m.estimator}` : "this console has no stage estimator (serve --estimator FILE)";
         }

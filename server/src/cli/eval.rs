@@ -50,8 +50,9 @@ pub struct EvalArgs {
     #[arg(long, value_enum, value_delimiter = ',', default_value = "latched")]
     pub variant: Vec<Doors>,
     /// Where stages come from, comma-separated: oracle (the paper's "Stage GT"), auto (the stage
-    /// estimator followed with hysteresis), constant, random, sequence; `ablation` is
-    /// oracle,auto,constant,random (Table III with the estimated row).
+    /// estimator followed with hysteresis), auto-door (the estimator along the program of the
+    /// episode's door: S1…S5 latched, S1 S4 S5 latch-free), constant, random, sequence;
+    /// `ablation` is oracle,auto,constant,random (Table III with the estimated row).
     #[arg(long, value_enum, value_delimiter = ',', default_value = "oracle")]
     pub stage_source: Vec<EvalSource>,
     /// The stage estimator for `auto` cells (default: the bundled one). Given, it also runs beside
@@ -134,8 +135,12 @@ pub struct MergeArgs {
 pub enum EvalSource {
     /// The simulator's oracle.
     Oracle,
-    /// The stage estimator, followed with hysteresis.
+    /// The stage estimator, followed with hysteresis (along `--sequence` when one is given).
     Auto,
+    /// The stage estimator followed along the stage program of the episode's door, as an
+    /// operator who knows whether the latch is disabled gives it: S1…S5 on a latched door,
+    /// S1 S4 S5 on a latch-free one (the estimator decides when, the door decides what).
+    AutoDoor,
     /// One stage throughout.
     Constant,
     /// Random stages.
@@ -232,10 +237,19 @@ pub struct EpisodeResult {
     pub estimation: Option<EstimationScore>,
 }
 
-fn stage_source_start(args: &EvalArgs, source: EvalSource, seed: u64) -> anyhow::Result<ClientMessage> {
+fn stage_source_start(
+    args: &EvalArgs,
+    source: EvalSource,
+    seed: u64,
+    door: DoorVariant,
+) -> anyhow::Result<ClientMessage> {
     let stage = Stage::parse(&args.stage).with_context(|| format!("--stage {:?}: expected S1…S5", args.stage))?;
     let sequence = match (&args.sequence, source) {
-        (Some(s), EvalSource::Sequence) => Some(
+        (_, EvalSource::AutoDoor) => Some(match door {
+            DoorVariant::Latched => Stage::ALL.to_vec(),
+            DoorVariant::NoLatch => vec![Stage::S1, Stage::S4, Stage::S5],
+        }),
+        (Some(s), EvalSource::Sequence | EvalSource::Auto) => Some(
             s.split([' ', ',', '>', '-'])
                 .filter(|p| !p.is_empty())
                 .map(|p| Stage::parse(p).with_context(|| format!("--sequence: {p:?} is not a stage (S1…S5)")))
@@ -245,7 +259,7 @@ fn stage_source_start(args: &EvalArgs, source: EvalSource, seed: u64) -> anyhow:
     };
     let stage_source = match source {
         EvalSource::Oracle => StageSourceKind::Oracle,
-        EvalSource::Auto => StageSourceKind::Auto,
+        EvalSource::Auto | EvalSource::AutoDoor => StageSourceKind::Auto,
         EvalSource::Constant => StageSourceKind::Constant,
         EvalSource::Random => StageSourceKind::Random,
         EvalSource::Sequence => StageSourceKind::Sequence,
@@ -508,7 +522,7 @@ fn run_block(
     let seeds = work.seeds.clone();
     let (policy, model_path, sha256) = super::serve::load_model(model.as_deref())?;
     let mut cfg = LoopConfig::for_contract(policy.contract());
-    if args.estimator.is_some() || cell.source == EvalSource::Auto {
+    if args.estimator.is_some() || matches!(cell.source, EvalSource::Auto | EvalSource::AutoDoor) {
         cfg.estimator = Some(super::serve::load_estimator(args.estimator.as_deref())?);
     }
     if let Some(json) = &args.scheduler {
@@ -553,7 +567,7 @@ fn run_block(
         },
     )?;
     for seed in seeds {
-        let start = stage_source_start(args, cell.source, seed)?;
+        let start = stage_source_start(args, cell.source, seed, cell.doors.mix().variant(seed))?;
         let e = driver.episode(start, end_on_success(args.timeout))?;
         anyhow::ensure!(e.seed == seed, "the driver ran seed {} for {seed}", e.seed);
         done(result_of(cell, e, references, state_names));

@@ -11,7 +11,12 @@
 //! - `suggest` and `auto`: the stage estimator's estimates followed with hysteresis
 //!   ([`stageact_task::follow`]); `suggest` only shows where that says the run is (the operator
 //!   accepts or prompts), `auto` moves the stage there. A prompt resets the follower to the
-//!   prompted stage, so the estimate has to make its case again.
+//!   prompted stage, so the estimate has to make its case again. Given a `sequence` (the stage
+//!   program of the door the operator knows is there: S1…S5 for a latched door, S1 S4 S5 for a
+//!   latch-free one), the estimate decides only *when*: it is renormalised over the program's
+//!   stages up to the next one, so it can move one step along the program (or back), never skip
+//!   to a stage the program does not reach yet — the latch a camera cannot see is the operator's
+//!   knowledge, as in the paper's behaviour guidance.
 
 use crate::protocol::{Advance, StageSourceKind};
 use crate::stage::Stage;
@@ -75,21 +80,23 @@ impl StageSource {
             return Err("stage_source expert: expected the simulator (the scripted expert drives it)".into());
         }
         let sequence = match (kind, sequence) {
-            (StageSourceKind::Sequence, Some(s)) if s.is_empty() => {
+            (StageSourceKind::Sequence | StageSourceKind::Suggest | StageSourceKind::Auto, Some(s)) if s.is_empty() => {
                 return Err("sequence: expected at least one stage, found an empty list".into());
             }
-            (StageSourceKind::Sequence, Some(s)) => s,
+            (StageSourceKind::Sequence | StageSourceKind::Suggest | StageSourceKind::Auto, Some(s)) => s,
             (StageSourceKind::Sequence, None) => CANONICAL.to_vec(),
-            (_, Some(_)) => return Err(format!("sequence: only used with stage_source sequence, not {kind:?}")),
+            (_, Some(_)) => {
+                return Err(format!("sequence: only used with stage_source sequence, suggest or auto, not {kind:?}"));
+            }
             (_, None) => Vec::new(),
         };
         let mut rng = seed.unwrap_or(0x5EED);
         let next_random_tick = RANDOM_DWELL.0 + splitmix(&mut rng) % (RANDOM_DWELL.1 - RANDOM_DWELL.0);
-        let follower =
-            kind.needs_estimator().then(|| StageFollower::new(FollowRules::default(), stage.unwrap_or(Stage::S1)));
         let mut s =
-            StageSource { kind, sequence, index: 0, advance, rng, next_random_tick, last_oracle: None, follower };
-        if let (StageSourceKind::Sequence, Some(first)) = (kind, stage) {
+            StageSource { kind, sequence, index: 0, advance, rng, next_random_tick, last_oracle: None, follower: None };
+        if let (StageSourceKind::Sequence | StageSourceKind::Suggest | StageSourceKind::Auto, Some(first)) =
+            (kind, stage.filter(|_| !s.sequence.is_empty()))
+        {
             s.index = s.sequence.iter().position(|x| *x == first).ok_or_else(|| {
                 format!(
                     "stage {first}: expected one of the sequence {:?}",
@@ -97,6 +104,8 @@ impl StageSource {
                 )
             })?;
         }
+        let start = s.initial(stage, None);
+        s.follower = kind.needs_estimator().then(|| StageFollower::new(FollowRules::default(), start));
         Ok(s)
     }
 
@@ -109,6 +118,7 @@ impl StageSource {
     pub fn initial(&self, stage: Option<Stage>, oracle: Option<Stage>) -> Stage {
         match self.kind {
             StageSourceKind::Sequence => self.sequence[self.index],
+            StageSourceKind::Suggest | StageSourceKind::Auto if !self.sequence.is_empty() => self.sequence[self.index],
             StageSourceKind::Oracle => oracle.or(stage).unwrap_or(Stage::S1),
             _ => stage.unwrap_or(Stage::S1),
         }
@@ -154,7 +164,31 @@ impl StageSource {
 
     /// One stage estimate (P(S1) … P(S5)): what it changes, if anything.
     pub fn on_estimate(&mut self, probs: &[f32; 5]) -> Option<EstimateMove> {
-        let moved = self.follower.as_mut()?.update(probs)?;
+        let follower = self.follower.as_mut()?;
+        let moved = if self.sequence.is_empty() {
+            follower.update(probs)?
+        } else {
+            // The program's stages up to the next one; the rest of the estimate is no evidence.
+            let reach = &self.sequence[..(self.index + 2).min(self.sequence.len())];
+            let mut masked = [0.0f32; 5];
+            for s in reach {
+                masked[s.index()] = probs[s.index()];
+            }
+            let sum: f32 = masked.iter().sum();
+            if sum.is_finite() && sum > 0.0 {
+                for p in &mut masked {
+                    *p /= sum;
+                }
+            } else {
+                // No weight on any stage it may go to: refused like any non-probability.
+                masked = [f32::NAN; 5];
+            }
+            let moved = follower.update(&masked)?;
+            if let Some(i) = self.sequence.iter().position(|s| *s == moved) {
+                self.index = i;
+            }
+            moved
+        };
         Some(if self.kind == StageSourceKind::Auto {
             EstimateMove::Stage(moved)
         } else {
@@ -216,6 +250,57 @@ mod tests {
         let mut s = StageSource::new(StageSourceKind::Operator, None, None, Advance::Operator, None, false).unwrap();
         assert!((0..20).all(|_| s.on_estimate(&SURE_S2).is_none()));
         assert_eq!(s.suggestion(), None);
+    }
+
+    #[test]
+    fn with_a_program_the_estimate_moves_one_step_along_it_and_never_skips_ahead() {
+        // The estimate says "push" from the start (a latched door looks like a latch-free one):
+        // following the latched program S1…S5, that is evidence for S2 at most.
+        let push = [0.05, 0.2, 0.0, 0.75, 0.0];
+        let mut s =
+            StageSource::new(StageSourceKind::Auto, Some(CANONICAL.to_vec()), None, Advance::Operator, None, false)
+                .unwrap();
+        let moves: Vec<_> = (0..5).map(|_| s.on_estimate(&push)).collect();
+        assert_eq!(moves[4], Some(EstimateMove::Stage(Stage::S2)), "{moves:?}");
+        // From S2, S4 is still two steps away: the renormalised estimate holds S2 (0.2 of 0.25).
+        assert!((0..20).all(|_| s.on_estimate(&push).is_none()));
+        assert_eq!(s.suggestion(), Some(Stage::S2));
+        // The latch-free program goes S1 → S4 on the same estimate.
+        let mut free = StageSource::new(
+            StageSourceKind::Auto,
+            Some(vec![Stage::S1, Stage::S4, Stage::S5]),
+            None,
+            Advance::Operator,
+            None,
+            false,
+        )
+        .unwrap();
+        let moves: Vec<_> = (0..5).map(|_| free.on_estimate(&push)).collect();
+        assert_eq!(moves[4], Some(EstimateMove::Stage(Stage::S4)), "{moves:?}");
+        // Nothing on a stage it may reach: refused as no evidence.
+        let mut none = StageSource::new(
+            StageSourceKind::Auto,
+            Some(vec![Stage::S1, Stage::S2]),
+            None,
+            Advance::Operator,
+            None,
+            false,
+        )
+        .unwrap();
+        assert_eq!(none.on_estimate(&[0.0, 0.0, 0.0, 1.0, 0.0]), None);
+        assert_eq!(none.rejected_estimates(), 1);
+        // A program must not be empty, and a first stage must be in it.
+        assert!(StageSource::new(StageSourceKind::Auto, Some(vec![]), None, Advance::Operator, None, false).is_err());
+        let e = StageSource::new(
+            StageSourceKind::Suggest,
+            Some(vec![Stage::S1, Stage::S4]),
+            Some(Stage::S2),
+            Advance::Operator,
+            None,
+            false,
+        )
+        .unwrap_err();
+        assert!(e.contains("expected one of the sequence"), "{e}");
     }
 
     #[test]
