@@ -1,5 +1,5 @@
 //! Criterion benchmarks of the policy hot paths: frame pre-processing, one scheduler tick, one
-//! inference of the bundled model.
+//! inference of the bundled model, one estimate of the shipped stage estimator.
 //!
 //! Run with `cargo bench -p stageact-policy`. Figures are recorded in `BENCHMARKS.md`.
 
@@ -8,7 +8,7 @@ use std::hint::black_box;
 use criterion::{Criterion, criterion_group, criterion_main};
 use stageact_policy::{
     ActionScheduler, Frame, ImagePreprocessor, LoadOptions, Mode, Observation, Policy, SchedulerConfig, Sidecar,
-    StageChange, fixtures_dir,
+    StageChange, StageEstimator, fixtures_dir, models_dir,
 };
 
 fn textured(h: usize, w: usize) -> Vec<u8> {
@@ -88,5 +88,20 @@ fn inference(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, preprocess, scheduler, inference);
+/// The shipped stage estimator as the console runs it (its own thread, one thread of compute):
+/// a torque row pushed and one estimate of a 480×640 frame (resize to 60×80 included).
+fn estimate(c: &mut Criterion) {
+    let mut est = StageEstimator::load(&models_dir().join("estimator/stage_estimator.onnx")).expect("estimator loads");
+    let frame = textured(480, 640);
+    let state = vec![0.1f32; est.contract().state_names.len()];
+    let row = vec![0.5f32; est.contract().effort_names.len()];
+    c.bench_function("stage estimator (480x640 frame, push + estimate)", |b| {
+        b.iter(|| {
+            est.push_effort(black_box(&row)).expect("a row of the right length");
+            black_box(est.estimate(&Frame::rgb(&frame, 640, 480), &state).expect("estimate runs")[0])
+        })
+    });
+}
+
+criterion_group!(benches, preprocess, scheduler, inference, estimate);
 criterion_main!(benches);

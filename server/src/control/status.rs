@@ -36,7 +36,8 @@ pub struct RunStatus {
     pub outcome: Option<Outcome>,
     /// Simulator only: the episode seed.
     pub episode_seed: Option<u64>,
-    /// Simulator only: the ground truth when the run finished (beside the operator's mark).
+    /// Simulator only: the ground truth — so far while the run is in progress (refreshed with
+    /// the status, 5 Hz), when it finished after that (beside the operator's mark).
     pub truth: Option<serde_json::Value>,
 }
 

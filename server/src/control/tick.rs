@@ -253,7 +253,7 @@ impl Loop {
             end: r.end.clone(),
             outcome: r.outcome.clone(),
             episode_seed: r.episode_seed,
-            truth: r.truth.clone(),
+            truth: r.truth.clone().or_else(|| r.state.in_progress().then(|| self.sim.as_ref()?.truth()).flatten()),
         });
         let frame = self.camera.as_ref().and_then(|c| c.latest());
         let streams = StreamHealth {
