@@ -56,8 +56,9 @@ fn serve_logging_to(data: &Path, stderr: Stdio, extra: &[&str]) -> Server {
     let mut out = BufReader::new(child.stdout.take().unwrap());
     let mut lines = Vec::new();
     let mut addr = None;
-    // The banner: the URL first, then robot/model/runs and any recovery lines.
-    while addr.is_none() || lines.len() < 5 {
+    // The banner: the URL first, then robot/model/estimator/runs and any recovery lines, up to
+    // the line that says how to stop it.
+    loop {
         let mut line = String::new();
         if out.read_line(&mut line).unwrap() == 0 {
             panic!("stageact serve exited; said:\n{}", lines.join(""));
@@ -71,6 +72,7 @@ fn serve_logging_to(data: &Path, stderr: Stdio, extra: &[&str]) -> Server {
             break;
         }
     }
+    let addr = addr.unwrap_or_else(|| panic!("no URL in the banner:\n{}", lines.join("")));
     // Keep draining stdout so the child never blocks on a full pipe.
     std::thread::Builder::new()
         .name("serve-stdout".into())
@@ -79,7 +81,7 @@ fn serve_logging_to(data: &Path, stderr: Stdio, extra: &[&str]) -> Server {
             let _ = out.read_to_end(&mut sink);
         })
         .unwrap();
-    Server { child, addr: addr.unwrap(), lines }
+    Server { child, addr, lines }
 }
 
 /// Takes control, starts an oracle run (retrying while the simulator's streams arrive), keeps it

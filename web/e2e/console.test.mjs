@@ -516,13 +516,14 @@ test("a suggest run: the stage bar shows the estimate and the suggestion, Enter 
 
 // Not in CI (a door opened in real time takes a release build and quiet cores): STAGEACT_LIVE_DOOR=1
 // with STAGEACT_BIN=target/release/stageact runs a whole suggest run, accepted key by key, to the
-// open door, and leaves its screenshots and the key log in tests/artifacts/.
+// open door, and leaves its screenshots and the key log in tests/artifacts/
+// (STAGEACT_LIVE_DOOR_PRESET=oracle watches an oracle run instead: no keys to press).
 test("a live suggest run accepted key by key opens the simulator's door", { timeout: 180000, skip: !process.env.STAGEACT_LIVE_DOOR }, async () => {
   const { context, page, errors } = await open("frank");
   await page.setViewportSize({ width: 1440, height: 1000 });
   await page.click("#take");
   await page.waitForFunction(() => document.querySelector("#control")?.textContent?.includes("you (frank) hold control"));
-  await page.selectOption("#preset", "suggest");
+  await page.selectOption("#preset", process.env.STAGEACT_LIVE_DOOR_PRESET ?? "suggest");
   await page.selectOption("#door", process.env.STAGEACT_LIVE_DOOR_VARIANT ?? "latched");
   await page.fill("#episode-seed", process.env.STAGEACT_LIVE_DOOR_SEED ?? "10000");
   await page.click("#start");
@@ -535,6 +536,7 @@ test("a live suggest run accepted key by key opens the simulator's door", { time
     const r = (await status()).run;
     if (r?.truth?.success) {
       done = r;
+      await page.screenshot({ path: join(artifacts, "live-door-open.png") });
       break;
     }
     if (r && r.state !== "running") break;
