@@ -342,6 +342,12 @@ function layoutProblems(page) {
       const cw = holder.getBoundingClientRect().width;
       if (Math.abs(w - cw) > 0.1 * cw) out.push(`a plot ${w.toFixed(0)} px wide in its ${cw.toFixed(0)} px panel`);
     }
+    // A canvas drawn at one height and shown at another is squashed (the estimate band once was).
+    for (const c of document.querySelectorAll("canvas#timeline")) {
+      if (c.offsetParent === null) continue;
+      const shown = c.getBoundingClientRect().height;
+      if (Math.abs(shown - c.height) > 1) out.push(`the timeline is drawn ${c.height} px tall and shown ${shown.toFixed(0)} px`);
+    }
     for (const tr of document.querySelectorAll("table.runs tr.run")) {
       const lines = new Set([...tr.querySelectorAll("td")].map((td) => Math.round(td.getBoundingClientRect().top)));
       if (lines.size > 1) out.push(`run row ${tr.dataset.id}: its cells on ${lines.size} lines`);

@@ -127,6 +127,7 @@ export class RunsPage {
     // With stage estimates, a band under the stages shows them (each column stacks P(S1)…P(S5)
     // in the stages' colours), so an operator sees where the estimate and the run disagreed.
     const timeline = el("canvas", { id: "timeline", width: "900", height: hasEstimates(series) ? "96" : "60" });
+    timeline.classList.toggle("with-estimate", hasEstimates(series));
     const scrub = el("input", { id: "scrub", type: "range", min: "0", max: String(duration), step: "any", value: String(t0) });
     const timeLabel = el("span", { id: "scrub-time" }, "");
     const tl = el("div", { class: "panel timeline" });
