@@ -252,41 +252,28 @@ mod tests {
         assert_eq!(s.suggestion(), None);
     }
 
+    /// An `auto` source along `program`.
+    fn auto_along(program: &[Stage]) -> StageSource {
+        StageSource::new(StageSourceKind::Auto, Some(program.to_vec()), None, Advance::Operator, None, false).unwrap()
+    }
+
     #[test]
     fn with_a_program_the_estimate_moves_one_step_along_it_and_never_skips_ahead() {
         // The estimate says "push" from the start (a latched door looks like a latch-free one):
         // following the latched program S1…S5, that is evidence for S2 at most.
         let push = [0.05, 0.2, 0.0, 0.75, 0.0];
-        let mut s =
-            StageSource::new(StageSourceKind::Auto, Some(CANONICAL.to_vec()), None, Advance::Operator, None, false)
-                .unwrap();
+        let mut s = auto_along(&CANONICAL);
         let moves: Vec<_> = (0..5).map(|_| s.on_estimate(&push)).collect();
         assert_eq!(moves[4], Some(EstimateMove::Stage(Stage::S2)), "{moves:?}");
         // From S2, S4 is still two steps away: the renormalised estimate holds S2 (0.2 of 0.25).
         assert!((0..20).all(|_| s.on_estimate(&push).is_none()));
         assert_eq!(s.suggestion(), Some(Stage::S2));
         // The latch-free program goes S1 → S4 on the same estimate.
-        let mut free = StageSource::new(
-            StageSourceKind::Auto,
-            Some(vec![Stage::S1, Stage::S4, Stage::S5]),
-            None,
-            Advance::Operator,
-            None,
-            false,
-        )
-        .unwrap();
+        let mut free = auto_along(&[Stage::S1, Stage::S4, Stage::S5]);
         let moves: Vec<_> = (0..5).map(|_| free.on_estimate(&push)).collect();
         assert_eq!(moves[4], Some(EstimateMove::Stage(Stage::S4)), "{moves:?}");
         // Nothing on a stage it may reach: refused as no evidence.
-        let mut none = StageSource::new(
-            StageSourceKind::Auto,
-            Some(vec![Stage::S1, Stage::S2]),
-            None,
-            Advance::Operator,
-            None,
-            false,
-        )
-        .unwrap();
+        let mut none = auto_along(&[Stage::S1, Stage::S2]);
         assert_eq!(none.on_estimate(&[0.0, 0.0, 0.0, 1.0, 0.0]), None);
         assert_eq!(none.rejected_estimates(), 1);
         // A program must not be empty, and a first stage must be in it.
