@@ -1,6 +1,5 @@
-//! The stage estimator beside the policy (issue 19): its own `estimator` thread, so that it never
-//! delays the tick, fed like the inference thread through one-slot mailboxes with buffers
-//! allocated once.
+//! The stage estimator beside the policy (issue 19): its own `estimator` thread (a
+//! [`Worker`], as the policy's), so that it never delays the tick.
 //!
 //! The estimator reads the arm torques of the last `stageact.history` acting ticks. The loop keeps
 //! one torque row per running tick whether or not the thread is free ([`Estimation::push_effort`]:
@@ -11,19 +10,17 @@
 //! forgets the history ([`Estimation::reset`]), as the estimator was trained: until `history` rows
 //! have come the first stands for the ticks before it.
 
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
-use std::thread::JoinHandle;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use stageact_policy::{Frame, StageEstimator};
 
 use super::actions::{fill_positions, joint_refs};
+use super::worker::{Job, Worker};
 use crate::bridge::Observation;
 use crate::camera::CameraFrame;
 use crate::robot::joints::JointRef;
 use crate::stage::Stage;
-use crate::sync::lock;
 
 /// An estimator file, as a loop configuration carries it (the loop loads it at build).
 #[derive(Clone)]
@@ -53,7 +50,6 @@ pub struct Estimate {
 
 #[derive(Debug)]
 struct Request {
-    pending: bool,
     tick: u64,
     frame: Option<Arc<CameraFrame>>,
     state: Vec<f32>,
@@ -63,21 +59,55 @@ struct Request {
     reset: bool,
 }
 
-#[derive(Debug)]
-struct Shared {
-    request: Mutex<Request>,
-    ready: Condvar,
-    /// (new, the estimate or the estimator's error).
-    outcome: Mutex<(bool, Result<Estimate, String>)>,
-    busy: AtomicBool,
-    stop: AtomicBool,
+/// The estimator and its own copies of one request, on the worker thread.
+struct Run {
+    estimator: StageEstimator,
+    tick: u64,
+    frame: Option<Arc<CameraFrame>>,
+    state: Vec<f32>,
+    effort: Vec<f32>,
+    rows: usize,
+    reset: bool,
+    /// Torques per row.
+    e: usize,
+    result: Result<Estimate, String>,
+}
+
+impl Job for Run {
+    type Request = Request;
+    /// The estimate or the estimator's error.
+    type Outcome = Result<Estimate, String>;
+
+    fn take(&mut self, r: &mut Request) {
+        self.tick = r.tick;
+        self.frame = r.frame.take();
+        self.state.copy_from_slice(&r.state);
+        self.effort.copy_from_slice(&r.effort);
+        self.rows = r.rows;
+        self.reset = std::mem::take(&mut r.reset);
+    }
+
+    fn run(&mut self) {
+        if std::mem::take(&mut self.reset) {
+            self.estimator.reset();
+        }
+        let started = Instant::now();
+        let rows = &self.effort[..self.rows * self.e];
+        self.result = run_once(&mut self.estimator, self.frame.as_deref(), &self.state, rows, self.e)
+            .map(|probs| Estimate { tick: self.tick, probs, elapsed: started.elapsed() });
+        self.frame = None;
+    }
+
+    fn publish(&mut self, outcome: &mut Self::Outcome) {
+        outcome.clone_from(&self.result);
+    }
 }
 
 /// The running estimator thread and the loop's side of its mailboxes. Dropping it stops the
 /// thread (after the estimate in progress).
 #[derive(Debug)]
 pub struct Estimation {
-    shared: Arc<Shared>,
+    worker: Worker<Run>,
     name: String,
     state_joints: Vec<JointRef>,
     effort_slots: Vec<usize>,
@@ -87,7 +117,6 @@ pub struct Estimation {
     rows: usize,
     reset: bool,
     state: Vec<f32>,
-    thread: Option<JoinHandle<()>>,
 }
 
 impl Estimation {
@@ -95,7 +124,7 @@ impl Estimation {
     /// `estimator` thread.
     pub fn start(file: &EstimatorFile) -> Result<Estimation, String> {
         let path = std::path::Path::new(&file.name);
-        let mut estimator = StageEstimator::from_bytes(&file.bytes, path).map_err(|e| e.to_string())?;
+        let estimator = StageEstimator::from_bytes(&file.bytes, path).map_err(|e| e.to_string())?;
         let c = estimator.contract().clone();
         let stages: Vec<&str> = Stage::ALL.iter().map(|s| s.name()).collect();
         if c.stage_names != stages {
@@ -120,60 +149,29 @@ impl Estimation {
             })
             .collect::<Result<Vec<_>, _>>()?;
         let (history, e, s) = (c.history, effort_slots.len(), state_joints.len());
-        let shared = Arc::new(Shared {
-            request: Mutex::new(Request {
-                pending: false,
-                tick: 0,
-                frame: None,
-                state: vec![0.0; s],
-                effort: vec![0.0; history * e],
-                rows: 0,
-                reset: false,
-            }),
-            ready: Condvar::new(),
-            outcome: Mutex::new((false, Err(String::new()))),
-            busy: AtomicBool::new(false),
-            stop: AtomicBool::new(false),
-        });
-        let thread = {
-            let shared = Arc::clone(&shared);
-            std::thread::Builder::new()
-                .name("estimator".into())
-                .spawn(move || {
-                    let mut state = vec![0.0; s];
-                    let mut effort = vec![0.0; history * e];
-                    loop {
-                        let (tick, frame, rows, reset) = {
-                            let mut r = lock(&shared.request);
-                            while !r.pending && !shared.stop.load(Ordering::Acquire) {
-                                r = shared.ready.wait(r).unwrap_or_else(std::sync::PoisonError::into_inner);
-                            }
-                            if shared.stop.load(Ordering::Acquire) {
-                                return;
-                            }
-                            r.pending = false;
-                            state.copy_from_slice(&r.state);
-                            effort.copy_from_slice(&r.effort);
-                            (r.tick, r.frame.take(), r.rows, std::mem::take(&mut r.reset))
-                        };
-                        if reset {
-                            estimator.reset();
-                        }
-                        let started = Instant::now();
-                        let result = run_once(&mut estimator, frame.as_deref(), &state, &effort[..rows * e], e)
-                            .map(|probs| Estimate { tick, probs, elapsed: started.elapsed() });
-                        drop(frame);
-                        {
-                            let mut slot = lock(&shared.outcome);
-                            *slot = (true, result);
-                        }
-                        shared.busy.store(false, Ordering::Release);
-                    }
-                })
-                .map_err(|e| format!("starting the estimator thread: {e}"))?
+        let request = Request {
+            tick: 0,
+            frame: None,
+            state: vec![0.0; s],
+            effort: vec![0.0; history * e],
+            rows: 0,
+            reset: false,
         };
+        let run = Run {
+            estimator,
+            tick: 0,
+            frame: None,
+            state: vec![0.0; s],
+            effort: vec![0.0; history * e],
+            rows: 0,
+            reset: false,
+            e,
+            result: Err(String::new()),
+        };
+        let worker = Worker::start("estimator", run, request, Err(String::new()))
+            .map_err(|e| format!("starting the estimator thread: {e}"))?;
         Ok(Estimation {
-            shared,
+            worker,
             name: file.name.clone(),
             state_joints,
             effort_slots,
@@ -182,7 +180,6 @@ impl Estimation {
             rows: 0,
             reset: true,
             state: vec![0.0; s],
-            thread: Some(thread),
         })
     }
 
@@ -214,7 +211,7 @@ impl Estimation {
 
     /// Whether an estimate is in progress.
     pub fn busy(&self) -> bool {
-        self.shared.busy.load(Ordering::Acquire)
+        self.worker.busy()
     }
 
     /// Starts an estimate of `frame` and the joint state in `obs` with the torques pushed so far,
@@ -224,43 +221,31 @@ impl Estimation {
             return false;
         }
         fill_positions(&self.state_joints, obs, &mut self.state);
-        self.shared.busy.store(true, Ordering::Release);
-        {
-            let mut r = lock(&self.shared.request);
-            r.pending = true;
+        let n = self.rows * self.effort_slots.len();
+        let (state, effort, rows, reset) = (&self.state, &self.effort[..n], self.rows, self.reset);
+        let submitted = self.worker.submit(|r| {
             r.tick = tick;
             r.frame = Some(Arc::clone(frame));
-            r.state.copy_from_slice(&self.state);
-            let n = self.rows * self.effort_slots.len();
-            r.effort[..n].copy_from_slice(&self.effort[..n]);
-            r.rows = self.rows;
-            r.reset = std::mem::take(&mut self.reset);
+            r.state.copy_from_slice(state);
+            r.effort[..n].copy_from_slice(effort);
+            r.rows = rows;
+            r.reset = reset;
+        });
+        if submitted {
+            self.rows = 0;
+            self.reset = false;
         }
-        self.rows = 0;
-        self.shared.ready.notify_one();
-        true
+        submitted
     }
 
     /// Lockstep: waits (up to `timeout`) until the estimate in progress has finished.
     pub fn wait(&self, timeout: Duration) -> bool {
-        let end = Instant::now() + timeout;
-        while self.busy() {
-            if Instant::now() > end {
-                return false;
-            }
-            std::thread::sleep(Duration::from_micros(100));
-        }
-        true
+        self.worker.wait(timeout)
     }
 
     /// The newest finished estimate (or the estimator's error), once.
     pub fn poll(&self) -> Option<Result<Estimate, String>> {
-        let mut slot = lock(&self.shared.outcome);
-        if !slot.0 {
-            return None;
-        }
-        slot.0 = false;
-        Some(slot.1.clone())
+        self.worker.poll(Clone::clone)
     }
 }
 
@@ -280,17 +265,4 @@ fn run_once(
     let mut out = [0.0; 5];
     out.copy_from_slice(probs);
     Ok(out)
-}
-
-impl Drop for Estimation {
-    fn drop(&mut self) {
-        {
-            let _r = lock(&self.shared.request);
-            self.shared.stop.store(true, Ordering::Release);
-        }
-        self.shared.ready.notify_all();
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
 }

@@ -1,21 +1,18 @@
 //! The inference thread: it owns the [`Policy`] and runs one observation at a time, so a model
-//! slower than a tick never stalls the control loop. Hand-offs are one-slot mailboxes with
-//! buffers allocated once: the loop copies the joint state and stage in (the camera frame is an
-//! `Arc`, not a copy) and copies the finished chunk out.
+//! slower than a tick never stalls the control loop. It is a [`Worker`]: the loop copies the
+//! joint state and stage into its request slot (the camera frame is an `Arc`, not a copy) and
+//! copies the finished chunk out of its outcome slot.
 
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
-use std::thread::JoinHandle;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use stageact_policy::{Frame, Observation, Policy, PolicyError, Ticket};
 
+use super::worker::{Job, Worker};
 use crate::camera::CameraFrame;
-use crate::sync::lock;
 
 #[derive(Debug)]
 struct Request {
-    pending: bool,
     ticket: Option<Ticket>,
     tick: u64,
     frame: Option<Arc<CameraFrame>>,
@@ -54,104 +51,103 @@ impl Outcome {
     }
 }
 
-#[derive(Debug)]
-struct Shared {
-    request: Mutex<Request>,
-    ready: Condvar,
-    outcome: Mutex<(bool, Outcome)>,
-    busy: AtomicBool,
-    stop: AtomicBool,
+/// The policy and its own copies of one request, on the worker thread.
+struct Run {
+    policy: Policy,
+    ticket: Option<Ticket>,
+    tick: u64,
+    frame: Option<Arc<CameraFrame>>,
+    qpos: Vec<f32>,
+    stage: Vec<f32>,
+    reset: bool,
+    out: Outcome,
+}
+
+impl Job for Run {
+    type Request = Request;
+    type Outcome = Outcome;
+
+    fn take(&mut self, r: &mut Request) {
+        self.qpos.copy_from_slice(&r.qpos);
+        self.stage.copy_from_slice(&r.stage);
+        self.ticket = r.ticket;
+        self.tick = r.tick;
+        self.frame = r.frame.take();
+        self.reset = std::mem::take(&mut r.reset);
+    }
+
+    fn run(&mut self) {
+        if std::mem::take(&mut self.reset) {
+            self.policy.reset();
+        }
+        let started = Instant::now();
+        let out = &mut self.out;
+        out.ticket = self.ticket;
+        out.tick = self.tick;
+        out.chunk.clear();
+        out.error = None;
+        let result = match &self.frame {
+            Some(f) => self.policy.run(&Observation {
+                frame: Frame::rgb(&f.rgb, f.width, f.height),
+                qpos: &self.qpos,
+                stage: &self.stage,
+            }),
+            None => Err(PolicyError::Observation {
+                field: "frame",
+                expected: "a camera frame".into(),
+                found: "none yet".into(),
+            }),
+        };
+        match result {
+            Ok(chunk) => out.chunk.extend_from_slice(chunk),
+            Err(e) => out.error = Some((e.to_string(), matches!(e, PolicyError::NonFinite { .. }))),
+        }
+        out.elapsed = started.elapsed();
+        self.frame = None;
+    }
+
+    fn publish(&mut self, outcome: &mut Outcome) {
+        outcome.copy_from(&self.out);
+    }
 }
 
 /// The running worker. Dropping it stops the thread (after the inference in progress).
 #[derive(Debug)]
 pub struct Inference {
-    shared: Arc<Shared>,
+    worker: Worker<Run>,
     received: Outcome,
-    thread: Option<JoinHandle<()>>,
 }
 
 impl Inference {
     /// Starts the `inference` thread with `policy`.
-    pub fn start(mut policy: Policy) -> std::io::Result<Inference> {
+    pub fn start(policy: Policy) -> std::io::Result<Inference> {
         let c = policy.contract().clone();
         let chunk_len = c.chunk_size * c.action_dim;
-        let shared = Arc::new(Shared {
-            request: Mutex::new(Request {
-                pending: false,
-                ticket: None,
-                tick: 0,
-                frame: None,
-                qpos: vec![0.0; c.state_dim],
-                stage: vec![0.0; c.num_stages],
-                reset: false,
-            }),
-            ready: Condvar::new(),
-            outcome: Mutex::new((false, Outcome::empty(chunk_len))),
-            busy: AtomicBool::new(false),
-            stop: AtomicBool::new(false),
-        });
-        let thread = {
-            let shared = Arc::clone(&shared);
-            std::thread::Builder::new().name("inference".into()).spawn(move || {
-                let mut qpos = vec![0.0; c.state_dim];
-                let mut stage = vec![0.0; c.num_stages];
-                let mut out = Outcome::empty(chunk_len);
-                loop {
-                    let (frame, reset) = {
-                        let mut r = lock(&shared.request);
-                        while !r.pending && !shared.stop.load(Ordering::Acquire) {
-                            r = shared.ready.wait(r).unwrap_or_else(std::sync::PoisonError::into_inner);
-                        }
-                        if shared.stop.load(Ordering::Acquire) {
-                            return;
-                        }
-                        r.pending = false;
-                        qpos.copy_from_slice(&r.qpos);
-                        stage.copy_from_slice(&r.stage);
-                        out.ticket = r.ticket;
-                        out.tick = r.tick;
-                        (r.frame.take(), std::mem::take(&mut r.reset))
-                    };
-                    if reset {
-                        policy.reset();
-                    }
-                    let started = Instant::now();
-                    out.chunk.clear();
-                    out.error = None;
-                    let result = match &frame {
-                        Some(f) => policy.run(&Observation {
-                            frame: Frame::rgb(&f.rgb, f.width, f.height),
-                            qpos: &qpos,
-                            stage: &stage,
-                        }),
-                        None => Err(PolicyError::Observation {
-                            field: "frame",
-                            expected: "a camera frame".into(),
-                            found: "none yet".into(),
-                        }),
-                    };
-                    match result {
-                        Ok(chunk) => out.chunk.extend_from_slice(chunk),
-                        Err(e) => out.error = Some((e.to_string(), matches!(e, PolicyError::NonFinite { .. }))),
-                    }
-                    out.elapsed = started.elapsed();
-                    drop(frame);
-                    {
-                        let mut slot = lock(&shared.outcome);
-                        slot.1.copy_from(&out);
-                        slot.0 = true;
-                    }
-                    shared.busy.store(false, Ordering::Release);
-                }
-            })?
+        let request = Request {
+            ticket: None,
+            tick: 0,
+            frame: None,
+            qpos: vec![0.0; c.state_dim],
+            stage: vec![0.0; c.num_stages],
+            reset: false,
         };
-        Ok(Inference { shared, received: Outcome::empty(chunk_len), thread: Some(thread) })
+        let run = Run {
+            policy,
+            ticket: None,
+            tick: 0,
+            frame: None,
+            qpos: vec![0.0; c.state_dim],
+            stage: vec![0.0; c.num_stages],
+            reset: false,
+            out: Outcome::empty(chunk_len),
+        };
+        let worker = Worker::start("inference", run, request, Outcome::empty(chunk_len))?;
+        Ok(Inference { worker, received: Outcome::empty(chunk_len) })
     }
 
     /// Whether an inference is in progress.
     pub fn busy(&self) -> bool {
-        self.shared.busy.load(Ordering::Acquire)
+        self.worker.busy()
     }
 
     /// Starts an inference unless one is in progress (then returns false).
@@ -164,58 +160,25 @@ impl Inference {
         stage: &[f32],
         reset: bool,
     ) -> bool {
-        if self.busy() {
-            return false;
-        }
-        self.shared.busy.store(true, Ordering::Release);
-        {
-            let mut r = lock(&self.shared.request);
-            r.pending = true;
+        self.worker.submit(|r| {
             r.ticket = ticket;
             r.tick = tick;
             r.frame = Some(Arc::clone(frame));
             r.qpos.copy_from_slice(qpos);
             r.stage.copy_from_slice(stage);
             r.reset = reset;
-        }
-        self.shared.ready.notify_one();
-        true
+        })
     }
 
     /// Lockstep: waits (up to `timeout`) until the inference in progress has finished.
     pub fn wait(&self, timeout: Duration) -> bool {
-        let end = Instant::now() + timeout;
-        while self.busy() {
-            if Instant::now() > end {
-                return false;
-            }
-            std::thread::sleep(Duration::from_micros(200));
-        }
-        true
+        self.worker.wait(timeout)
     }
 
     /// The newest finished inference, once.
     pub fn poll(&mut self) -> Option<&Outcome> {
-        let mut slot = lock(&self.shared.outcome);
-        if !slot.0 {
-            return None;
-        }
-        slot.0 = false;
-        self.received.copy_from(&slot.1);
-        drop(slot);
+        let received = &mut self.received;
+        self.worker.poll(|o| received.copy_from(o))?;
         Some(&self.received)
-    }
-}
-
-impl Drop for Inference {
-    fn drop(&mut self) {
-        {
-            let _r = lock(&self.shared.request);
-            self.shared.stop.store(true, Ordering::Release);
-        }
-        self.shared.ready.notify_all();
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
     }
 }

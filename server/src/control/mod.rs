@@ -15,6 +15,7 @@
 //! | [`event_log`] | every control event as one log line (a task on the runtime, not the control thread) |
 //! | [`inference`] | the `inference` thread that runs the policy off the control thread |
 //! | [`estimation`] | the `estimator` thread that runs the stage estimator off the control thread, and the torque rows it is fed |
+//! | `worker` | `Worker`: a thread that runs one job at a time through one-slot mailboxes (the policy's and the estimator's) |
 //! | [`run`] | stage sources: operator, sequence programs, oracle, constant, random, suggest, auto |
 //!
 //! Each tick: drain client inputs (bounded, non-blocking), observe the robot and the camera, run
@@ -81,6 +82,7 @@ mod status;
 #[cfg(test)]
 mod tests;
 mod tick;
+mod worker;
 
 pub use self::handle::{CommandError, ControlHandle, Input, start};
 pub use self::lockstep::{LOCKSTEP_CLIENT, Lockstep, lockstep, lockstep_with_demonstrator};

@@ -1,0 +1,239 @@
+//! [`Worker`]: a named thread that runs one [`Job`] at a time off the control thread, fed through
+//! one-slot mailboxes whose buffers are allocated once. The policy ([`super::inference`]) and the
+//! stage estimator ([`super::estimation`]) each run on one.
+//!
+//! The loop never waits on it in real time: [`Worker::submit`] hands a request over only when the
+//! worker is free (the caller fills the request slot in place, nothing is allocated) and
+//! [`Worker::poll`] takes the newest finished result, once. Lockstep ([`Worker::wait`]) blocks
+//! until the job in progress has published, woken by the worker, not by polling. Dropping the
+//! worker stops the thread after the job in progress.
+//!
+//! A job's three steps keep the locks short: [`Job::take`] copies the request into the job's own
+//! buffers with the request slot locked, [`Job::run`] computes with no lock held, and
+//! [`Job::publish`] copies the result into the outcome slot with that slot locked.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use crate::sync::lock;
+
+/// What a [`Worker`] runs, one request at a time.
+pub(super) trait Job: Send + 'static {
+    /// The request slot's contents: filled in place by [`Worker::submit`].
+    type Request: Send + 'static;
+    /// The outcome slot's contents: read in place by [`Worker::poll`].
+    type Outcome: Send + 'static;
+
+    /// Copies what [`Job::run`] needs out of `request` (the request slot is locked: copy, do not
+    /// compute).
+    fn take(&mut self, request: &mut Self::Request);
+
+    /// Runs the job on what [`Job::take`] took; no lock is held.
+    fn run(&mut self);
+
+    /// Copies the result into `outcome` (the outcome slot is locked).
+    fn publish(&mut self, outcome: &mut Self::Outcome);
+}
+
+struct Shared<Req, Out> {
+    /// (pending, the request).
+    request: Mutex<(bool, Req)>,
+    /// Signalled when a request is pending or the worker should stop.
+    ready: Condvar,
+    /// (new, the outcome). `busy` is cleared with this lock held, so a waiter that saw `busy`
+    /// under it cannot miss `done`.
+    outcome: Mutex<(bool, Out)>,
+    /// Signalled when a job has published.
+    done: Condvar,
+    busy: AtomicBool,
+    stop: AtomicBool,
+}
+
+/// The thread running a [`Job`], and the loop's side of its mailboxes.
+pub(super) struct Worker<J: Job> {
+    shared: Arc<Shared<J::Request, J::Outcome>>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl<J: Job> std::fmt::Debug for Worker<J> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let name = self.thread.as_ref().and_then(|t| t.thread().name());
+        f.debug_struct("Worker").field("thread", &name).field("busy", &self.busy()).finish()
+    }
+}
+
+impl<J: Job> Worker<J> {
+    /// Starts the thread `name` running `job`, with the two slots' initial contents (their
+    /// buffers are the ones every later request and outcome is copied through).
+    pub(super) fn start(
+        name: &str,
+        mut job: J,
+        request: J::Request,
+        outcome: J::Outcome,
+    ) -> std::io::Result<Worker<J>> {
+        let shared = Arc::new(Shared {
+            request: Mutex::new((false, request)),
+            ready: Condvar::new(),
+            outcome: Mutex::new((false, outcome)),
+            done: Condvar::new(),
+            busy: AtomicBool::new(false),
+            stop: AtomicBool::new(false),
+        });
+        let thread = {
+            let shared = Arc::clone(&shared);
+            std::thread::Builder::new().name(name.into()).spawn(move || {
+                loop {
+                    {
+                        let mut r = lock(&shared.request);
+                        while !r.0 && !shared.stop.load(Ordering::Acquire) {
+                            r = shared.ready.wait(r).unwrap_or_else(PoisonError::into_inner);
+                        }
+                        if shared.stop.load(Ordering::Acquire) {
+                            return;
+                        }
+                        r.0 = false;
+                        job.take(&mut r.1);
+                    }
+                    job.run();
+                    {
+                        let mut slot = lock(&shared.outcome);
+                        job.publish(&mut slot.1);
+                        slot.0 = true;
+                        shared.busy.store(false, Ordering::Release);
+                    }
+                    shared.done.notify_all();
+                }
+            })?
+        };
+        Ok(Worker { shared, thread: Some(thread) })
+    }
+
+    /// Whether a job is in progress.
+    pub(super) fn busy(&self) -> bool {
+        self.shared.busy.load(Ordering::Acquire)
+    }
+
+    /// Hands a request over unless a job is in progress (then false and `fill` is not called):
+    /// `fill` writes it into the request slot in place.
+    pub(super) fn submit(&self, fill: impl FnOnce(&mut J::Request)) -> bool {
+        if self.busy() {
+            return false;
+        }
+        self.shared.busy.store(true, Ordering::Release);
+        {
+            let mut r = lock(&self.shared.request);
+            fill(&mut r.1);
+            r.0 = true;
+        }
+        self.shared.ready.notify_one();
+        true
+    }
+
+    /// Lockstep: waits (up to `timeout`) until the job in progress has published; false if it has
+    /// not by then.
+    pub(super) fn wait(&self, timeout: Duration) -> bool {
+        let end = Instant::now() + timeout;
+        let mut slot = lock(&self.shared.outcome);
+        while self.busy() {
+            let left = end.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return false;
+            }
+            slot = self.shared.done.wait_timeout(slot, left).unwrap_or_else(PoisonError::into_inner).0;
+        }
+        true
+    }
+
+    /// The newest published outcome, once: `read` sees it in its slot (locked).
+    pub(super) fn poll<R>(&self, read: impl FnOnce(&J::Outcome) -> R) -> Option<R> {
+        let mut slot = lock(&self.shared.outcome);
+        if !slot.0 {
+            return None;
+        }
+        slot.0 = false;
+        Some(read(&slot.1))
+    }
+}
+
+impl<J: Job> Drop for Worker<J> {
+    fn drop(&mut self) {
+        {
+            let _r = lock(&self.shared.request);
+            self.shared.stop.store(true, Ordering::Release);
+        }
+        self.shared.ready.notify_all();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Doubles its input after a pause; counts its runs.
+    struct Double {
+        input: u32,
+        output: u32,
+        pause: Duration,
+    }
+
+    impl Job for Double {
+        type Request = u32;
+        type Outcome = (u32, u32);
+        fn take(&mut self, request: &mut u32) {
+            self.input = *request;
+        }
+        fn run(&mut self) {
+            std::thread::sleep(self.pause);
+            self.output = self.input * 2;
+        }
+        fn publish(&mut self, outcome: &mut (u32, u32)) {
+            *outcome = (outcome.0 + 1, self.output);
+        }
+    }
+
+    fn worker(pause: Duration) -> Worker<Double> {
+        Worker::start("worker-test", Double { input: 0, output: 0, pause }, 0, (0, 0)).unwrap()
+    }
+
+    #[test]
+    fn a_busy_worker_refuses_a_second_request_and_each_outcome_is_read_once() {
+        let w = worker(Duration::from_millis(50));
+        assert!(w.submit(|r| *r = 21));
+        assert!(w.busy());
+        let mut called = false;
+        assert!(!w.submit(|_| called = true), "a second request while busy is refused");
+        assert!(!called, "the refused request is not written");
+        assert_eq!(w.poll(|o| *o), None, "nothing published yet");
+        assert!(w.wait(Duration::from_secs(10)));
+        assert!(!w.busy());
+        assert_eq!(w.poll(|o| *o), Some((1, 42)));
+        assert_eq!(w.poll(|o| *o), None, "an outcome is read once");
+    }
+
+    #[test]
+    fn wait_gives_up_at_its_timeout_and_drop_stops_the_thread_after_the_job() {
+        let w = worker(Duration::from_millis(300));
+        assert!(w.submit(|r| *r = 1));
+        let started = Instant::now();
+        assert!(!w.wait(Duration::from_millis(20)), "the job takes longer than the wait");
+        assert!(started.elapsed() < Duration::from_millis(250), "wait returned at its timeout");
+        drop(w); // joins after the job in progress
+    }
+
+    #[test]
+    fn wait_returns_when_the_job_publishes_not_at_the_timeout() {
+        let w = worker(Duration::from_millis(10));
+        for i in 0..20 {
+            assert!(w.submit(|r| *r = i));
+            let started = Instant::now();
+            assert!(w.wait(Duration::from_secs(30)));
+            assert!(started.elapsed() < Duration::from_secs(5));
+            assert_eq!(w.poll(|o| o.1), Some(2 * i));
+        }
+    }
+}
