@@ -99,8 +99,29 @@ def read_summary(run_dir: Path) -> dict:
         raise DataError(f"{path}: not JSON: {e}") from e
 
 
-def decode_run(run_dir: Path, height: int, width: int) -> Episode:
-    """Reads one run's MCAP and returns it at model size (no cache)."""
+LABELS = ("run", "oracle", "auto")
+
+
+def _label(t: dict, labels: str, mcap_path: Path) -> str | None:
+    """A tick's stage label: the run's stage (what the policy was given), the simulator oracle's
+    (recorded as ``oracle`` on simulator runs), or ``auto``: the oracle's where the tick has one."""
+    if labels == "run":
+        return t.get("stage")
+    if "oracle" in t:
+        return t["oracle"]
+    if labels == "auto":
+        return t.get("stage")
+    raise DataError(
+        f"{mcap_path}: {ACTION_TOPIC} tick {t.get('tick')}: no `oracle` field (a robot's run, or recorded "
+        "before the simulator's oracle was kept); use labels run or auto"
+    )
+
+
+def decode_run(run_dir: Path, height: int, width: int, labels: str = "run") -> Episode:
+    """Reads one run's MCAP and returns it at model size (no cache). ``labels``: see
+    :data:`LABELS` and :func:`_label`."""
+    if labels not in LABELS:
+        raise ValueError(f"labels: expected one of {LABELS}, found {labels!r}")
     from mcap.reader import make_reader
 
     summary = read_summary(run_dir)
@@ -159,7 +180,7 @@ def decode_run(run_dir: Path, height: int, width: int) -> Episode:
         images.append(last)
         qpos.append(t["state"])
         actions.append(t["action"])
-        stage = t.get("stage")
+        stage = _label(t, labels, mcap_path)
         stages.append(STAGE_NAMES.index(stage) if stage in STAGE_NAMES else -1)
     truth = summary.get("truth") or {}
     outcome = summary.get("outcome") or {}
@@ -175,17 +196,19 @@ def decode_run(run_dir: Path, height: int, width: int) -> Episode:
     )
 
 
-def _cache_key(run_dir: Path, height: int, width: int) -> str:
+def _cache_key(run_dir: Path, height: int, width: int, labels: str = "run") -> str:
     st = (run_dir / "run.mcap").stat()
     text = f"{CACHE_VERSION}:{run_dir.resolve()}:{st.st_size}:{st.st_mtime_ns}:{height}x{width}"
+    if labels != "run":  # the run's own labels keep the keys of caches made before labels existed
+        text += f":{labels}"
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _load_one(args: tuple[Path, int, int, Path]) -> tuple[Path, Path]:
-    run_dir, height, width, cache_dir = args
-    out = cache_dir / f"{run_dir.name}-{_cache_key(run_dir, height, width)}.npz"
+def _load_one(args: tuple[Path, int, int, Path, str]) -> tuple[Path, Path]:
+    run_dir, height, width, cache_dir, labels = args
+    out = cache_dir / f"{run_dir.name}-{_cache_key(run_dir, height, width, labels)}.npz"
     if not out.exists():
-        ep = decode_run(run_dir, height, width)
+        ep = decode_run(run_dir, height, width, labels)
         tmp = out.with_suffix(f".tmp{os.getpid()}.npz")
         np.savez(
             tmp,
@@ -222,9 +245,11 @@ def load_episodes(
     seeds: set[int] | None = None,
     workers: int = 2,
     log=print,
+    labels: str = "run",
 ) -> list[Episode]:
     """Every usable run (stage labels on every tick; successful unless ``include_failed``),
-    decoded once into ``cache_dir`` and loaded from there."""
+    decoded once into ``cache_dir`` and loaded from there. ``labels``: which stage labels each
+    tick (see :func:`_label`); a policy trains on ``run``, what it was given."""
     cache_dir.mkdir(parents=True, exist_ok=True)
     chosen = []
     skipped: dict[str, int] = {}
@@ -245,7 +270,7 @@ def load_episodes(
         raise DataError(f"{', '.join(map(str, data_dirs))}: no usable runs (skipped: {skipped or 'none'})")
     if skipped:
         log(f"skipped runs: {skipped}")
-    jobs = [(r, height, width, cache_dir) for r in chosen]
+    jobs = [(r, height, width, cache_dir, labels) for r in chosen]
     if workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(workers) as pool:
             files = list(pool.map(_load_one, jobs))

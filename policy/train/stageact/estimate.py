@@ -40,7 +40,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .contract import _ARM, CONTRACT_VERSION, IMAGENET_MEAN, IMAGENET_STD, STAGE_NAMES, STATE_NAMES
-from .data import ACTION_TOPIC, DataError, Episode, load_episodes, read_summary
+from .data import ACTION_TOPIC, LABELS, DataError, Episode, load_episodes, read_summary
 from .train import git_commit, parse_seeds, random_shift, sampled_ticks
 
 STATE_TOPIC = "/robot/joint_state"
@@ -233,6 +233,10 @@ def train_main(argv: list[str]) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--train-seeds", type=str, default=None, help="only episodes with these seeds: A-B or A,B,C")
     p.add_argument("--include-failed", action="store_true")
+    p.add_argument("--labels", choices=LABELS, default="auto",
+                   help="each tick's stage label: the simulator oracle's where the run recorded it (auto, the "
+                        "default: a run whose stage came from an estimate is labelled by the oracle), only the "
+                        "oracle's (oracle), or the run's stage (run)")
     p.add_argument("--cache", type=Path, default=None, help="decoded-frame cache (default: DATA/../cache)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--checkpoint-every", type=int, default=500)
@@ -241,7 +245,7 @@ def train_main(argv: list[str]) -> int:
     cfg = EstimatorConfig(height=args.height, width=args.width, history=args.history)
     cache = args.cache or (args.data[0].resolve().parent / "cache")
     eps = load_episodes(args.data, cfg.height, cfg.width, cache, args.include_failed, parse_seeds(args.train_seeds),
-                        log=lambda m: print(m, file=sys.stderr))
+                        log=lambda m: print(m, file=sys.stderr), labels=args.labels)
     efforts = load_efforts(eps, cache)
     order = sorted(range(len(eps)), key=lambda i: (eps[i].seed is None, eps[i].seed, eps[i].run))
     val = {i for n, i in enumerate(order) if args.val_every and n % args.val_every == args.val_every - 1}
@@ -364,7 +368,7 @@ def export_main(argv: list[str]) -> int:
     runs = [Path(r) for r in meta["data"]["runs"]]
     cache = Path(meta["args"].get("cache") or (Path(meta["data"]["dirs"][0]).resolve().parent / "cache"))
     eps = load_episodes(sorted({r.parent.parent for r in runs}), cfg.height, cfg.width, cache, include_failed=True,
-                        log=lambda *_: None)
+                        log=lambda *_: None, labels=meta["args"].get("labels", "run"))
     eps = [e for e in eps if e.run in {str(r) for r in runs}]
     # One case per stage in turn (S1, S2, …), each the middle tick of that stage in the first
     # training episode that has it, so the cases ask for different answers.

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stageact import export, train  # noqa: E402
 from stageact.contract import ACTION_NAMES, STATE_NAMES  # noqa: E402
-from stageact.data import DataError, decode_run, load_episodes  # noqa: E402
+from stageact.data import DataError, _label, decode_run, load_episodes  # noqa: E402
 
 BIN = os.environ.get("STAGEACT_BIN", str(Path(__file__).resolve().parents[3] / "target/debug/stageact"))
 
@@ -59,6 +59,22 @@ class Pipeline(unittest.TestCase):
         self.assertEqual(int(ep.stages[0]), 0, "episodes start in S1")
         # The frames change as the robot turns and walks: not one image repeated.
         self.assertGreater(float(np.abs(ep.images[-1].astype(int) - ep.images[0].astype(int)).mean()), 1.0)
+
+    def test_simulator_runs_carry_the_oracles_stage_as_a_second_label(self):
+        run = decode_run(self.run_dir, 60, 80)
+        oracle = decode_run(self.run_dir, 60, 80, labels="oracle")
+        auto = decode_run(self.run_dir, 60, 80, labels="auto")
+        self.assertTrue((oracle.stages >= 0).all(), "the simulator's oracle labels every acting tick")
+        np.testing.assert_array_equal(auto.stages, oracle.stages, "auto takes the oracle where the run has it")
+        # The expert's own stage and the oracle's agree but for a few ticks around a transition.
+        self.assertGreater(float((run.stages == oracle.stages).mean()), 0.9)
+        self.assertEqual(set(np.unique(oracle.stages)), {0, 1}, "S1 then S2 in 2.5 s")
+        # A tick without the field (a robot's run): auto falls back to the run's stage, oracle says so.
+        tick = {"tick": 7, "stage": "S2"}
+        self.assertEqual(_label(tick, "auto", Path("r.mcap")), "S2")
+        with self.assertRaises(DataError) as e:
+            _label(tick, "oracle", Path("r.mcap"))
+        self.assertIn("tick 7: no `oracle` field", str(e.exception))
 
     def test_a_run_that_is_not_a_run_is_named(self):
         with self.assertRaises(DataError) as e:

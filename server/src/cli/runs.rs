@@ -313,6 +313,7 @@ fn bench(args: &BenchArgs) -> anyhow::Result<()> {
             dq: [0.0; BODY_JOINTS],
             tau: [0.0; BODY_JOINTS],
             hand_q: [[0.0; HAND_JOINTS]; 2],
+            oracle: None,
         })
     };
     let dropped = || tx.status().map_or(0, |s| s.dropped);

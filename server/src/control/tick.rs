@@ -222,6 +222,7 @@ impl Loop {
                     dq: self.obs.body_dq,
                     tau: self.obs.body_tau,
                     hand_q: self.obs.hand_q,
+                    oracle: self.sim.as_ref().and_then(|s| s.oracle()),
                 }));
             }
             if let Some(fault) = self.cfg.recorder.as_ref().and_then(RecorderTx::take_fault) {

@@ -40,7 +40,7 @@
 //! | --- | --- | --- |
 //! | `/camera/head` | protobuf `foxglove.CompressedImage` | the original JPEG bytes, capture time, sequence = frame id |
 //! | `/robot/joint_state` | JSON | body q/dq/τ with joint names, Dex-3 positions with names |
-//! | `/policy/action` | JSON | the model state the policy saw and this tick's action, with names, and the stage |
+//! | `/policy/action` | JSON | the model state the policy saw and this tick's action, with names, the stage, and in the simulator its oracle's stage (`oracle`, a label for training a stage estimator) |
 //! | `/policy/chunk` | JSON | each chunk's observation tick, inference time and fate (`used`, `stale`, `other_stage`) |
 //! | `/command/velocity` | JSON | vx, vy, yaw rate as sent (after the safety filter) |
 //! | `/run/stage` | JSON | the stage at the start and on every change, with its source |

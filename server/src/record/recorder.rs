@@ -105,6 +105,9 @@ pub struct TickRecord {
     pub tau: [f32; BODY_JOINTS],
     /// Dex-3 joint positions, left then right.
     pub hand_q: [[f32; HAND_JOINTS]; 2],
+    /// The simulator's oracle stage at this tick (none on a robot): the ground-truth label a
+    /// stage estimator can be trained against on runs whose stage came from elsewhere.
+    pub oracle: Option<Stage>,
 }
 
 /// What the loop sends. `Tick` is large (~1 kB) on purpose: boxing it would allocate on the
@@ -539,6 +542,9 @@ struct ActionMsg<'a> {
     timestamp: Stamp,
     tick: u64,
     stage: Option<Stage>,
+    /// The simulator's oracle stage (omitted on a robot).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    oracle: Option<Stage>,
     /// The camera frame the loop had at this tick (its id: the camera channel's sequence).
     frame_id: Option<u64>,
     state_names: &'a [String],
@@ -782,6 +788,7 @@ impl Worker {
                 timestamp: stamp(ns),
                 tick: t.tick,
                 stage: t.stage,
+                oracle: r.oracle,
                 frame_id: t.frame,
                 state_names: &self.cfg.model.state_names,
                 state: &r.state[..r.state_len.min(MAX_ACTION)],

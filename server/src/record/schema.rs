@@ -214,7 +214,7 @@ pub fn json_schema(topic: &str) -> serde_json::Value {
         ),
         topic::ACTION => (
             "stageact.PolicyAction",
-            json!({"timestamp": time, "tick": num, "stage": stage, "frame_id": {"type": ["integer", "null"]},
+            json!({"timestamp": time, "tick": num, "stage": stage, "oracle": stage, "frame_id": {"type": ["integer", "null"]},
                    "state_names": strs, "state": nums, "action_names": strs, "action": nums}),
         ),
         topic::CHUNK => (
