@@ -671,6 +671,59 @@ mod tests {
         }
     }
 
+    /// With each instruction set the host has, on the shipped models' own shapes (the policy's
+    /// and the stage estimator's backbones) and odd ones: the run writes inside its output and
+    /// nowhere else (canaries on both sides of the output and the scratch stay), and reads only
+    /// its scratch (a NaN border around the scratch's slice would show in the output).
+    #[test]
+    fn writes_only_its_output_and_reads_only_its_scratch() {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
+        let shapes = [
+            geo(3, 60, 80, 16, (5, 5), (2, 2), [2, 2, 2, 2]), // the estimator's stem
+            geo(16, 30, 40, 32, (3, 3), (2, 2), [1, 1, 1, 1]),
+            geo(32, 15, 20, 64, (3, 3), (2, 2), [1, 1, 1, 1]),
+            geo(64, 8, 10, 64, (3, 3), (2, 2), [1, 1, 1, 1]),
+            geo(3, 60, 80, 32, (3, 3), (2, 2), [1, 1, 1, 1]), // the policy's stem
+            geo(128, 8, 10, 128, (3, 3), (2, 2), [1, 1, 1, 1]),
+            geo(5, 9, 13, 48, (3, 3), (1, 1), [1, 1, 1, 1]),
+            geo(3, 7, 23, 16, (2, 5), (3, 2), [0, 2, 1, 0]),
+            geo(2, 3, 31, 80, (3, 7), (1, 2), [0, 3, 2, 3]),
+        ];
+        const GUARD: usize = 64;
+        let isas = [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.supported());
+        for isa in isas {
+            for (n, g) in shapes.iter().enumerate() {
+                let weights = values(g.oc * g.c * g.kh * g.kw, n);
+                let bias = values(g.oc, n + 100);
+                let input = values(g.c * g.h * g.w, n + 200);
+                let op = TiledConv::with_isa(isa, *g, &weights, &bias, n % 2 == 0).expect("supported shape");
+                let len = g.oc * g.ho() * g.wo();
+                let mut expected = vec![0.0; len];
+                op.run(&input, &mut vec![0.0; op.scratch_len()], &mut expected);
+                for pooled in [false, true] {
+                    let mut out = vec![-7.0f32; len + 2 * GUARD];
+                    // The scratch's border is zero (as `run` requires); beyond its slice, NaN.
+                    let mut scratch = vec![f32::NAN; op.scratch_len() + 2 * GUARD];
+                    scratch[GUARD..GUARD + op.scratch_len()].fill(0.0);
+                    let (s, o) = (&mut scratch[GUARD..GUARD + op.scratch_len()], &mut out[GUARD..GUARD + len]);
+                    if pooled {
+                        pool.install(|| op.run(&input, s, o));
+                    } else {
+                        op.run(&input, s, o);
+                    }
+                    let touched = |v: &[f32]| v.iter().position(|x| x.to_bits() != (-7.0f32).to_bits());
+                    assert_eq!(touched(&out[..GUARD]), None, "{isa:?} {g:?}: wrote before its output");
+                    assert_eq!(touched(&out[GUARD + len..]), None, "{isa:?} {g:?}: wrote past its output");
+                    assert!(scratch[..GUARD].iter().chain(&scratch[GUARD + op.scratch_len()..]).all(|x| x.is_nan()));
+                    assert!(
+                        out[GUARD..GUARD + len].iter().zip(&expected).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{isa:?} {g:?} (pooled: {pooled}): read outside its scratch or input"
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
     fn refuses_what_the_kernel_does_not_take() {
         let ok = geo(8, 8, 8, 32, (3, 3), (1, 1), [1, 1, 1, 1]);
