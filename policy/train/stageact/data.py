@@ -40,7 +40,9 @@ class DataError(Exception):
 @dataclass
 class Episode:
     """One run at model size: ``images`` [T, H, W, 3] u8, ``qpos`` [T, 29], ``actions`` [T, 32],
-    ``stages`` [T] (0-based index, -1 when the tick had none)."""
+    ``stages`` [T] (0-based index, -1 when the tick had none): the labels asked for (see
+    :func:`choose_labels`); ``oracle`` [T] the simulator oracle's stage as recorded (-1 where the
+    tick has none: a robot's run, or one recorded before the oracle was kept)."""
 
     run: str
     seed: int | None
@@ -50,6 +52,7 @@ class Episode:
     qpos: np.ndarray
     actions: np.ndarray
     stages: np.ndarray
+    oracle: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.qpos)
@@ -102,26 +105,29 @@ def read_summary(run_dir: Path) -> dict:
 LABELS = ("run", "oracle", "auto")
 
 
-def _label(t: dict, labels: str, mcap_path: Path) -> str | None:
-    """A tick's stage label: the run's stage (what the policy was given), the simulator oracle's
-    (recorded as ``oracle`` on simulator runs), or ``auto``: the oracle's where the tick has one."""
+def choose_labels(run_stages: np.ndarray, oracle: np.ndarray, labels: str, where: str) -> np.ndarray:
+    """Each tick's stage label: the run's stage (``run``: what the policy was given), the
+    simulator oracle's (``oracle``: an error naming ``where`` if a tick has none), or ``auto``:
+    the oracle's where the tick has one, else the run's."""
     if labels == "run":
-        return t.get("stage")
-    if "oracle" in t:
-        return t["oracle"]
+        return run_stages
+    if labels == "oracle":
+        missing = np.flatnonzero(oracle < 0)
+        if len(missing):
+            raise DataError(
+                f"{where}: {ACTION_TOPIC}: {len(missing)} of {len(oracle)} ticks without an `oracle` field (first: "
+                f"acting tick {missing[0]}; a robot's run, or recorded before the simulator's oracle was kept); "
+                "use labels run or auto"
+            )
+        return oracle
     if labels == "auto":
-        return t.get("stage")
-    raise DataError(
-        f"{mcap_path}: {ACTION_TOPIC} tick {t.get('tick')}: no `oracle` field (a robot's run, or recorded "
-        "before the simulator's oracle was kept); use labels run or auto"
-    )
+        return np.where(oracle >= 0, oracle, run_stages).astype(run_stages.dtype)
+    raise ValueError(f"labels: expected one of {LABELS}, found {labels!r}")
 
 
 def decode_run(run_dir: Path, height: int, width: int, labels: str = "run") -> Episode:
-    """Reads one run's MCAP and returns it at model size (no cache). ``labels``: see
-    :data:`LABELS` and :func:`_label`."""
-    if labels not in LABELS:
-        raise ValueError(f"labels: expected one of {LABELS}, found {labels!r}")
+    """Reads one run's MCAP and returns it at model size (no cache); ``labels``: see
+    :func:`choose_labels`."""
     from mcap.reader import make_reader
 
     summary = read_summary(run_dir)
@@ -152,7 +158,7 @@ def decode_run(run_dir: Path, height: int, width: int, labels: str = "run") -> E
                 f"{mcap_path}: {ACTION_TOPIC} field `{key}`: expected the contract's {len(expected)} names "
                 f"({expected[0]} …), found {first.get(key)!r:.120}"
             )
-    qpos, actions, stages, images = [], [], [], []
+    qpos, actions, stages, oracle, images = [], [], [], [], []
     last: np.ndarray | None = None
     cache: dict[int, np.ndarray] = {}
     for t in ticks:
@@ -180,8 +186,9 @@ def decode_run(run_dir: Path, height: int, width: int, labels: str = "run") -> E
         images.append(last)
         qpos.append(t["state"])
         actions.append(t["action"])
-        stage = _label(t, labels, mcap_path)
+        stage, truth_stage = t.get("stage"), t.get("oracle")
         stages.append(STAGE_NAMES.index(stage) if stage in STAGE_NAMES else -1)
+        oracle.append(STAGE_NAMES.index(truth_stage) if truth_stage in STAGE_NAMES else -1)
     truth = summary.get("truth") or {}
     outcome = summary.get("outcome") or {}
     return Episode(
@@ -192,23 +199,22 @@ def decode_run(run_dir: Path, height: int, width: int, labels: str = "run") -> E
         images=np.stack(images),
         qpos=np.asarray(qpos, np.float32),
         actions=np.asarray(actions, np.float32),
-        stages=np.asarray(stages, np.int8),
+        stages=choose_labels(np.asarray(stages, np.int8), np.asarray(oracle, np.int8), labels, str(mcap_path)),
+        oracle=np.asarray(oracle, np.int8),
     )
 
 
-def _cache_key(run_dir: Path, height: int, width: int, labels: str = "run") -> str:
+def _cache_key(run_dir: Path, height: int, width: int) -> str:
     st = (run_dir / "run.mcap").stat()
     text = f"{CACHE_VERSION}:{run_dir.resolve()}:{st.st_size}:{st.st_mtime_ns}:{height}x{width}"
-    if labels != "run":  # the run's own labels keep the keys of caches made before labels existed
-        text += f":{labels}"
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _load_one(args: tuple[Path, int, int, Path, str]) -> tuple[Path, Path]:
-    run_dir, height, width, cache_dir, labels = args
-    out = cache_dir / f"{run_dir.name}-{_cache_key(run_dir, height, width, labels)}.npz"
+def _load_one(args: tuple[Path, int, int, Path]) -> tuple[Path, Path]:
+    run_dir, height, width, cache_dir = args
+    out = cache_dir / f"{run_dir.name}-{_cache_key(run_dir, height, width)}.npz"
     if not out.exists():
-        ep = decode_run(run_dir, height, width, labels)
+        ep = decode_run(run_dir, height, width)
         tmp = out.with_suffix(f".tmp{os.getpid()}.npz")
         np.savez(
             tmp,
@@ -216,6 +222,7 @@ def _load_one(args: tuple[Path, int, int, Path, str]) -> tuple[Path, Path]:
             qpos=ep.qpos,
             actions=ep.actions,
             stages=ep.stages,
+            oracle=ep.oracle,
             meta=np.array(json.dumps({"run": ep.run, "seed": ep.seed, "door": ep.door, "success": ep.success})),
         )
         tmp.replace(out)
@@ -249,7 +256,7 @@ def load_episodes(
 ) -> list[Episode]:
     """Every usable run (stage labels on every tick; successful unless ``include_failed``),
     decoded once into ``cache_dir`` and loaded from there. ``labels``: which stage labels each
-    tick (see :func:`_label`); a policy trains on ``run``, what it was given."""
+    tick (see :func:`choose_labels`); a policy trains on ``run``, what it was given."""
     cache_dir.mkdir(parents=True, exist_ok=True)
     chosen = []
     skipped: dict[str, int] = {}
@@ -270,7 +277,7 @@ def load_episodes(
         raise DataError(f"{', '.join(map(str, data_dirs))}: no usable runs (skipped: {skipped or 'none'})")
     if skipped:
         log(f"skipped runs: {skipped}")
-    jobs = [(r, height, width, cache_dir, labels) for r in chosen]
+    jobs = [(r, height, width, cache_dir) for r in chosen]
     if workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(workers) as pool:
             files = list(pool.map(_load_one, jobs))
@@ -289,7 +296,10 @@ def load_episodes(
             qpos=z["qpos"],
             actions=z["actions"],
             stages=z["stages"],
+            # Caches made before the oracle was read: their runs were recorded without it.
+            oracle=z["oracle"] if "oracle" in z.files else np.full(len(z["stages"]), -1, np.int8),
         )
+        ep.stages = choose_labels(ep.stages, ep.oracle, labels, str(run_dir))
         if (ep.stages < 0).any():
             raise DataError(f"{run_dir}: {int((ep.stages < 0).sum())} ticks without a stage label")
         episodes.append(ep)

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from stageact import export, train  # noqa: E402
 from stageact.contract import ACTION_NAMES, STATE_NAMES  # noqa: E402
-from stageact.data import DataError, _label, decode_run, load_episodes  # noqa: E402
+from stageact.data import DataError, choose_labels, decode_run, load_episodes  # noqa: E402
 
 BIN = os.environ.get("STAGEACT_BIN", str(Path(__file__).resolve().parents[3] / "target/debug/stageact"))
 
@@ -69,12 +69,20 @@ class Pipeline(unittest.TestCase):
         # The expert's own stage and the oracle's agree but for a few ticks around a transition.
         self.assertGreater(float((run.stages == oracle.stages).mean()), 0.9)
         self.assertEqual(set(np.unique(oracle.stages)), {0, 1}, "S1 then S2 in 2.5 s")
-        # A tick without the field (a robot's run): auto falls back to the run's stage, oracle says so.
-        tick = {"tick": 7, "stage": "S2"}
-        self.assertEqual(_label(tick, "auto", Path("r.mcap")), "S2")
+        # Ticks without the field (a robot's run): auto falls back to the run's stage, oracle says so.
+        run_stages, none = np.array([0, 1, 1], np.int8), np.array([-1, -1, 2], np.int8)
+        np.testing.assert_array_equal(choose_labels(run_stages, none, "auto", "r.mcap"), [0, 1, 2])
         with self.assertRaises(DataError) as e:
-            _label(tick, "oracle", Path("r.mcap"))
-        self.assertIn("tick 7: no `oracle` field", str(e.exception))
+            choose_labels(run_stages, none, "oracle", "r.mcap")
+        self.assertIn("2 of 3 ticks without an `oracle` field (first: acting tick 0", str(e.exception))
+        # The cache keeps both: the same cached run gives either labels.
+        cache = Path(self.tmp.name) / "cache-labels"
+        [cached_run] = load_episodes([self.data], 60, 80, cache, include_failed=True, workers=1, log=lambda *_: None)
+        [cached_oracle] = load_episodes([self.data], 60, 80, cache, include_failed=True, workers=1,
+                                        log=lambda *_: None, labels="oracle")
+        self.assertEqual(len(list(cache.iterdir())), 1, "one cache file for both")
+        np.testing.assert_array_equal(cached_run.stages, run.stages)
+        np.testing.assert_array_equal(cached_oracle.stages, oracle.stages)
 
     def test_a_run_that_is_not_a_run_is_named(self):
         with self.assertRaises(DataError) as e:
