@@ -1,5 +1,5 @@
 //! The stage estimator beside the policy (issue 19): its own `estimator` thread (a
-//! [`Worker`], as the policy's), so that it never delays the tick.
+//! `control::worker::Worker`, as the policy's), so that it never delays the tick.
 //!
 //! The estimator reads the arm torques of the last `stageact.history` acting ticks. The loop keeps
 //! one torque row per running tick whether or not the thread is free ([`Estimation::push_effort`]:

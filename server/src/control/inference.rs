@@ -1,7 +1,7 @@
 //! The inference thread: it owns the [`Policy`] and runs one observation at a time, so a model
-//! slower than a tick never stalls the control loop. It is a [`Worker`]: the loop copies the
-//! joint state and stage into its request slot (the camera frame is an `Arc`, not a copy) and
-//! copies the finished chunk out of its outcome slot.
+//! slower than a tick never stalls the control loop. It is a `control::worker::Worker`: the loop
+//! copies the joint state and stage into its request slot (the camera frame is an `Arc`, not a
+//! copy) and copies the finished chunk out of its outcome slot.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
