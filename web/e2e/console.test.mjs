@@ -502,8 +502,9 @@ test("a suggest run: the stage bar shows the estimate and the suggestion, Enter 
   await page.fill("#episode-seed", "10000");
   await page.click("#start");
   await page.waitForFunction(() => document.querySelector("#run-state")?.textContent?.startsWith("RUNNING"), null, { timeout: 20000 });
-  // The estimate fills the stage buttons' meters; at the start the policy turns towards the door
-  // and the estimator soon says S2 while the run is still in S1.
+  // The estimate fills the stage buttons' meters and the estimator soon suggests a stage while
+  // the run is still in S1 (S2 on a fresh console; after the earlier tests' runs, whose arms were
+  // never released, it has said S4).
   await page.waitForSelector(".stage.suggested", { timeout: 30000 });
   const meters = await page.$$eval(".stage .stage-p", (ms) => ms.map((m) => parseFloat(m.style.width) || 0));
   assert.ok(meters.some((w) => w > 50), `the estimate's meters: ${meters}`);
@@ -511,9 +512,13 @@ test("a suggest run: the stage bar shows the estimate and the suggestion, Enter 
   await page.screenshot({ path: join(artifacts, "live-suggest.png") });
   await page.keyboard.press("Enter");
   await textIncludes(page, "#events", "accepted", 5000);
-  const run = (await status()).run;
+  // The event comes at once; the 5 Hz status snapshot may still show the stage before it.
+  let last = null;
+  const run = await until(() => `the status to show the accepted ${suggested}, last ${JSON.stringify(last)}`, async () => {
+    last = (await status()).run;
+    return last && Number(last.stage.slice(1)) >= Number(suggested.slice(1)) ? last : null;
+  }, 2000);
   assert.equal(run.stage_source, "suggest", JSON.stringify(run));
-  assert.ok(Number(run.stage.slice(1)) >= Number(suggested.slice(1)), `accepted ${suggested}, run in ${run.stage}`);
   await page.keyboard.press("Escape");
   await page.waitForFunction(() => /FINISHED/.test(document.querySelector("#run-state")?.textContent ?? ""), null, { timeout: 5000 });
   assert.deepEqual(errors, []);
