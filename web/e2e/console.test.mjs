@@ -502,9 +502,8 @@ test("a suggest run: the stage bar shows the estimate and the suggestion, Enter 
   await page.fill("#episode-seed", "10000");
   await page.click("#start");
   await page.waitForFunction(() => document.querySelector("#run-state")?.textContent?.startsWith("RUNNING"), null, { timeout: 20000 });
-  // The estimate fills the stage buttons' meters and the estimator soon suggests a stage while
-  // the run is still in S1 (S2 on a fresh console; after the earlier tests' runs, whose arms were
-  // never released, it has said S4).
+  // The estimate fills the stage buttons' meters; at the start the policy turns towards the door
+  // and the estimator soon suggests a stage while the run is still in S1.
   await page.waitForSelector(".stage.suggested", { timeout: 30000 });
   const meters = await page.$$eval(".stage .stage-p", (ms) => ms.map((m) => parseFloat(m.style.width) || 0));
   assert.ok(meters.some((w) => w > 50), `the estimate's meters: ${meters}`);

@@ -208,7 +208,10 @@ impl ArmStreamer {
     /// nothing moves when the weight comes up; while already publishing, the commanded pose is
     /// kept and the weight ramps up from where it is.
     pub fn engage(&mut self, measured: &[f32; BODY_JOINTS]) {
-        if self.phase == ArmPhase::Released {
+        // A release that has reached weight 0 gave the arms to Unitree's controller: they are at
+        // `measured` now, not at the pose last commanded.
+        let let_go = self.phase == ArmPhase::Releasing && self.weight <= 0.0;
+        if self.phase == ArmPhase::Released || let_go {
             self.current = *measured;
             self.weight = 0.0;
         }
@@ -221,6 +224,17 @@ impl ArmStreamer {
         if self.phase != ArmPhase::Released {
             self.phase = ArmPhase::Releasing;
             self.zeros_sent = 0;
+        }
+    }
+
+    /// Weight 0 at once, then the release's tail of zero-weight samples: for a simulator episode
+    /// reset only, where the robot is put back at its start and the arms must not be pulled to
+    /// the pose the last run left them in. On a real robot this would drop the arms; use
+    /// [`Self::release`].
+    pub fn release_now(&mut self) {
+        self.release();
+        if self.phase == ArmPhase::Releasing {
+            self.weight = 0.0;
         }
     }
 
@@ -415,6 +429,47 @@ mod tests {
 
     /// With a gravity model, every commanded joint's `tau` is the model's holding torque at the
     /// commanded pose (scaled, at most half the rated effort); without one it is 0.
+    /// A simulator episode reset while the arms are engaged: the weight is 0 from the next sample,
+    /// the stream stops after its tail, and the next engage starts from the new measured pose at
+    /// weight 0 (the old commanded pose is gone). The ordinary release still ramps.
+    #[test]
+    fn release_now_drops_the_weight_and_the_next_engage_starts_from_the_measured_pose() {
+        let (old, new) = ([0.5; BODY_JOINTS], [0.0; BODY_JOINTS]);
+        let weight = |b: &[u8]| decode(b).motor_cmd[ARM_SDK_WEIGHT_SLOT].q;
+        let mut s = ArmStreamer::new(ArmConfig::default());
+        s.engage(&old);
+        while s.phase() != ArmPhase::Engaged {
+            s.step(DT, 5, 0);
+        }
+        let mut ramp = ArmStreamer::new(ArmConfig::default());
+        ramp.engage(&old);
+        while ramp.phase() != ArmPhase::Engaged {
+            ramp.step(DT, 5, 0);
+        }
+        ramp.release();
+        assert!(weight(ramp.step(DT, 5, 0).unwrap()) > 0.5, "release ramps down");
+        s.release_now();
+        for _ in 0..RELEASE_TAIL {
+            assert_eq!(weight(s.step(DT, 5, 0).expect("the tail is sent")), 0.0);
+        }
+        assert!(s.step(DT, 5, 0).is_none(), "then the stream stops");
+        s.engage(&new);
+        let first = decode(s.step(DT, 5, 0).unwrap());
+        assert!(first.motor_cmd[ARM_SDK_WEIGHT_SLOT].q < 0.1, "the weight ramps up again from 0");
+        let j = s.config().joints[0];
+        assert_eq!(first.motor_cmd[j].q, new[j], "from the new measured pose, not the old command");
+        // Engaging again while the tail is still going out also starts from the measured pose.
+        let mut t = ArmStreamer::new(ArmConfig::default());
+        t.engage(&old);
+        while t.phase() != ArmPhase::Engaged {
+            t.step(DT, 5, 0);
+        }
+        t.release_now();
+        t.step(DT, 5, 0);
+        t.engage(&new);
+        assert_eq!(decode(t.step(DT, 5, 0).unwrap()).motor_cmd[j].q, new[j]);
+    }
+
     #[test]
     fn the_gravity_feed_forward_goes_out_as_tau() {
         let model = super::super::gravity::GravityModel::from_urdf(super::super::gravity::TEST_ARM_URDF).unwrap();

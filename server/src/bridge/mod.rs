@@ -335,6 +335,13 @@ pub trait Robot: Send + Sync {
     /// Ramps the weight 1 → 0 (Unitree's controller takes the arms back), then stops streaming.
     fn release(&self);
 
+    /// For a simulator episode reset only: the arm weight goes to 0 at once (no ramp) and the
+    /// stream stops, so the arms of the robot put back at its start are not pulled to the pose the
+    /// last run commanded; the next [`engage`](Self::engage) starts from the measured pose. Never
+    /// for a real robot, whose arms would drop. The default does nothing (a robot whose engage
+    /// always starts from the measured pose needs nothing).
+    fn release_now(&self) {}
+
     /// Stop now: velocity 0 and an explicit `StopMove`, arms and hands hold their measured
     /// position, later [`command`](Self::command)s are ignored until [`engage`](Self::engage).
     fn stop(&self);

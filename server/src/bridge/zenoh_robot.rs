@@ -76,6 +76,8 @@ struct ControlSlot {
     generation: u64,
     engage: Option<Pose>,
     release: bool,
+    /// [`Robot::release_now`]: weight 0 at once.
+    release_now: bool,
     stop: Option<Pose>,
     stopped: bool,
 }
@@ -439,6 +441,14 @@ impl Robot for ZenohRobot {
         self.shared.wake();
     }
 
+    fn release_now(&self) {
+        let mut c = lock(&self.shared.control);
+        c.release_now = true;
+        c.engage = None;
+        drop(c);
+        self.shared.wake();
+    }
+
     fn stop(&self) {
         self.shared.stop_holding_measured();
     }
@@ -495,6 +505,10 @@ fn publisher_loop(sh: &Shared, pubs: &Publishers) {
             let mut ctl = lock(&sh.control);
             let cmd = (ctl.generation != generation).then_some(ctl.cmd);
             generation = ctl.generation;
+            if std::mem::take(&mut ctl.release_now) {
+                arm.release_now();
+                hands.iter_mut().for_each(|h| h.release());
+            }
             (ctl.engage.take(), std::mem::take(&mut ctl.release), ctl.stop.take(), cmd)
         };
         let now = Instant::now();

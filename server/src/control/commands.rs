@@ -201,6 +201,9 @@ impl Loop {
                     .as_ref()
                     .map(|o| episode_seed.unwrap_or_else(|| o.base_seed() + (id - self.cfg.first_run_id.max(1))));
                 if let (Some(sim), Some(seed)) = (&self.sim, episode_seed) {
+                    // The new episode puts the robot back at its start: arms still held at the
+                    // last run's pose would be pulled back there (engage then starts afresh).
+                    self.robot.release_now();
                     sim.reset(seed, door);
                     if let Some(d) = self.demonstrator.as_mut() {
                         d.reset(seed);
