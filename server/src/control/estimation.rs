@@ -48,7 +48,7 @@ pub struct Estimate {
     pub elapsed: Duration,
 }
 
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 struct Request {
     tick: u64,
     frame: Option<Arc<CameraFrame>>,
@@ -59,15 +59,9 @@ struct Request {
     reset: bool,
 }
 
-/// The estimator and its own copies of one request, on the worker thread.
+/// The estimator on the worker thread, and its latest result.
 struct Run {
     estimator: StageEstimator,
-    tick: u64,
-    frame: Option<Arc<CameraFrame>>,
-    state: Vec<f32>,
-    effort: Vec<f32>,
-    rows: usize,
-    reset: bool,
     /// Torques per row.
     e: usize,
     result: Result<Estimate, String>,
@@ -78,24 +72,18 @@ impl Job for Run {
     /// The estimate or the estimator's error.
     type Outcome = Result<Estimate, String>;
 
-    fn take(&mut self, r: &mut Request) {
-        self.tick = r.tick;
-        self.frame = r.frame.take();
-        self.state.copy_from_slice(&r.state);
-        self.effort.copy_from_slice(&r.effort);
-        self.rows = r.rows;
-        self.reset = std::mem::take(&mut r.reset);
-    }
-
-    fn run(&mut self) {
-        if std::mem::take(&mut self.reset) {
+    fn run(&mut self, r: &mut Request) {
+        if std::mem::take(&mut r.reset) {
             self.estimator.reset();
         }
         let started = Instant::now();
-        let rows = &self.effort[..self.rows * self.e];
-        self.result = run_once(&mut self.estimator, self.frame.as_deref(), &self.state, rows, self.e)
-            .map(|probs| Estimate { tick: self.tick, probs, elapsed: started.elapsed() });
-        self.frame = None;
+        let frame = r.frame.take();
+        let rows = &r.effort[..r.rows * self.e];
+        self.result = run_once(&mut self.estimator, frame.as_deref(), &r.state, rows, self.e).map(|probs| Estimate {
+            tick: r.tick,
+            probs,
+            elapsed: started.elapsed(),
+        });
     }
 
     fn publish(&mut self, outcome: &mut Self::Outcome) {
@@ -157,17 +145,7 @@ impl Estimation {
             rows: 0,
             reset: false,
         };
-        let run = Run {
-            estimator,
-            tick: 0,
-            frame: None,
-            state: vec![0.0; s],
-            effort: vec![0.0; history * e],
-            rows: 0,
-            reset: false,
-            e,
-            result: Err(String::new()),
-        };
+        let run = Run { estimator, e, result: Err(String::new()) };
         let worker = Worker::start("estimator", run, request, Err(String::new()))
             .map_err(|e| format!("starting the estimator thread: {e}"))?;
         Ok(Estimation {

@@ -11,7 +11,7 @@ use stageact_policy::{Frame, Observation, Policy, PolicyError, Ticket};
 use super::worker::{Job, Worker};
 use crate::camera::CameraFrame;
 
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 struct Request {
     ticket: Option<Ticket>,
     tick: u64,
@@ -51,15 +51,9 @@ impl Outcome {
     }
 }
 
-/// The policy and its own copies of one request, on the worker thread.
+/// The policy on the worker thread, and its chunk.
 struct Run {
     policy: Policy,
-    ticket: Option<Ticket>,
-    tick: u64,
-    frame: Option<Arc<CameraFrame>>,
-    qpos: Vec<f32>,
-    stage: Vec<f32>,
-    reset: bool,
     out: Outcome,
 }
 
@@ -67,30 +61,22 @@ impl Job for Run {
     type Request = Request;
     type Outcome = Outcome;
 
-    fn take(&mut self, r: &mut Request) {
-        self.qpos.copy_from_slice(&r.qpos);
-        self.stage.copy_from_slice(&r.stage);
-        self.ticket = r.ticket;
-        self.tick = r.tick;
-        self.frame = r.frame.take();
-        self.reset = std::mem::take(&mut r.reset);
-    }
-
-    fn run(&mut self) {
-        if std::mem::take(&mut self.reset) {
+    fn run(&mut self, r: &mut Request) {
+        if std::mem::take(&mut r.reset) {
             self.policy.reset();
         }
         let started = Instant::now();
         let out = &mut self.out;
-        out.ticket = self.ticket;
-        out.tick = self.tick;
+        out.ticket = r.ticket;
+        out.tick = r.tick;
         out.chunk.clear();
         out.error = None;
-        let result = match &self.frame {
+        let frame = r.frame.take();
+        let result = match &frame {
             Some(f) => self.policy.run(&Observation {
                 frame: Frame::rgb(&f.rgb, f.width, f.height),
-                qpos: &self.qpos,
-                stage: &self.stage,
+                qpos: &r.qpos,
+                stage: &r.stage,
             }),
             None => Err(PolicyError::Observation {
                 field: "frame",
@@ -103,7 +89,6 @@ impl Job for Run {
             Err(e) => out.error = Some((e.to_string(), matches!(e, PolicyError::NonFinite { .. }))),
         }
         out.elapsed = started.elapsed();
-        self.frame = None;
     }
 
     fn publish(&mut self, outcome: &mut Outcome) {
@@ -131,16 +116,7 @@ impl Inference {
             stage: vec![0.0; c.num_stages],
             reset: false,
         };
-        let run = Run {
-            policy,
-            ticket: None,
-            tick: 0,
-            frame: None,
-            qpos: vec![0.0; c.state_dim],
-            stage: vec![0.0; c.num_stages],
-            reset: false,
-            out: Outcome::empty(chunk_len),
-        };
+        let run = Run { policy, out: Outcome::empty(chunk_len) };
         let worker = Worker::start("inference", run, request, Outcome::empty(chunk_len))?;
         Ok(Inference { worker, received: Outcome::empty(chunk_len) })
     }

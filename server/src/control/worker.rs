@@ -8,9 +8,11 @@
 //! until the job in progress has published, woken by the worker, not by polling. Dropping the
 //! worker stops the thread after the job in progress.
 //!
-//! A job's three steps keep the locks short: [`Job::take`] copies the request into the job's own
-//! buffers with the request slot locked, [`Job::run`] computes with no lock held, and
-//! [`Job::publish`] copies the result into the outcome slot with that slot locked.
+//! The locks stay short: with the request slot locked the worker swaps the pending request with a
+//! spare of its own (a second request made at start, so nothing is copied or allocated),
+//! [`Job::run`] computes on it with no lock held, and [`Job::publish`] copies the result into the
+//! outcome slot with that slot locked. After the swap the slot holds the spare's old contents,
+//! which the next [`Worker::submit`] overwrites.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, PoisonError};
@@ -21,17 +23,14 @@ use crate::sync::lock;
 
 /// What a [`Worker`] runs, one request at a time.
 pub(super) trait Job: Send + 'static {
-    /// The request slot's contents: filled in place by [`Worker::submit`].
-    type Request: Send + 'static;
+    /// The request slot's contents: filled in place by [`Worker::submit`] (every field a run
+    /// reads, since the slot holds an older request's contents).
+    type Request: Clone + Send + 'static;
     /// The outcome slot's contents: read in place by [`Worker::poll`].
     type Outcome: Send + 'static;
 
-    /// Copies what [`Job::run`] needs out of `request` (the request slot is locked: copy, do not
-    /// compute).
-    fn take(&mut self, request: &mut Self::Request);
-
-    /// Runs the job on what [`Job::take`] took; no lock is held.
-    fn run(&mut self);
+    /// Runs the job on `request`, the worker's own copy; no lock is held.
+    fn run(&mut self, request: &mut Self::Request);
 
     /// Copies the result into `outcome` (the outcome slot is locked).
     fn publish(&mut self, outcome: &mut Self::Outcome);
@@ -73,6 +72,7 @@ impl<J: Job> Worker<J> {
         request: J::Request,
         outcome: J::Outcome,
     ) -> std::io::Result<Worker<J>> {
+        let mut mine = request.clone();
         let shared = Arc::new(Shared {
             request: Mutex::new((false, request)),
             ready: Condvar::new(),
@@ -94,9 +94,9 @@ impl<J: Job> Worker<J> {
                             return;
                         }
                         r.0 = false;
-                        job.take(&mut r.1);
+                        std::mem::swap(&mut r.1, &mut mine);
                     }
-                    job.run();
+                    job.run(&mut mine);
                     {
                         let mut slot = lock(&shared.outcome);
                         job.publish(&mut slot.1);
@@ -176,7 +176,6 @@ mod tests {
 
     /// Doubles its input after a pause; counts its runs.
     struct Double {
-        input: u32,
         output: u32,
         pause: Duration,
     }
@@ -184,12 +183,9 @@ mod tests {
     impl Job for Double {
         type Request = u32;
         type Outcome = (u32, u32);
-        fn take(&mut self, request: &mut u32) {
-            self.input = *request;
-        }
-        fn run(&mut self) {
+        fn run(&mut self, request: &mut u32) {
             std::thread::sleep(self.pause);
-            self.output = self.input * 2;
+            self.output = *request * 2;
         }
         fn publish(&mut self, outcome: &mut (u32, u32)) {
             *outcome = (outcome.0 + 1, self.output);
@@ -197,7 +193,7 @@ mod tests {
     }
 
     fn worker(pause: Duration) -> Worker<Double> {
-        Worker::start("worker-test", Double { input: 0, output: 0, pause }, 0, (0, 0)).unwrap()
+        Worker::start("worker-test", Double { output: 0, pause }, 0, (0, 0)).unwrap()
     }
 
     #[test]
