@@ -179,6 +179,20 @@ impl Shared {
         }
     }
 
+    /// [`Robot::release`] (`now`: [`Robot::release_now`]) for the bridge thread's next iteration;
+    /// a pending engage is dropped.
+    fn ask_release(&self, now: bool) {
+        let mut c = lock(&self.control);
+        if now {
+            c.release_now = true;
+        } else {
+            c.release = true;
+        }
+        c.engage = None;
+        drop(c);
+        self.wake();
+    }
+
     /// [`Robot::stop`]: hold where the robot is now, even if the state is old (holding an old
     /// measured pose is still better than holding a target the policy produced), zero velocity,
     /// and ignore commands until the next engage.
@@ -434,19 +448,11 @@ impl Robot for ZenohRobot {
     }
 
     fn release(&self) {
-        let mut c = lock(&self.shared.control);
-        c.release = true;
-        c.engage = None;
-        drop(c);
-        self.shared.wake();
+        self.shared.ask_release(false);
     }
 
     fn release_now(&self) {
-        let mut c = lock(&self.shared.control);
-        c.release_now = true;
-        c.engage = None;
-        drop(c);
-        self.shared.wake();
+        self.shared.ask_release(true);
     }
 
     fn stop(&self) {
