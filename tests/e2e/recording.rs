@@ -209,6 +209,88 @@ fn a_simulator_run_is_recorded_to_mcap_and_reads_back_in_rust_python_and_the_rev
     assert_eq!(api(&c, "GET", "/api/runs/..%2F..%2Fetc", "").0, 400);
     assert_eq!(api(&c, "GET", "/api/runs/999", "").0, 404);
     assert_eq!(api(&c, "PATCH", &format!("/api/runs/{id}"), r#"{"outcome": "yes"}"#).0, 400);
+    annotate_and_import(&c, id, &path, &series);
+}
+
+/// The stage annotation API on a finished run (saved beside the recording, which is left
+/// byte for byte as it was), the arm torques in the series, and the same recording imported into
+/// another run store with `stageact runs import-mcap`.
+fn annotate_and_import(c: &Running, id: u64, path: &Path, series: &Value) {
+    // The annotator's cue: the arm joints' estimated torque, 14 of them, not all zero.
+    let tau = series["tau"].as_object().unwrap();
+    assert_eq!(tau.len(), 14, "arm joints only: {:?}", tau.keys().collect::<Vec<_>>());
+    assert!(tau.keys().all(|k| k.contains("shoulder") || k.contains("elbow") || k.contains("wrist")));
+    let moving =
+        tau.values().flat_map(|v| v.as_array().unwrap()).filter(|x| x.as_f64().is_some_and(|x| x.abs() > 1e-3));
+    assert!(moving.count() > 10, "the arms' torques are recorded");
+
+    let before = std::fs::read(path).unwrap();
+    let stages = format!("/api/runs/{id}/stages");
+    let (code, got) = api(c, "GET", &stages, "");
+    assert_eq!(code, 200, "{got}");
+    assert_eq!(got["annotation"], Value::Null);
+    assert_eq!(got["recorded"][0]["stage"], "S1", "{got}");
+    let body = r#"{"segments": [{"stage": "S1", "t": 0.0}, {"stage": "S2", "t": 1.0}, {"stage": "S4", "t": 2.5}]}"#;
+    let (code, saved) = api(c, "PUT", &stages, body);
+    assert_eq!(code, 200, "{saved}");
+    let segs = saved["annotation"]["segments"].as_array().unwrap();
+    assert_eq!(segs.len(), 3);
+    let ticks: Vec<u64> = segs.iter().map(|s| s["tick"].as_u64().unwrap()).collect();
+    assert!(ticks.windows(2).all(|w| w[0] < w[1]), "ticks in order: {ticks:?}");
+    // 1.5 s between the second and third: about 45 ticks at 30 Hz.
+    assert!((40..=50).contains(&(ticks[2] - ticks[1])), "{ticks:?}");
+    let file = c.runs().run_dir(id).join("stages.json");
+    let on_disk: Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
+    assert_eq!(on_disk, saved["annotation"], "the file holds what was answered");
+    assert_eq!(api(c, "GET", &stages, "").1["annotation"], saved["annotation"]);
+    assert_eq!(std::fs::read(path).unwrap(), before, "the recording is never rewritten");
+    let (code, err) = api(c, "PUT", &stages, r#"{"segments": [{"stage": "S1", "t": 0.0}, {"stage": "S1", "t": 1.0}]}"#);
+    assert_eq!(code, 400, "{err}");
+    assert!(err["error"].as_str().unwrap().contains("segments[1]: S1 again"), "{err}");
+    let (code, err) = api(c, "PUT", &stages, r#"{"segments": [{"stage": "S9", "t": 0.0}]}"#);
+    assert_eq!(code, 400, "{err}");
+    assert_eq!(api(c, "GET", &stages, "").1["annotation"], saved["annotation"], "a refused edit changes nothing");
+    assert_eq!(api(c, "GET", "/api/runs/999/stages", "").0, 404);
+    let (code, gone) = api(c, "DELETE", &stages, "");
+    assert_eq!((code, gone["removed"].clone()), (200, json!(true)), "{gone}");
+    assert!(!file.exists());
+
+    // The same file into another store, through the command line.
+    let other = stageact_tests::scratch_dir("import");
+    let argv = [
+        "stageact",
+        "runs",
+        "import-mcap",
+        path.to_str().unwrap(),
+        "--tag",
+        "lab-b",
+        "--data-dir",
+        other.to_str().unwrap(),
+    ];
+    stageact_server::cli::run(&clap::Parser::parse_from(argv)).unwrap();
+    let store = stageact_server::record::store::RunStore::open(&other).unwrap();
+    let s = store.summary(1).unwrap();
+    assert_eq!(s.tags, ["imported", "lab-b"]);
+    assert_eq!(std::fs::read(store.mcap_path(1)).unwrap(), before, "copied unchanged");
+    assert_eq!(s.model.action_names.len(), 32);
+    let ours = c.runs().summary(id).unwrap();
+    // The file's events (the summary of the original also has the ones that came after the file closed).
+    assert_eq!(s.events.len(), read::run_data(path).unwrap().events.len(), "the events read back from the file");
+    assert!(s.events.len() + 2 >= ours.events.len() && !s.events.is_empty());
+    assert!(
+        (s.duration_s.unwrap() - ours.duration_s.unwrap()).abs() < 0.5,
+        "{:?} vs {:?}",
+        s.duration_s,
+        ours.duration_s
+    );
+    assert!(s.metrics.as_ref().unwrap().stages[3].entered, "S4 is in the imported run's metrics");
+    // Something that is not a console recording is refused, naming what it lacks.
+    let junk = other.join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap").unwrap();
+    let e = store.import_mcap(&junk, &[]).unwrap_err().to_string();
+    assert!(e.contains("junk.mcap"), "{e}");
+    assert_eq!(store.ids().unwrap(), [1], "a refused file makes no run");
+    let _ = std::fs::remove_dir_all(&other);
 }
 
 #[test]

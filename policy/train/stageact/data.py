@@ -125,9 +125,10 @@ def choose_labels(run_stages: np.ndarray, oracle: np.ndarray, labels: str, where
     raise ValueError(f"labels: expected one of {LABELS}, found {labels!r}")
 
 
-def decode_run(run_dir: Path, height: int, width: int, labels: str = "run") -> Episode:
-    """Reads one run's MCAP and returns it at model size (no cache); ``labels``: see
-    :func:`choose_labels`."""
+def run_ticks(run_dir: Path) -> tuple[dict, Path, list[dict], dict[int, bytes]]:
+    """One run's acting ticks and camera frames as recorded: the summary, the MCAP's path, every
+    ``/policy/action`` message that carries an action (JSON, in order; checked against the
+    contract's names) and the JPEG bytes of each ``/camera/head`` frame by sequence."""
     from mcap.reader import make_reader
 
     summary = read_summary(run_dir)
@@ -158,12 +159,8 @@ def decode_run(run_dir: Path, height: int, width: int, labels: str = "run") -> E
                 f"{mcap_path}: {ACTION_TOPIC} field `{key}`: expected the contract's {len(expected)} names "
                 f"({expected[0]} …), found {first.get(key)!r:.120}"
             )
-    qpos, actions, stages, oracle, images = [], [], [], [], []
-    last: np.ndarray | None = None
-    cache: dict[int, np.ndarray] = {}
     for t in ticks:
-        fid = t.get("frame_id")
-        if fid is None:
+        if t.get("frame_id") is None:
             raise DataError(
                 f"{mcap_path}: {ACTION_TOPIC} tick {t.get('tick')}: no `frame_id` (recorded before frame ids were "
                 "kept; re-record it with this version)"
@@ -173,12 +170,29 @@ def decode_run(run_dir: Path, height: int, width: int, labels: str = "run") -> E
                 f"{mcap_path}: {ACTION_TOPIC} tick {t.get('tick')}: expected {len(ACTION_NAMES)} actions, "
                 f"found {len(t['action'])} (a tick without an action?)"
             )
-        seq = fid & 0xFFFFFFFF
+        if (t["frame_id"] & 0xFFFFFFFF) not in frames:
+            raise DataError(
+                f"{mcap_path}: tick {t.get('tick')} saw frame {t['frame_id']}, which {CAMERA_TOPIC} does not hold"
+            )
+    return summary, mcap_path, ticks, frames
+
+
+def frame_of(tick: dict, frames: dict[int, bytes]) -> bytes:
+    """The JPEG a tick saw (see :func:`run_ticks`)."""
+    return frames[tick["frame_id"] & 0xFFFFFFFF]
+
+
+def decode_run(run_dir: Path, height: int, width: int, labels: str = "run") -> Episode:
+    """Reads one run's MCAP and returns it at model size (no cache); ``labels``: see
+    :func:`choose_labels`."""
+    summary, mcap_path, ticks, frames = run_ticks(run_dir)
+    qpos, actions, stages, oracle, images = [], [], [], [], []
+    last: np.ndarray | None = None
+    cache: dict[int, np.ndarray] = {}
+    for t in ticks:
+        seq = t["frame_id"] & 0xFFFFFFFF
         if seq not in cache:
-            jpeg = frames.get(seq)
-            if jpeg is None:
-                raise DataError(f"{mcap_path}: tick {t.get('tick')} saw frame {fid}, which {CAMERA_TOPIC} does not hold")
-            img = Image.open(io.BytesIO(jpeg)).convert("RGB")
+            img = Image.open(io.BytesIO(frames[seq])).convert("RGB")
             if img.size != (width, height):
                 img = img.resize((width, height), Image.Resampling.BILINEAR)
             cache = {seq: np.asarray(img, dtype=np.uint8)}

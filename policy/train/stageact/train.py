@@ -48,7 +48,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="python -m stageact.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--data", type=Path, action="append", required=True, help="a data directory (DIR/runs/<id>); repeatable")
+    p.add_argument("--data", type=Path, action="append", default=[], help="a data directory (DIR/runs/<id>); repeatable")
+    p.add_argument("--lerobot", type=Path, action="append", default=[],
+                   help="a LeRobot dataset's root, read through LeRobot's LeRobotDataset (pip install -r "
+                        "requirements-lerobot.txt); repeatable, with or without --data")
+    p.add_argument("--lerobot-map", type=Path, default=None,
+                   help="how the LeRobot datasets' features map onto the contract (JSON; see "
+                        "mappings/unitree_g1_dex3.json); default: the contract's own names")
     p.add_argument("--out", type=Path, required=True, help="where checkpoint.pt and train.json go (resumed if present)")
     p.add_argument("--kind", choices=KINDS, default="stageact", help="which model (default stageact)")
     p.add_argument("--history", type=int, default=5, help="observations seen by act-history (default 5)")
@@ -330,9 +336,20 @@ def main(argv: list[str] | None = None) -> int:
         d_model=args.d_model,
         keypoint_token=not args.no_keypoint_token,
     )
-    cache = args.cache or (args.data[0].resolve().parent / "cache")
+    if not args.data and not args.lerobot:
+        print("error: no training data: give --data DIR and/or --lerobot DIR", file=sys.stderr)
+        return 2
+    cache = args.cache or ((args.data or args.lerobot)[0].resolve().parent / "cache")
     t0 = time.time()
-    episodes = load_episodes(args.data, cfg.height, cfg.width, cache, args.include_failed, parse_seeds(args.train_seeds))
+    episodes = []
+    if args.data:
+        episodes += load_episodes(args.data, cfg.height, cfg.width, cache, args.include_failed, parse_seeds(args.train_seeds))
+    if args.lerobot:
+        from .lerobot_io import Mapping, load_lerobot
+
+        mapping = Mapping.load(args.lerobot_map) if args.lerobot_map else Mapping()
+        for root in args.lerobot:
+            episodes += load_lerobot(root, cfg.height, cfg.width, mapping, cache, log=lambda m: print(m, file=sys.stderr))
     frames = sum(len(e) for e in episodes)
     doors: dict[str, int] = {}
     for e in episodes:
@@ -379,6 +396,7 @@ def main(argv: list[str] | None = None) -> int:
                      for k, v in vars(args).items()},
             "data": {
                 "dirs": [str(d) for d in args.data],
+                "lerobot": [str(d) for d in args.lerobot],
                 "runs": [e.run for e in episodes],
                 "seeds": sorted(e.seed for e in episodes if e.seed is not None),
                 "doors": doors,

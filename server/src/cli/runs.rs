@@ -1,6 +1,12 @@
 //! `stageact runs`: the recorded runs from the command line — list with filters, show one, print
-//! the paper's Tables I/II as Markdown, build a reference trajectory from demonstration runs.
+//! the paper's Tables I/II as Markdown, build a reference trajectory from demonstration runs,
+//! export runs as a LeRobot dataset, and import a recording made elsewhere.
 //! The commands, and what a run holds, are documented in [`crate::record`].
+//!
+//! `export --format lerobot` writes through LeRobot's own dataset API, so it runs the training
+//! pipeline's Python (`policy/train/stageact/lerobot_io.py`) in an environment with the pinned
+//! `lerobot` (`policy/train/requirements-lerobot.txt`): `$STAGEACT_LEROBOT_PYTHON`, else
+//! `target/lerobotenv/bin/python` in the source tree. Nothing else in the console needs Python.
 
 use std::path::PathBuf;
 
@@ -103,6 +109,53 @@ pub enum RunsCommand {
         #[command(flatten)]
         sel: Selection,
     },
+    /// Write the selected runs as one LeRobot dataset (an episode per run, 30 fps): the camera,
+    /// the 29-value state and 32-value action with the contract's names, the stage as a one-hot
+    /// `observation.stage` and as `stage_index` (the operator's annotation where a run has one),
+    /// success on the last frame and each run's outcome in `meta/stageact_runs.jsonl`. Runs still
+    /// recording are skipped.
+    Export {
+        /// The dataset format (lerobot).
+        #[arg(long, value_parser = ["lerobot"])]
+        format: String,
+        /// The dataset's root directory (must not exist).
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+        /// Comma-separated run ids (default: every run the filters pass).
+        #[arg(long)]
+        runs: Option<String>,
+        /// The dataset's repo id.
+        #[arg(long, default_value = "stageact/door")]
+        repo_id: String,
+        /// The task text of every frame.
+        #[arg(long, default_value = "open the door")]
+        task: String,
+        /// PNG images instead of one video per camera.
+        #[arg(long)]
+        images: bool,
+        /// Each frame's stage: the run's annotation where it has one, else as recorded (auto);
+        /// recorded; or annotated (a run without an annotation is an error).
+        #[arg(long, default_value = "auto", value_parser = ["auto", "recorded", "annotated"])]
+        stages: String,
+        /// Which runs.
+        #[command(flatten)]
+        sel: Selection,
+    },
+    /// Bring recordings made elsewhere into the run store as new runs, so the run viewer shows
+    /// them and they can be annotated and exported. A file needs the console's channels (at
+    /// least `/policy/action` with actions and `/camera/head`; see the recording's topics in the
+    /// README) and a footer; it is copied unchanged.
+    ImportMcap {
+        /// The MCAP files.
+        #[arg(required = true, value_name = "FILE")]
+        files: Vec<PathBuf>,
+        /// Tags for the new runs (besides `imported`); repeatable.
+        #[arg(long)]
+        tag: Vec<String>,
+        /// The data directory (default: $STAGEACT_DATA_DIR, else ./stageact-data).
+        #[arg(long, value_name = "DIR")]
+        data_dir: Option<PathBuf>,
+    },
     /// Benchmark the recorder: the control thread's cost per tick (building and queueing a
     /// record) with camera frames arriving at 30 fps, and sustained write throughput with ticks
     /// and frames as fast as they can be queued. Writes into a temporary directory.
@@ -181,6 +234,55 @@ pub fn run(cmd: &RunsCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        RunsCommand::Export { format: _, out, runs, repo_id, task, images, stages, sel } => {
+            let store = sel.store()?;
+            let selected = select(&store, runs.as_deref(), &sel.filter()).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let (ready, busy): (Vec<_>, Vec<_>) =
+                selected.into_iter().partition(|s| s.status != crate::record::store::RecordingStatus::Recording);
+            for s in &busy {
+                eprintln!("skipped run {}: still being recorded", s.id);
+            }
+            anyhow::ensure!(!ready.is_empty(), "no runs selected");
+            anyhow::ensure!(!out.exists(), "{}: exists (the export writes a new dataset)", out.display());
+            let mut ids: Vec<u64> = ready.iter().map(|s| s.id).collect();
+            ids.sort_unstable();
+            let (python, train_dir) = lerobot_python()?;
+            let mut cmd = std::process::Command::new(&python);
+            cmd.current_dir(&train_dir)
+                .args(["-m", "stageact.lerobot_io", "export", "--out"])
+                .arg(std::path::absolute(out)?);
+            for id in &ids {
+                cmd.arg("--run").arg(std::path::absolute(store.run_dir(*id))?);
+            }
+            cmd.args(["--repo-id", repo_id, "--task", task, "--stages", stages]);
+            if *images {
+                cmd.arg("--images");
+            }
+            eprintln!("exporting {} runs to {} with {}", ids.len(), out.display(), python.display());
+            let status = cmd.status().with_context(|| format!("running {}", python.display()))?;
+            anyhow::ensure!(
+                status.success(),
+                "the LeRobot export failed ({status}); nothing was kept at {}",
+                out.display()
+            );
+            Ok(())
+        }
+        RunsCommand::ImportMcap { files, tag, data_dir } => {
+            let dir = super::serve::data_dir(data_dir.as_deref());
+            let store = RunStore::open(&dir).with_context(|| format!("opening {}", dir.display()))?;
+            for f in files {
+                let s = store.import_mcap(f, tag)?;
+                println!(
+                    "run {}: {} ({:.1} s, {} ticks with actions, {} frames)",
+                    s.id,
+                    f.display(),
+                    s.duration_s.unwrap_or(0.0),
+                    s.recording.messages.get(crate::record::schema::topic::ACTION).copied().unwrap_or(0),
+                    s.recording.messages.get(crate::record::schema::topic::CAMERA).copied().unwrap_or(0),
+                );
+            }
+            Ok(())
+        }
         RunsCommand::Reference { runs, samples, out, sel } => {
             let store = sel.store()?;
             let mut datas = Vec::new();
@@ -203,6 +305,32 @@ pub fn run(cmd: &RunsCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// The Python with LeRobot for the export, and the training pipeline's directory it runs in.
+fn lerobot_python() -> anyhow::Result<(PathBuf, PathBuf)> {
+    let root = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/.."));
+    let train = std::env::var_os("STAGEACT_TRAIN_DIR").map_or_else(|| root.join("policy/train"), PathBuf::from);
+    anyhow::ensure!(
+        train.join("stageact/lerobot_io.py").is_file(),
+        "{}: no stageact/lerobot_io.py (set STAGEACT_TRAIN_DIR to the source tree's policy/train)",
+        train.display()
+    );
+    let python = match std::env::var_os("STAGEACT_LEROBOT_PYTHON") {
+        Some(p) => PathBuf::from(p),
+        None => {
+            let venv = root.join("target/lerobotenv/bin/python");
+            anyhow::ensure!(
+                venv.is_file(),
+                "the LeRobot export needs Python with lerobot: python3 -m venv target/lerobotenv && \
+                 target/lerobotenv/bin/pip install -r policy/train/requirements-lerobot.txt (in {}), or set \
+                 STAGEACT_LEROBOT_PYTHON",
+                root.display()
+            );
+            venv
+        }
+    };
+    Ok((python, train))
 }
 
 /// A textured 640×480 JPEG (noise compresses badly: a worst case for the writer).

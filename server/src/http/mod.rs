@@ -209,6 +209,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/api/runs", get(runs::list))
         .route("/api/runs/{id}", get(runs::show).merge(patch(runs::edit)))
         .route("/api/runs/{id}/series", get(runs::series))
+        .route("/api/runs/{id}/stages", get(runs::stages).put(runs::annotate).delete(runs::unannotate))
         .route("/api/runs/{id}/frame", get(runs::frame))
         .route("/api/runs/{id}/mcap", get(runs::mcap))
         .route("/api/tables", get(runs::tables_route))

@@ -14,6 +14,9 @@
 //! | `GET /api/runs/{id}/series?width=N` | columnar series (t, tick, stage, state, lateness, inference, velocity, q per joint, model state and action per name, the stage estimate per stage and the suggestion), every k-th tick so at most N remain; events and frame times |
 //! | `GET /api/runs/{id}/frame?t=S` | the camera JPEG nearest S seconds into the run (`x-frame-time` says which) |
 //! | `GET /api/runs/{id}/mcap` | the recording, streamed as a download (with `Content-Disposition`) |
+//! | `GET /api/runs/{id}/stages` | `{"annotation": {...} \| null, "recorded": [{"stage", "t"}]}`: the operator's stage annotation ([`crate::record::annotation`]) and the stages as recorded |
+//! | `PUT /api/runs/{id}/stages` | `{"segments": [{"stage": "S1", "t": 0.0}, …]}`: saves the annotation beside the recording (the MCAP is never rewritten; 400 naming the bad segment, 409 while recording) |
+//! | `DELETE /api/runs/{id}/stages` | removes it (`{"ok": true, "removed": bool}`) |
 //! | `PATCH /api/runs/{id}` | `{"outcome": {"success", "failed_stage", "note"}, "notes", "tags"}`; a new outcome is also added as an event and the metrics follow it (409 while the run is still recording) |
 //! | `GET /api/tables?runs=1,2,3&group=model` | Tables I/II as JSON and Markdown (default: every run the list filters pass) |
 //!
@@ -33,6 +36,7 @@ use serde::Deserialize;
 use serde_json::json;
 
 use super::AppState;
+use crate::record::annotation;
 use crate::record::metrics::{self, RunMetrics, TableRow};
 use crate::record::read;
 use crate::record::store::{self, RecordingStatus, RunEdit, RunFilter, RunStore, RunSummary, StoreError};
@@ -159,6 +163,11 @@ pub async fn series(
     .await
 }
 
+/// Whether a body joint is an arm's (shoulder, elbow, wrist).
+fn is_arm(name: &str) -> bool {
+    ["shoulder", "elbow", "wrist"].iter().any(|k| name.contains(k))
+}
+
 /// The series as JSON columns, decimated to at most `width` rows.
 pub fn series_json(d: &read::RunData, width: usize) -> serde_json::Value {
     let n = d.ticks.len();
@@ -188,6 +197,8 @@ pub fn series_json(d: &read::RunData, width: usize) -> serde_json::Value {
             "yaw_rate": col(&|r| json!(r.velocity[2])),
         },
         "q": per(&d.joint_names, &|r| &r.q),
+        // The arm joints' estimated torque: the annotator's cue for contact (the paper's torque spikes).
+        "tau": per(&d.joint_names, &|r| &r.tau).into_iter().filter(|(name, _)| is_arm(name)).collect::<serde_json::Map<_, _>>(),
         "model_state": per(&d.state_names, &|r| &r.model_state),
         "action": per(&d.action_names, &|r| &r.action),
         // The stage estimator's probabilities per stage (null on ticks without an estimate), and
@@ -303,6 +314,78 @@ pub async fn edit(
             )));
         }
         Ok(Json(store.edit(id, edit, &by)?))
+    })
+    .await
+}
+
+/// The stages as recorded: the first of each run of equal stages in the ticks, as segments.
+fn recorded_segments(d: &read::RunData) -> Vec<serde_json::Value> {
+    let mut out = Vec::new();
+    let mut last = None;
+    for r in &d.ticks {
+        if r.stage.is_some() && r.stage != last {
+            out.push(json!({"stage": r.stage, "t": if out.is_empty() { 0.0 } else { r.t }, "tick": r.tick}));
+            last = r.stage;
+        }
+    }
+    out
+}
+
+/// `GET /api/runs/{id}/stages`: the annotation (null when the run has none) and the recorded stages.
+pub async fn stages(State(state): State<Arc<AppState>>, Path(id): Path<String>) -> Result<Json<serde_json::Value>> {
+    let store = store_of(&state);
+    blocking(move || {
+        let id = store::parse_id(&id)?;
+        let d = store.data(id)?;
+        let a = annotation::read(&store.run_dir(id))?;
+        Ok(Json(json!({"annotation": a, "recorded": recorded_segments(&d)})))
+    })
+    .await
+}
+
+/// The body of `PUT /api/runs/{id}/stages`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AnnotationBody {
+    segments: Vec<annotation::Segment>,
+}
+
+/// `PUT /api/runs/{id}/stages` with `{"segments": [{"stage", "t"}, …]}`: checked against the run
+/// and saved beside it.
+pub async fn annotate(
+    State(state): State<Arc<AppState>>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    body: bytes::Bytes,
+) -> Result<Json<serde_json::Value>> {
+    let b: AnnotationBody = serde_json::from_slice(&body).map_err(|e| {
+        ReviewError::Bad(format!("body: expected {{\"segments\": [{{\"stage\": \"S1\", \"t\": 0.0}}, …]}}: {e}"))
+    })?;
+    let by = super::client_name(&headers);
+    let store = store_of(&state);
+    blocking(move || {
+        let id = store::parse_id(&id)?;
+        if store.summary(id)?.status == RecordingStatus::Recording {
+            return Err(ReviewError::Conflict(format!(
+                "run {id} is still being recorded; annotate it once it has finished"
+            )));
+        }
+        let d = store.data(id)?;
+        let a = annotation::annotate(&d, b.segments, &by).map_err(|m| ReviewError::Bad(format!("run {id}: {m}")))?;
+        annotation::write(&store.run_dir(id), &a)?;
+        Ok(Json(json!({"ok": true, "annotation": a})))
+    })
+    .await
+}
+
+/// `DELETE /api/runs/{id}/stages`.
+pub async fn unannotate(State(state): State<Arc<AppState>>, Path(id): Path<String>) -> Result<Json<serde_json::Value>> {
+    let store = store_of(&state);
+    blocking(move || {
+        let id = store::parse_id(&id)?;
+        store.summary(id)?;
+        let removed = annotation::remove(&store.run_dir(id))?;
+        Ok(Json(json!({"ok": true, "removed": removed})))
     })
     .await
 }

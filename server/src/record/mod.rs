@@ -6,6 +6,7 @@
 //! | [`recorder`] | the `recorder` thread: the loop's bounded queue in, one MCAP + summary per run out, flushes, write faults |
 //! | [`schema`] | the recording's topics and schemas (Foxglove `CompressedImage` in protobuf, JSON Schema for the rest) |
 //! | [`store`] | the run directory: summaries (atomic), listing and filters, ids, edits, crash recovery at start |
+//! | [`annotation`] | an operator's stage segmentation of a recorded run, kept beside it in `stages.json` (the MCAP untouched) |
 //! | [`read`] | reading a recording back: through its index, or in recovery mode when it has no footer |
 //! | [`estimation`] | a stage estimate scored against the simulator's oracle: accuracy, confusion, transition delay, overrides needed |
 //! | [`metrics`] | per-run metrics (outcome, time, per-stage results, E_upper/E_root, timing percentiles) and the paper's Tables I/II |
@@ -98,6 +99,7 @@
 //!
 //! All take `--data-dir`.
 
+pub mod annotation;
 pub mod estimation;
 pub mod metrics;
 pub mod read;

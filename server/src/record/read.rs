@@ -30,6 +30,8 @@ pub struct TickRow {
     pub stage: Option<Stage>,
     /// Measured body joints.
     pub q: Vec<f32>,
+    /// Estimated joint torques (`tau_est`, N·m), in `q`'s order.
+    pub tau: Vec<f32>,
     /// The model state the policy saw.
     pub model_state: Vec<f32>,
     /// The action.
@@ -125,6 +127,8 @@ struct Stamp {
 struct Joints {
     name: Vec<String>,
     position: Vec<f32>,
+    #[serde(default)]
+    effort: Vec<f32>,
 }
 #[derive(Deserialize)]
 struct Action {
@@ -351,6 +355,7 @@ pub fn run_data(path: &Path) -> Result<RunData, String> {
                     d.joint_names = j.name;
                 }
                 row.q = j.position;
+                row.tau = j.effort;
             }
             topic::ACTION => {
                 let a: Action = serde_json::from_slice(data).map_err(bad)?;

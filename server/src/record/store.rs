@@ -57,6 +57,14 @@ pub enum StoreError {
         /// The parser's message.
         message: String,
     },
+    /// A stage annotation that does not parse.
+    #[error("stage annotation {path}: {message}")]
+    BadAnnotation {
+        /// The file.
+        path: PathBuf,
+        /// What was wrong.
+        message: String,
+    },
     /// The MCAP could not be read.
     #[error("recording {path}: {message}")]
     BadRecording {
@@ -436,6 +444,91 @@ impl RunStore {
         }
         let path = self.mcap_path(id);
         read::run_data(&path).map_err(|message| StoreError::BadRecording { path, message })
+    }
+
+    /// Brings a recording made elsewhere into the store as a new run, so it can be reviewed,
+    /// annotated and exported: the file is checked (readable, with the acting ticks of
+    /// `/policy/action` and the camera frames of `/camera/head` that review and export need),
+    /// copied unchanged as the run's `run.mcap`, and given a summary read from it (start, length,
+    /// events, stages, the model's names, metrics; `robot` names the file, `tags` get `imported`).
+    pub fn import_mcap(&self, file: &Path, tags: &[String]) -> Result<RunSummary, StoreError> {
+        let bad = |message: String| StoreError::BadRecording { path: file.to_owned(), message };
+        let data = read::run_data(file).map_err(bad)?;
+        for topic in [super::schema::topic::ACTION, super::schema::topic::CAMERA] {
+            if data.messages.get(topic).copied().unwrap_or(0) == 0 {
+                return Err(bad(format!(
+                    "no {topic} messages (found: {}); an imported recording needs the console's channels, see `stageact runs import-mcap --help`",
+                    data.messages.keys().cloned().collect::<Vec<_>>().join(", ")
+                )));
+            }
+        }
+        if data.ticks.iter().all(|r| r.action.is_empty()) {
+            return Err(bad(format!("{} carries no action on any tick", super::schema::topic::ACTION)));
+        }
+        if data.recovery_mode {
+            return Err(bad(format!(
+                "no footer (cut off, or still being written){}; finish or recover it first",
+                data.stopped_by.as_ref().map_or(String::new(), |e| format!(", reading stopped at: {e}"))
+            )));
+        }
+        let _guard = crate::sync::lock(&self.edits);
+        // A new directory of its own: `create_dir` fails on one a live server just made.
+        let mut id = self.next_id()?;
+        let dir = loop {
+            let dir = self.run_dir(id);
+            match fs::create_dir(&dir) {
+                Ok(()) => break dir,
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => id += 1,
+                Err(source) => return Err(StoreError::Io { what: "creating", path: dir, source }),
+            }
+        };
+        let dest = dir.join(MCAP_FILE);
+        let tmp = dir.join(format!("{MCAP_FILE}.importing"));
+        fs::copy(file, &tmp).map_err(io("copying the recording into the store", file))?;
+        fs::rename(&tmp, &dest).map_err(io("renaming into place", &dest))?;
+        let started_unix = data.start_ns as f64 / 1e9;
+        let duration = data.ticks.last().map(|t| t.t);
+        let mut tags_out = vec!["imported".to_owned()];
+        tags_out.extend(tags.iter().filter(|t| t.as_str() != "imported").cloned());
+        let mut s = RunSummary {
+            id,
+            format: SUMMARY_FORMAT,
+            status: RecordingStatus::Complete,
+            started_at: rfc3339(started_unix),
+            started_unix,
+            ended_at: duration.map(|d| rfc3339(started_unix + d)),
+            duration_s: duration,
+            model: ModelInfo {
+                path: file.display().to_string(),
+                sha256: String::new(),
+                name: "imported".to_owned(),
+                control_hz: 30.0,
+                chunk_size: 0,
+                stage_names: Stage::ALL.iter().map(|s| s.name().to_owned()).collect(),
+                state_names: data.state_names.clone(),
+                action_names: data.action_names.clone(),
+            },
+            robot: format!("imported from {}", file.display()),
+            stage_source: StageSourceKind::Operator,
+            sequence: None,
+            episode_seed: None,
+            end: None,
+            outcome: None,
+            truth: None,
+            events: data.events.clone(),
+            metrics: None,
+            tags: tags_out,
+            notes: String::new(),
+            recording: RecordingInfo {
+                file: MCAP_FILE.to_owned(),
+                bytes: fs::metadata(&dest).map_or(0, |m| m.len()),
+                messages: data.messages.clone(),
+                ..RecordingInfo::default()
+            },
+        };
+        s.metrics = Some(super::metrics::run_metrics(&data.metrics_input(None, None)));
+        self.save(&s)?;
+        Ok(s)
     }
 
     fn recover(&self, mut s: RunSummary) -> Result<String, StoreError> {
