@@ -305,6 +305,63 @@ test("live supervision, prompting, lease, abort, then review", { timeout: 240000
   await page.waitForTimeout(300);
   await page.screenshot({ path: join(artifacts, "run-viewer.png"), fullPage: true });
 
+  // Stage annotation: the band starts as the recorded stages; key 2 at 1.0 s starts S2 there,
+  // the new edge is dragged to about 1.5 s, Save keeps it beside the run, a reload shows it.
+  const segments = () => page.$eval("#annotation", (c) => c.dataset.segments);
+  assert.match(await segments(), /^S1@0\.000 .*S4@/, "the recorded stages, S4 as prompted");
+  assert.match(await page.textContent("#annotation-status"), /not annotated/);
+  assert.ok(await page.$$eval(".plot .u-title", (ts) => ts.some((t) => /Arm torque/.test(t.textContent))), "the torque plot");
+  await page.$eval("#scrub", (s) => {
+    s.value = "1.0";
+    s.dispatchEvent(new Event("input"));
+  });
+  await page.keyboard.press("2");
+  assert.match(await segments(), /^S1@0\.000 S2@1\.000 /);
+  assert.match(await page.textContent("#annotation-status"), /unsaved/);
+  const duration = await page.$eval("#scrub", (s) => Number(s.max));
+  const box = await page.$eval("#annotation", (c) => {
+    const r = c.getBoundingClientRect();
+    return { x: r.left, y: r.top, w: r.width, h: r.height };
+  });
+  const xAt = (t) => box.x + (t / duration) * box.w;
+  // Halfway to the next edge (a drag stops one tick short of it).
+  const next = Number((await segments()).match(/S2@1\.000 S\d@([0-9.]+)/)?.[1] ?? duration);
+  const target = 1.0 + Math.min(0.5, (next - 1.0) / 2);
+  await page.mouse.move(xAt(1.0), box.y + 15);
+  await page.mouse.down();
+  await page.mouse.move(xAt((1.0 + target) / 2), box.y + 15, { steps: 3 });
+  await page.mouse.move(xAt(target), box.y + 15, { steps: 3 });
+  await page.mouse.up();
+  let dragged = Number((await segments()).match(/S2@([0-9.]+)/)[1]);
+  assert.ok(Math.abs(dragged - target) < 0.05, `the edge dragged to ${target.toFixed(3)} s (next edge ${next}), found ${dragged}`);
+  // Past the next edge it stops a tick short of it.
+  await page.mouse.move(xAt(dragged), box.y + 15);
+  await page.mouse.down();
+  await page.mouse.move(xAt(next + 1), box.y + 15, { steps: 4 });
+  await page.mouse.up();
+  const stopped = Number((await segments()).match(/S2@([0-9.]+)/)[1]);
+  assert.ok(next === duration || Math.abs(stopped - (next - 1 / 30)) < 1e-3, `stopped at ${stopped}, next edge ${next}`);
+  await page.mouse.move(xAt(stopped), box.y + 15);
+  await page.mouse.down();
+  await page.mouse.move(xAt(dragged), box.y + 15, { steps: 4 });
+  await page.mouse.up();
+  assert.ok(Math.abs(Number((await segments()).match(/S2@([0-9.]+)/)[1]) - dragged) < 0.05);
+  dragged = Number((await segments()).match(/S2@([0-9.]+)/)[1]);
+  await page.click("#annotation-save");
+  await page
+    .waitForFunction(() => /saved .* by alice/.test(document.querySelector("#annotation-status")?.textContent ?? ""), null, { timeout: 5000 })
+    .catch(async (e) => assert.fail(`saving the annotation: ${await page.textContent("#annotation-status")} (${e.message})`));
+  const saved = await (await fetch(`${base}/api/runs/1/stages`, { headers: { authorization: `Bearer ${TOKEN}` } })).json();
+  assert.equal(saved.annotation.by, "alice");
+  assert.deepEqual(saved.annotation.segments.slice(0, 2).map((s) => s.stage), ["S1", "S2"]);
+  assert.ok(Math.abs(saved.annotation.segments[1].t - dragged) < 1e-3, JSON.stringify(saved.annotation));
+  assert.ok(saved.annotation.segments[1].tick > saved.annotation.segments[0].tick);
+  await page.reload();
+  await page.waitForSelector("#annotation");
+  assert.match(await segments(), new RegExp(`^S1@0\\.000 S2@${dragged.toFixed(3).replace(".", "\\.")} `), "the saved annotation after a reload");
+  assert.match(await page.textContent("#annotation-status"), /saved .* by alice/);
+  await page.screenshot({ path: join(artifacts, "run-viewer-annotated.png"), fullPage: true });
+
   // Evaluation tables for the run.
   await page.goto(`${base}/?token=${TOKEN}&name=alice#/eval`);
   await page.waitForSelector("#table-two tr td", { timeout: 10000 });
@@ -343,10 +400,10 @@ function layoutProblems(page) {
       if (Math.abs(w - cw) > 0.1 * cw) out.push(`a plot ${w.toFixed(0)} px wide in its ${cw.toFixed(0)} px panel`);
     }
     // A canvas drawn at one height and shown at another is squashed (the estimate band once was).
-    for (const c of document.querySelectorAll("canvas#timeline")) {
+    for (const c of document.querySelectorAll("canvas#timeline, canvas#annotation")) {
       if (c.offsetParent === null) continue;
       const shown = c.getBoundingClientRect().height;
-      if (Math.abs(shown - c.height) > 1) out.push(`the timeline is drawn ${c.height} px tall and shown ${shown.toFixed(0)} px`);
+      if (Math.abs(shown - c.height) > 1) out.push(`the ${c.id} band is drawn ${c.height} px tall and shown ${shown.toFixed(0)} px`);
     }
     for (const tr of document.querySelectorAll("table.runs tr.run")) {
       const lines = new Set([...tr.querySelectorAll("td")].map((td) => Math.round(td.getBoundingClientRect().top)));

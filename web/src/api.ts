@@ -1,7 +1,12 @@
-// REST helpers for the review pages (the page's HttpOnly cookie carries the token).
+// REST helpers for the review pages (the page's HttpOnly cookie carries the token; the
+// operator's name goes as x-client-name, so an edit says who made it).
 
 function headers(): Record<string, string> {
-  return { "content-type": "application/json" };
+  const h: Record<string, string> = { "content-type": "application/json" };
+  const name = localStorage.getItem("stageact.name") ?? "";
+  // A header value must be printable ASCII; another name is left out (the server says "rest").
+  if (/^[\x20-\x7e]{1,64}$/.test(name)) h["x-client-name"] = name;
+  return h;
 }
 
 export async function getJson<T>(path: string): Promise<T> {
@@ -16,6 +21,26 @@ export async function patchJson<T>(path: string, value: unknown): Promise<T> {
   const body = (await r.json()) as unknown;
   if (!r.ok) throw new Error(`${path}: ${(body as { error?: string }).error ?? r.status}`);
   return body as T;
+}
+
+export async function putJson<T>(path: string, value: unknown): Promise<T> {
+  const r = await fetch(path, { method: "PUT", headers: headers(), body: JSON.stringify(value) });
+  const body = (await r.json()) as unknown;
+  if (!r.ok) throw new Error(`${path}: ${(body as { error?: string }).error ?? r.status}`);
+  return body as T;
+}
+
+export async function deleteJson<T>(path: string): Promise<T> {
+  const r = await fetch(path, { method: "DELETE", headers: headers() });
+  const body = (await r.json()) as unknown;
+  if (!r.ok) throw new Error(`${path}: ${(body as { error?: string }).error ?? r.status}`);
+  return body as T;
+}
+
+/** `GET /api/runs/{id}/stages`: the operator's annotation (null if none) and the recorded stages. */
+export interface StagesAnswer {
+  annotation: { format: number; saved_at: string; by: string; segments: { stage: string; t: number; tick: number }[] } | null;
+  recorded: { stage: string; t: number; tick: number }[];
 }
 
 export interface StageResult {
@@ -73,6 +98,8 @@ export interface Series {
   inference_ms: number[];
   velocity: { vx: number[]; vy: number[]; yaw_rate: number[] };
   q: Record<string, (number | null)[]>;
+  /** The arm joints' estimated torque (N·m), per joint. */
+  tau?: Record<string, (number | null)[]>;
   model_state: Record<string, (number | null)[]>;
   action: Record<string, (number | null)[]>;
   events: { kind: string; t: number; stage: string | null; source: string; detail: string }[];

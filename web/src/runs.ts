@@ -1,10 +1,14 @@
 // The runs page: the list with filters (model, outcome, date, tag), and the run viewer — a
 // timeline with stage bands and events, a scrubber that keeps the camera frame and the plot
-// cursors on the same time, the metrics, outcome/notes/tags editing, and the MCAP download.
+// cursors on the same time, the metrics, outcome/notes/tags editing, the MCAP download, and
+// stage annotation: an editable stage band under the timeline (keys 1–5 start a stage at the
+// scrubber's time, band edges drag), the arm torques and their spikes as the cue, saved beside
+// the recording with PUT /api/runs/{id}/stages.
 // Deep links: #/runs/<id>?t=<seconds>.
 
 import uPlot from "uplot";
-import { RunSummary, Series, getJson, hasEstimates, patchJson } from "./api";
+import { RunSummary, Series, StagesAnswer, deleteJson, getJson, hasEstimates, patchJson, putJson } from "./api";
+import { Segment, boundaryNear, fromRecorded, moveBoundary, normalise, setStageAt, sumAbs, torqueSpikes } from "./annotate";
 import { STAGES } from "./protocol";
 import { fillWidth, yRange } from "./plot";
 import { el, fmt } from "./dom";
@@ -27,12 +31,16 @@ export class RunsPage {
   private plots: uPlot[] = [];
   private frameBusy = false;
   private frameWanted: number | null = null;
+  /** Listeners of the run shown (keys), removed when another page is shown. */
+  private listeners: AbortController | null = null;
 
   constructor(private readonly root: HTMLElement) {}
 
   async show(id: number | null, query: URLSearchParams): Promise<void> {
     for (const p of this.plots) p.destroy();
     this.plots = [];
+    this.listeners?.abort();
+    this.listeners = null;
     this.root.innerHTML = "";
     try {
       if (id === null || Number.isNaN(id)) await this.list();
@@ -103,7 +111,11 @@ export class RunsPage {
   }
 
   private async viewer(id: number, t0: number): Promise<void> {
-    const [s, series] = await Promise.all([getJson<RunSummary>(`/api/runs/${id}`), getJson<Series>(`/api/runs/${id}/series?width=1500`)]);
+    const [s, series, stages] = await Promise.all([
+      getJson<RunSummary>(`/api/runs/${id}`),
+      getJson<Series>(`/api/runs/${id}/series?width=1500`),
+      getJson<StagesAnswer>(`/api/runs/${id}/stages`),
+    ]);
     const duration = Math.max(s.duration_s ?? 0, series.t[series.t.length - 1] ?? 0, 0.1);
     const head = el("div", { class: "viewer-head" });
     const result = s.outcome ? (s.outcome.success ? "success" : `failed at ${s.outcome.failed_stage ?? "?"}`) : s.end?.result ?? s.status;
@@ -135,6 +147,8 @@ export class RunsPage {
     tlRow.append(scrub, timeLabel);
     tl.append(timeline, tlRow);
     this.drawTimeline(timeline, series, duration);
+    const ann = this.annotator(id, series, stages, duration, () => Number(scrub.value));
+    tl.append(ann.box);
 
     // Plots: velocity, one joint's target vs measured, timing; cursors follow the scrubber.
     const plotBox = el("div", { class: "panel plots" });
@@ -167,6 +181,12 @@ export class RunsPage {
       ["target", "#f0b429"],
       ["measured", "#4fc3f7"],
     ]);
+    if (Object.keys(series.tau ?? {}).length) {
+      mk("Arm torque Σ|τ_est| (N·m); spikes on the annotation band", [ann.left, ann.right], [
+        ["left arm", "#4fc3f7"],
+        ["right arm", "#f06292"],
+      ]);
+    }
     mk("Timing (ms)", [series.inference_ms, series.lateness_ms], [
       ["inference", "#4db6ac"],
       ["lateness", "#e57373"],
@@ -186,10 +206,15 @@ export class RunsPage {
         u.setCursor({ left, top: 10 });
       }
       this.drawTimeline(timeline, series, duration, t);
+      ann.draw(t);
       this.loadFrame(id, t, img, frameInfo);
       history.replaceState(null, "", `#/runs/${id}?t=${t.toFixed(2)}`);
     };
     scrub.addEventListener("input", () => seek(Number(scrub.value)));
+    ann.onSeek((t) => {
+      scrub.value = String(t);
+      seek(t);
+    });
     timeline.addEventListener("click", (e) => {
       const r = timeline.getBoundingClientRect();
       const t = ((e.clientX - r.left) / r.width) * duration;
@@ -197,6 +222,139 @@ export class RunsPage {
       seek(t);
     });
     seek(t0);
+  }
+
+  /**
+   * The annotation band: the working segments (the saved annotation, else the recorded stages),
+   * edited with keys 1–5 at the scrubber's time and by dragging band edges; the arm torques'
+   * spikes as ticks under it; Save / Revert / From recorded / Delete.
+   */
+  private annotator(id: number, series: Series, answer: StagesAnswer, duration: number, now: () => number) {
+    const recorded = normalise(answer.recorded.map((s) => ({ stage: s.stage, t: s.t })));
+    const fromSaved = () => (answer.annotation ? normalise(answer.annotation.segments.map((s) => ({ stage: s.stage, t: s.t }))) : null);
+    let segs: Segment[] = fromSaved() ?? (recorded.length ? recorded : fromRecorded(series.t, series.stage));
+    let dirty = false;
+    const canvas = el("canvas", { id: "annotation", width: "900", height: "48" });
+    const status = el("span", { class: "muted", id: "annotation-status" });
+    const buttons = el("div", { class: "row annotation-tools" });
+    const button = (label: string, id: string, run: () => void) => {
+      const b = el("button", { type: "button", id }, label);
+      b.addEventListener("click", run);
+      buttons.append(b);
+      return b;
+    };
+    const box = el("div", { class: "annotation" });
+    box.append(
+      el("div", { class: "muted annotation-help" }, "Stage annotation — keys 1–5 start that stage at the cursor; drag an edge to move it. Ticks under the band: arm torque spikes."),
+      canvas,
+      buttons,
+    );
+    const arms = Object.entries(series.tau ?? {});
+    const left = sumAbs(arms.filter(([k]) => k.startsWith("left")).map(([, v]) => v), series.t.length);
+    const right = sumAbs(arms.filter(([k]) => k.startsWith("right")).map(([, v]) => v), series.t.length);
+    const spikes = arms.length ? [...torqueSpikes(series.t, left), ...torqueSpikes(series.t, right)].sort((a, b) => a - b) : [];
+    let cursor = now();
+    const say = () => {
+      status.textContent = dirty
+        ? "unsaved changes"
+        : answer.annotation
+          ? `saved ${answer.annotation.saved_at.replace("T", " ").slice(0, 19)} by ${answer.annotation.by}`
+          : "not annotated (showing the recorded stages)";
+      canvas.dataset.segments = segs.map((s) => `${s.stage}@${s.t.toFixed(3)}`).join(" ");
+      canvas.dataset.spikes = String(spikes.length);
+    };
+    const x = (t: number) => (t / duration) * canvas.width;
+    const draw = (t?: number) => {
+      if (t !== undefined) cursor = t;
+      const ctx = canvas.getContext("2d");
+      if (!ctx) return;
+      ctx.fillStyle = "#1b1f2a";
+      ctx.fillRect(0, 0, canvas.width, canvas.height);
+      segs.forEach((s, i) => {
+        const t1 = segs[i + 1]?.t ?? duration;
+        ctx.fillStyle = STAGE_COLOURS[s.stage] ?? "#333";
+        ctx.fillRect(x(s.t), 4, Math.max(1, x(t1) - x(s.t)), 26);
+        if (x(t1) - x(s.t) > 22) {
+          ctx.fillStyle = "#fff";
+          ctx.font = "12px sans-serif";
+          ctx.fillText(s.stage, x(s.t) + 4, 22);
+        }
+        if (i > 0) {
+          ctx.fillStyle = "#fff";
+          ctx.fillRect(x(s.t) - 1, 2, 3, 30);
+        }
+      });
+      ctx.fillStyle = "#ffb74d";
+      for (const sp of spikes) ctx.fillRect(x(sp) - 1, 34, 2, 12);
+      ctx.fillStyle = "#ffeb3b";
+      ctx.fillRect(x(cursor) - 1, 0, 2, canvas.height);
+      say();
+    };
+    const changed = (next: Segment[]) => {
+      segs = next;
+      dirty = true;
+      draw();
+    };
+    button("Save annotation", "annotation-save", () => {
+      putJson<{ annotation: NonNullable<StagesAnswer["annotation"]> }>(`/api/runs/${id}/stages`, { segments: segs })
+        .then((r) => {
+          answer.annotation = r.annotation;
+          segs = normalise(r.annotation.segments.map((s) => ({ stage: s.stage, t: s.t })));
+          dirty = false;
+          draw();
+        })
+        .catch((e: Error) => (status.textContent = e.message));
+    });
+    button("Revert", "annotation-revert", () => {
+      segs = fromSaved() ?? recorded;
+      dirty = false;
+      draw();
+    });
+    button("From recorded", "annotation-recorded", () => changed(recorded));
+    button("Delete annotation", "annotation-delete", () => {
+      deleteJson(`/api/runs/${id}/stages`)
+        .then(() => {
+          answer.annotation = null;
+          segs = recorded;
+          dirty = false;
+          draw();
+        })
+        .catch((e: Error) => (status.textContent = e.message));
+    });
+    buttons.append(status);
+
+    // Keys 1–5 set the stage from the scrubber's time on (not while typing in a field).
+    this.listeners = new AbortController();
+    document.addEventListener(
+      "keydown",
+      (e) => {
+        const tgt = e.target as HTMLElement | null;
+        const typing = tgt && (tgt.tagName === "TEXTAREA" || tgt.tagName === "SELECT" || (tgt instanceof HTMLInputElement && tgt.type !== "range"));
+        if (typing || e.ctrlKey || e.metaKey || e.altKey || !/^[1-5]$/.test(e.key)) return;
+        e.preventDefault();
+        changed(setStageAt(segs, now(), `S${e.key}`));
+      },
+      { signal: this.listeners.signal },
+    );
+    // Dragging an edge moves it; a click elsewhere seeks.
+    let seekTo: (t: number) => void = () => {};
+    let dragging = -1;
+    const timeOf = (ev: MouseEvent) => {
+      const r = canvas.getBoundingClientRect();
+      return Math.min(duration, Math.max(0, ((ev.clientX - r.left) / r.width) * duration));
+    };
+    const tolerance = () => (8 / Math.max(1, canvas.getBoundingClientRect().width)) * duration;
+    canvas.addEventListener("mousedown", (ev) => {
+      dragging = boundaryNear(segs, timeOf(ev), tolerance());
+      if (dragging < 0) seekTo(timeOf(ev));
+    });
+    canvas.addEventListener("mousemove", (ev) => {
+      canvas.style.cursor = dragging >= 0 || boundaryNear(segs, timeOf(ev), tolerance()) >= 0 ? "ew-resize" : "pointer";
+      if (dragging >= 0) changed(moveBoundary(segs, dragging, timeOf(ev), duration));
+    });
+    window.addEventListener("mouseup", () => (dragging = -1), { signal: this.listeners.signal });
+    draw();
+    return { box, draw, left, right, onSeek: (f: (t: number) => void) => (seekTo = f) };
   }
 
   private stageAt(series: Series, t: number): string | null {
