@@ -93,11 +93,12 @@ pub fn run(args: &DemosArgs) -> anyhow::Result<()> {
     let wall = std::time::Instant::now();
     let virtual_s = Mutex::new(0.0f64);
     std::thread::scope(|scope| {
+        let mut handles = Vec::new();
         for j in 0..jobs as u64 {
             // Job j records episodes [a, b) as runs first_id + a …, so ids never collide.
             let (a, b) = (j * args.n / jobs as u64, (j + 1) * args.n / jobs as u64);
             let (store, bar, failures, first_error, virtual_s) = (&store, &bar, &failures, &first_error, &virtual_s);
-            scope.spawn(move || {
+            handles.push(scope.spawn(move || {
                 let r = run_block(args, store, doors, first_id + a, args.seed + a..args.seed + b, |seed, ok, t| {
                     crate::sync::lock(bar).episode(ok);
                     *crate::sync::lock(virtual_s) += t;
@@ -108,8 +109,10 @@ pub fn run(args: &DemosArgs) -> anyhow::Result<()> {
                 if let Err(e) = r {
                     crate::sync::lock(first_error).get_or_insert(e);
                 }
-            });
+            }));
         }
+        // Each job thread rendered through EGL: wait until it has exited (crate::sync::join_all).
+        crate::sync::join_all(handles);
     });
     crate::sync::lock(&bar).finish();
     if let Some(e) = first_error.into_inner().unwrap_or_else(std::sync::PoisonError::into_inner) {

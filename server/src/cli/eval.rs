@@ -461,8 +461,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let wall = std::time::Instant::now();
     let first_error = Mutex::new(None::<anyhow::Error>);
     std::thread::scope(|scope| {
+        let mut handles = Vec::new();
         for _ in 0..jobs.min(total as usize).max(1) {
-            scope.spawn(|| {
+            handles.push(scope.spawn(|| {
                 loop {
                     if crate::sync::lock(&first_error).is_some() {
                         return;
@@ -487,8 +488,10 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
                         return;
                     }
                 }
-            });
+            }));
         }
+        // Each job thread rendered through EGL: wait until it has exited (crate::sync::join_all).
+        crate::sync::join_all(handles);
     });
     crate::sync::lock(&bar).finish();
     if let Some(e) = first_error.into_inner().unwrap_or_else(std::sync::PoisonError::into_inner) {
