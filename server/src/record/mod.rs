@@ -20,6 +20,7 @@
 //! DIR/runs/<id>/run.mcap        the recording (opens in Foxglove; Rerun reads the camera too)
 //! DIR/runs/<id>/summary.json    model file + SHA-256, contract, robot, seed, start/end, outcome,
 //!                               simulator truth, events, metrics, tags, notes (written atomically)
+//! DIR/runs/<id>/stages.json     the operator's stage annotation, if any ([`annotation`])
 //! ```
 //!
 //! Run ids continue after the runs already on disk; they are digits only, so no request can name a
