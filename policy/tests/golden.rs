@@ -84,6 +84,20 @@ fn baseline_model_without_stage_input_matches_pytorch() {
     assert_eq!(policy.contract().num_stages, 0);
 }
 
+/// A LeRobot `ACTPolicy` (randomly initialised, small: LeRobot's ACT with a ResNet-shaped backbone
+/// of 8–32 channels, the stage as `observation.environment_state`) exported by
+/// `python -m stageact.lerobot_act export`: tract reproduces LeRobot's own chunk — its
+/// pre-processor, `predict_action_chunk` and post-processor — raw to raw.
+#[test]
+fn a_lerobot_act_policy_matches_lerobots_own_chunk() {
+    check_golden("lerobot_act_tiny", 1);
+    check_golden("lerobot_act_tiny", 2);
+    let policy = Policy::load(&model("lerobot_act_tiny.onnx"), &LoadOptions::default()).unwrap();
+    assert_eq!(policy.contract().num_stages, 5, "the stage goes in as observation.environment_state");
+    let source = policy.contract().source.clone().unwrap_or_default();
+    assert!(source.contains("LeRobot ACTPolicy"), "{source}");
+}
+
 #[test]
 fn history_model_matches_pytorch() {
     check_golden("stageact_hist2", 1);

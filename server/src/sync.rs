@@ -50,6 +50,10 @@ mod tests {
             join_all(handles)
         });
         assert_eq!(out, [0, 10]);
-        assert_eq!(DROPPED.load(Ordering::SeqCst), 2, "both threads' thread-locals were dropped before join_all returned");
+        assert_eq!(
+            DROPPED.load(Ordering::SeqCst),
+            2,
+            "both threads' thread-locals were dropped before join_all returned"
+        );
     }
 }

@@ -227,5 +227,77 @@ class OtherLayouts(unittest.TestCase):
         self.assertIn("left_elbow (← kLeftElbowTypo)", str(e.exception))
 
 
+@unittest.skipUnless(HAVE_LEROBOT, "lerobot is not installed (pip install -r policy/train/requirements-lerobot.txt)")
+class ActExport(unittest.TestCase):
+    """A randomly initialised LeRobot ACTPolicy checkpoint, saved as lerobot-train saves one,
+    exported to the contract: onnxruntime through the contract agrees with LeRobot's own chunk."""
+
+    @classmethod
+    def setUpClass(cls):
+        from stageact import lerobot_act
+
+        cls.tmp = tempfile.TemporaryDirectory(prefix="stageact-lerobot-act-")
+        cls.act = lerobot_act
+        cls.staged = Path(cls.tmp.name) / "staged"
+        cls.plain = Path(cls.tmp.name) / "plain"
+        lerobot_act.random_checkpoint(cls.staged, "tiny", staged=True, seed=1)
+        lerobot_act.random_checkpoint(cls.plain, "tiny", staged=False, seed=2)
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.tmp.cleanup()
+
+    def test_a_stage_conditioned_policy_exports_with_lerobots_chunk(self):
+        import onnx
+
+        out = Path(self.tmp.name) / "out" / "staged.onnx"
+        info = self.act.export(self.staged, out, None, None, None, cases=2, seed=3)
+        self.assertLess(info["onnxruntime_vs_lerobot"], 1e-4)
+        self.assertEqual(info["select_action_vs_chunk"], 0.0)
+        self.assertTrue(info["staged"])
+        props = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+        self.assertEqual(props["stageact.num_stages"], "5")
+        self.assertEqual(json.loads(props["stageact.state_names"]), STATE_NAMES)
+        self.assertEqual(json.loads(props["stageact.norm.qpos"])["mode"], "mean_std")
+        self.assertEqual(json.loads(props["stageact.norm.stage"])["mode"], "identity", "ACT leaves ENV unnormalised")
+        self.assertEqual([i.name for i in onnx.load(str(out)).graph.input], ["image", "qpos", "stage"])
+        golden = json.loads((out.parent / "staged.golden.json").read_text())
+        self.assertEqual(len(golden["cases"]), 2)
+        self.assertEqual(len(golden["cases"][0]["actions"]), 20)
+        # The stage input is used: another stage, another chunk (LeRobot's own policy says so).
+        policy, pre, post = self.act.load(self.staged)
+        d = self.act.describe(policy)
+        img = np.full((96, 128, 3), 128, np.uint8)
+        q = np.zeros(29, np.float32)
+        a, _ = self.act.lerobot_chunk(policy, pre, post, d, img, q, np.eye(5, dtype=np.float32)[0])
+        b, _ = self.act.lerobot_chunk(policy, pre, post, d, img, q, np.eye(5, dtype=np.float32)[3])
+        self.assertGreater(float(np.abs(a - b).max()), 1e-3)
+
+    def test_a_policy_without_the_stage_exports_without_a_stage_input(self):
+        import onnx
+
+        out = Path(self.tmp.name) / "out" / "plain.onnx"
+        info = self.act.export(self.plain, out, None, None, None, cases=1, seed=3)
+        self.assertLess(info["onnxruntime_vs_lerobot"], 1e-4)
+        self.assertFalse(info["staged"])
+        self.assertEqual([i.name for i in onnx.load(str(out)).graph.input], ["image", "qpos"])
+
+    def test_what_the_contract_cannot_carry_is_refused_by_name(self):
+        with self.assertRaises(self.act.ExportError) as e:
+            self.act.export(Path(self.tmp.name) / "nowhere", Path(self.tmp.name) / "x.onnx", None, None, None, 1, 0)
+        self.assertIn("no config.json", str(e.exception))
+        # Two cameras: the contract has one head camera.
+        two = Path(self.tmp.name) / "two-cameras"
+        import shutil
+
+        shutil.copytree(self.plain, two)
+        cfg = json.loads((two / "config.json").read_text())
+        cfg["input_features"]["observation.images.wrist"] = cfg["input_features"]["observation.images.head"]
+        (two / "config.json").write_text(json.dumps(cfg))
+        with self.assertRaises(Exception) as e:
+            self.act.export(two, Path(self.tmp.name) / "two.onnx", None, None, None, 1, 0)
+        self.assertIn("2 cameras", str(e.exception))
+
+
 if __name__ == "__main__":
     unittest.main()
