@@ -17,6 +17,7 @@ in ``requirements-lerobot.txt``), at 30 fps, one frame per acting tick of ``/pol
 | ``stage_index`` | the stage's index within the task, 0–4 |
 | ``next.done`` / ``next.success`` | true on the last frame / on the last frame of a successful run |
 | ``run_id`` | the run's id in the run store it came from |
+| ``observation.environment_state`` | with ``--stage-as-environment-state``: the one-hot again, under the name LeRobot's ACT takes an extra input token from, so ``lerobot-train --policy.type=act`` on the dataset trains a stage-conditioned ACT |
 
 The task text is the same for every frame (``--task``). LeRobot's episode table has no public way
 to add a column, so each episode's run, outcome, success, seed and door are also written to
@@ -109,9 +110,13 @@ def label_ticks(ticks: list[dict], segments: list[tuple[int, str]]) -> list[str]
 # Export.
 
 
-def features(height: int, width: int, video: bool) -> dict:
+ENV_KEY = "observation.environment_state"
+
+
+def features(height: int, width: int, video: bool, env_stage: bool = False) -> dict:
     """The exported dataset's features (LeRobot's feature dictionary)."""
-    return {
+    extra = {ENV_KEY: {"dtype": "float32", "shape": (len(STAGE_NAMES),), "names": list(STAGE_NAMES)}} if env_stage else {}
+    return extra | {
         IMAGE_KEY: {"dtype": "video" if video else "image", "shape": (height, width, 3), "names": ["height", "width", "channels"]},
         "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)},
         "action": {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)},
@@ -140,7 +145,8 @@ def run_stages(run_dir: Path, ticks: list[dict], mode: str) -> tuple[list[str], 
     return stages, "recorded"
 
 
-def export(run_dirs: list[Path], out: Path, repo_id: str, task: str, video: bool, stages: str, log=print) -> dict:
+def export(run_dirs: list[Path], out: Path, repo_id: str, task: str, video: bool, stages: str, log=print,
+           env_stage: bool = False) -> dict:
     """Writes ``run_dirs`` as one LeRobot dataset at ``out`` (which must not exist) and returns
     what was written: episodes, frames and where each episode's stages came from."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -159,7 +165,7 @@ def export(run_dirs: list[Path], out: Path, repo_id: str, task: str, video: bool
         raise DataError(f"camera frames differ in size across the runs ({sorted(sizes)}); export them separately")
     (width, height), = sizes
     ds = LeRobotDataset.create(
-        repo_id=repo_id, fps=FPS, features=features(height, width, video), root=out, robot_type="unitree_g1",
+        repo_id=repo_id, fps=FPS, features=features(height, width, video, env_stage), root=out, robot_type="unitree_g1",
         use_videos=video,
     )
     sidecar = []
@@ -176,7 +182,8 @@ def export(run_dirs: list[Path], out: Path, repo_id: str, task: str, video: bool
                 one_hot = np.zeros(len(STAGE_NAMES), np.float32)
                 one_hot[s] = 1.0
                 last = k == len(ticks) - 1
-                ds.add_frame({
+                frame = {ENV_KEY: one_hot.copy()} if env_stage else {}
+                ds.add_frame(frame | {
                     IMAGE_KEY: img,
                     "observation.state": np.asarray(t["state"], np.float32),
                     "action": np.asarray(t["action"], np.float32),
@@ -421,6 +428,8 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--images", action="store_true", help="PNG images instead of a video per camera")
     e.add_argument("--stages", choices=("auto", "recorded", "annotated"), default="auto",
                    help="each frame's stage: the run's annotation where it has one, else as recorded (auto, default)")
+    e.add_argument("--stage-as-environment-state", action="store_true",
+                   help="also write the stage one-hot as observation.environment_state (LeRobot's ACT then takes it)")
     e.add_argument("--json", action="store_true", help="print what was written as JSON")
     c = sub.add_parser("check", help="load a dataset with LeRobotDataset and print its episodes and first/last frames")
     c.add_argument("root", type=Path)
@@ -431,7 +440,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.cmd == "export":
             log = (lambda m: print(m, file=sys.stderr))
-            w = export(args.run, args.out, args.repo_id, args.task, not args.images, args.stages, log=log)
+            w = export(args.run, args.out, args.repo_id, args.task, not args.images, args.stages, log=log,
+                       env_stage=args.stage_as_environment_state)
             print(json.dumps(w) if args.json else f"{args.out}: {w['episodes']} episodes, {w['frames']} frames, stages {w['stages']}")
         elif args.cmd == "check":
             from lerobot.datasets.lerobot_dataset import LeRobotDataset

@@ -130,6 +130,37 @@ class LeRobotRoundTrip(unittest.TestCase):
         self.assertEqual(sorted(p.relative_to(self.out) for p in self.out.rglob("*")), before)
 
 
+    def test_lerobot_train_itself_trains_a_stage_conditioned_act_that_exports_to_the_contract(self):
+        """The dataset exported with the stage as observation.environment_state, one step of
+        LeRobot's own trainer (`lerobot-train`, ACT, ResNet-18 without pretrained weights, small
+        transformer), and its checkpoint through the exporter: onnxruntime within 1e-4 of it."""
+        from stageact import lerobot_act
+
+        env = {**os.environ, "STAGEACT_LEROBOT_PYTHON": sys.executable}
+        ds = Path(self.tmp.name) / "dataset-env"
+        r = subprocess.run([BIN, "runs", "export", "--format", "lerobot", "--out", str(ds), "--data-dir", str(self.data),
+                            "--runs", "1", "--stage-as-environment-state"], capture_output=True, text=True, env=env)
+        self.assertEqual(r.returncode, 0, r.stderr[-3000:])
+        out = Path(self.tmp.name) / "lerobot-train"
+        train_bin = Path(sys.executable).parent / "lerobot-train"
+        r = subprocess.run([str(train_bin), "--dataset.repo_id=stageact/door", f"--dataset.root={ds}",
+                            "--dataset.video_backend=pyav", "--policy.type=act", "--policy.device=cpu",
+                            "--policy.pretrained_backbone_weights=null", "--policy.push_to_hub=false",
+                            "--policy.dim_model=64", "--policy.n_heads=2", "--policy.dim_feedforward=128",
+                            "--policy.n_encoder_layers=1", "--policy.n_vae_encoder_layers=1", "--policy.chunk_size=20",
+                            "--policy.n_action_steps=20", "--steps=1", "--batch_size=2", "--num_workers=0",
+                            "--save_freq=1", "--eval_freq=0", "--wandb.enable=false", f"--output_dir={out}"],
+                           capture_output=True, text=True)
+        self.assertEqual(r.returncode, 0, r.stdout[-2000:] + r.stderr[-3000:])
+        ckpt = out / "checkpoints" / "last" / "pretrained_model"
+        cfg = json.loads((ckpt / "config.json").read_text())
+        self.assertEqual(cfg["input_features"]["observation.environment_state"]["type"], "ENV")
+        info = lerobot_act.export(ckpt, Path(self.tmp.name) / "trained" / "act.onnx", None, None, None, cases=1, seed=5)
+        self.assertTrue(info["staged"], "the stage went in as observation.environment_state")
+        self.assertLess(info["onnxruntime_vs_lerobot"], 1e-4)
+        self.assertEqual((info["height"], info["width"], info["chunk"]), (480, 640, 20))
+
+
 def _acting_ticks(run_dir: Path) -> list[int]:
     from stageact.data import run_ticks
 

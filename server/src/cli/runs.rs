@@ -137,6 +137,11 @@ pub enum RunsCommand {
         /// recorded; or annotated (a run without an annotation is an error).
         #[arg(long, default_value = "auto", value_parser = ["auto", "recorded", "annotated"])]
         stages: String,
+        /// Also write the stage one-hot as `observation.environment_state`, the input LeRobot's ACT
+        /// takes an extra token from: `lerobot-train --policy.type=act` then trains a
+        /// stage-conditioned ACT on the dataset.
+        #[arg(long)]
+        stage_as_environment_state: bool,
         /// Which runs.
         #[command(flatten)]
         sel: Selection,
@@ -234,7 +239,17 @@ pub fn run(cmd: &RunsCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        RunsCommand::Export { format: _, out, runs, repo_id, task, images, stages, sel } => {
+        RunsCommand::Export {
+            format: _,
+            out,
+            runs,
+            repo_id,
+            task,
+            images,
+            stages,
+            stage_as_environment_state,
+            sel,
+        } => {
             let store = sel.store()?;
             let selected = select(&store, runs.as_deref(), &sel.filter()).map_err(|e| anyhow::anyhow!("{e}"))?;
             let (ready, busy): (Vec<_>, Vec<_>) =
@@ -257,6 +272,9 @@ pub fn run(cmd: &RunsCommand) -> anyhow::Result<()> {
             cmd.args(["--repo-id", repo_id, "--task", task, "--stages", stages]);
             if *images {
                 cmd.arg("--images");
+            }
+            if *stage_as_environment_state {
+                cmd.arg("--stage-as-environment-state");
             }
             eprintln!("exporting {} runs to {} with {}", ids.len(), out.display(), python.display());
             let status = cmd.status().with_context(|| format!("running {}", python.display()))?;
