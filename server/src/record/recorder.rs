@@ -669,6 +669,27 @@ impl Worker {
         }
         let started_unix = s.epoch_unix + s.t;
         let dir = self.cfg.store.run_dir(s.id);
+        // A run directory that already holds a summary was written by another process since this
+        // console counted its runs (`runs import-mcap`, `demos` or `eval --record` into the same
+        // data directory): it is never overwritten. This run goes unrecorded and the fault says
+        // why; later updates for the id are ignored (they follow the last run this recorder closed).
+        if dir.join(super::store::SUMMARY_FILE).exists() {
+            let msg = format!(
+                "recording refused for run {}: {} already holds a run, written by another process since this \
+                 console started (an import, demos or eval into the same data directory); it is left as it \
+                 was and this run is not recorded",
+                s.id,
+                dir.display()
+            );
+            {
+                let mut st = lock(&self.shared.status);
+                st.recording = None;
+                st.error = Some(msg.clone());
+            }
+            *lock(&self.shared.fault) = Some(msg);
+            self.shared.fault_flag.store(true, Ordering::Release);
+            return;
+        }
         let summary = RunSummary {
             id: s.id,
             format: super::store::SUMMARY_FORMAT,
@@ -1010,5 +1031,59 @@ mod erased {
         fn write(&self, out: &mut Vec<u8>) -> serde_json::Result<()> {
             serde_json::to_writer(out, self)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::store::{MCAP_FILE, SUMMARY_FILE, unix_now};
+
+    #[test]
+    fn a_run_directory_another_process_wrote_is_never_overwritten() {
+        let data = std::env::temp_dir().join(format!("stageact-recorder-foreign-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&data);
+        let store = RunStore::open(&data).unwrap();
+        // Run 1 appeared after the console counted its runs (say, `runs import-mcap`).
+        let theirs = store.run_dir(1);
+        fs::create_dir_all(&theirs).unwrap();
+        fs::write(theirs.join(SUMMARY_FILE), br#"{"imported": true}"#).unwrap();
+        fs::write(theirs.join(MCAP_FILE), b"their recording").unwrap();
+        let model = ModelInfo {
+            path: "m.onnx".into(),
+            sha256: String::new(),
+            name: "m".into(),
+            control_hz: 30.0,
+            chunk_size: 1,
+            stage_names: Vec::new(),
+            state_names: Vec::new(),
+            action_names: Vec::new(),
+        };
+        let rec = Recorder::start(RecorderConfig::new(store.clone(), model, "test".into()), None).unwrap();
+        let tx = rec.sender().unwrap();
+        tx.send_wait(Record::Start(Box::new(RunStart {
+            id: 1,
+            stage_source: StageSourceKind::Operator,
+            sequence: None,
+            episode_seed: None,
+            epoch: Instant::now(),
+            epoch_unix: unix_now(),
+            t: 0.0,
+            model: None,
+        })));
+        let until = Instant::now() + Duration::from_secs(5);
+        let fault = loop {
+            if let Some(f) = tx.take_fault() {
+                break f;
+            }
+            assert!(Instant::now() < until, "no fault for a run directory that was already there");
+            std::thread::sleep(Duration::from_millis(10));
+        };
+        assert!(fault.contains("recording refused for run 1") && fault.contains("already holds a run"), "{fault}");
+        drop(tx);
+        drop(rec);
+        assert_eq!(fs::read(theirs.join(SUMMARY_FILE)).unwrap(), br#"{"imported": true}"#);
+        assert_eq!(fs::read(theirs.join(MCAP_FILE)).unwrap(), b"their recording");
+        let _ = fs::remove_dir_all(&data);
     }
 }
