@@ -2,7 +2,7 @@
 //! actions, with tract.
 //!
 //! The crate owns the model side of the console and nothing else (no async runtime, no network,
-//! no GPU):
+//! no GPU unless asked for: the optional `cuda` feature):
 //!
 //! - [`contract`]: the `stageact.*` metadata an export carries (dims, names, image and
 //!   normalisation stats), read from ONNX `metadata_props` or a sidecar `<model>.json`, and
@@ -11,6 +11,8 @@
 //! - [`preprocess`]: camera frame (u8 RGB/BGR, any size) → normalised NCHW tensor;
 //! - [`runner`]: loading with tract (concrete shapes, optimised, planned once, state reused) and
 //!   [`Policy::run`];
+//! - [`device`]: `--device cpu|cuda|auto`, tract's CUDA runtime behind the `cuda` feature and the
+//!   fallback to the CPU with its reason;
 //! - [`tune`]: load-time kernel choices where tract's cost model is slow for small policy nets;
 //! - [`tiled_conv`]: the direct AVX-512 convolution op `tune` puts in place of tract's im2col for
 //!   the backbone convolutions past the stem;
@@ -51,6 +53,7 @@
 #![warn(missing_docs)]
 
 pub mod contract;
+pub mod device;
 pub mod error;
 pub mod estimator;
 pub mod norm;
@@ -61,6 +64,7 @@ pub mod tiled_conv;
 pub mod tune;
 
 pub use contract::{ColorOrder, Contract, ImageSpec, ResizeFilter, View};
+pub use device::{Device, Placement};
 pub use error::{PolicyError, Result};
 pub use estimator::{EstimatorContract, StageEstimator};
 pub use norm::Norm;

@@ -33,6 +33,7 @@ use tract_onnx::pb;
 use tract_onnx::prelude::*;
 
 use crate::contract::{Contract, Props, TensorDecl, fmt_shape};
+use crate::device::{Device, Placement};
 use crate::error::{PolicyError, Result};
 use crate::preprocess::{Frame, ImagePreprocessor};
 
@@ -57,11 +58,14 @@ pub struct LoadOptions {
     pub sidecar: Sidecar,
     /// Apply the load-time kernel choices of [`crate::tune`] (on by default; off to A/B them).
     pub rewrites: bool,
+    /// Where the graph runs ([`crate::device`]); the CPU unless asked, and the CPU with the reason
+    /// in [`Policy::placement`] where a GPU was asked for and none is usable.
+    pub device: Device,
 }
 
 impl Default for LoadOptions {
     fn default() -> Self {
-        LoadOptions { threads: 1, sidecar: Sidecar::Auto, rewrites: true }
+        LoadOptions { threads: 1, sidecar: Sidecar::Auto, rewrites: true, device: Device::Cpu }
     }
 }
 
@@ -180,11 +184,19 @@ pub struct Observation<'a> {
     pub stage: &'a [f32],
 }
 
+/// The graph's inputs in file order: which observation fills each, and its tensor.
+struct Inputs {
+    slots: Vec<Slot>,
+    tensors: Vec<Arc<Tensor>>,
+}
+
 /// A loaded, optimised, runnable policy with its buffers.
 pub struct Policy {
     path: PathBuf,
     contract: Contract,
-    state: TypedSimpleState,
+    /// tract's CPU plan state, or tract-cuda's.
+    state: Box<dyn State>,
+    placement: Placement,
     /// The kernels' pool when `threads` > 1; each run is started on it (see [`Policy::infer`]).
     pool: Option<Arc<rayon::ThreadPool>>,
     slots: Vec<Slot>,
@@ -218,6 +230,7 @@ impl Policy {
     /// Prepares an opened model file for running (`options.sidecar` is not read again).
     pub fn from_file(file: ModelFile, options: &LoadOptions) -> Result<Policy> {
         let threads = options.threads;
+        let device = options.device;
         let path = file.path.clone();
         let contract = file.contract.clone();
         let prepare_err = |e: TractError| PolicyError::Prepare { message: format!("{e:#}"), path: path.clone() };
@@ -252,6 +265,16 @@ impl Policy {
             tensors.push(Arc::new(Tensor::zero::<f32>(shape).map_err(prepare_err)?));
         }
         let mut typed = model.into_typed().and_then(TypedModel::into_decluttered).map_err(prepare_err)?;
+        let mut fallback = None;
+        if device != Device::Cpu {
+            match crate::device::prepare_cuda(&typed) {
+                Ok(state) => {
+                    let placement = Placement { requested: device, runs_on: "cuda", fallback: None };
+                    return Ok(Self::with_state(file, Inputs { slots, tensors }, state, None, placement, threads));
+                }
+                Err(why) => fallback = Some(why),
+            }
+        }
         if options.rewrites {
             crate::tune::rewrite(&mut typed).map_err(prepare_err)?;
         }
@@ -277,11 +300,24 @@ impl Policy {
         let executor = pool.clone().map(multithread::Executor::MultiThread);
         let options = RunOptions { executor, ..RunOptions::default() };
         let plan = typed.into_runnable_with_options(&options).map_err(prepare_err)?;
-        let state = plan.spawn().map_err(prepare_err)?;
+        let state = Box::new(plan.spawn().map_err(prepare_err)?);
+        let placement = Placement::cpu(device, fallback);
+        Ok(Self::with_state(file, Inputs { slots, tensors }, state, pool, placement, threads))
+    }
 
+    /// The policy around a spawned plan state: every buffer a run uses, allocated once.
+    fn with_state(
+        file: ModelFile,
+        inputs: Inputs,
+        state: Box<dyn State>,
+        pool: Option<Arc<rayon::ThreadPool>>,
+        placement: Placement,
+        threads: usize,
+    ) -> Policy {
+        let contract = file.contract;
         let pre = ImagePreprocessor::new(&contract.image);
         let k = contract.history;
-        Ok(Policy {
+        Policy {
             hist_image: vec![0.0; k * contract.image.views.len() * pre.tensor_len()],
             // One eye of the usual 2×640×480 binocular head; a larger one grows it once.
             eye: Vec::with_capacity(if contract.image.views.iter().any(|v| v.is_eye()) { 640 * 480 * 3 } else { 0 }),
@@ -294,11 +330,17 @@ impl Policy {
             path: file.path,
             contract,
             state,
+            placement,
             pool,
-            slots,
-            tensors,
+            slots: inputs.slots,
+            tensors: inputs.tensors,
             threads,
-        })
+        }
+    }
+
+    /// Where the graph runs, and why not on the device asked for (see [`crate::device`]).
+    pub fn placement(&self) -> &Placement {
+        &self.placement
     }
 
     /// The model's contract.

@@ -340,6 +340,8 @@ impl Job<'_> {
     }
 }
 
+// Read only by the x86 tile kernels; elsewhere the op is never built (`TiledConv::with_isa`).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 struct TileArgs {
     g: Geometry,
     /// Packed weights of the tile's first channel block.

@@ -9,8 +9,8 @@
 use std::path::{Path, PathBuf};
 
 use stageact_policy::{
-    ColorOrder, Frame, ImagePreprocessor, LoadOptions, ModelFile, Observation, Policy, PolicyError, Sidecar, View,
-    fixtures_dir, models_dir,
+    ColorOrder, Device, Frame, ImagePreprocessor, LoadOptions, ModelFile, Observation, Policy, PolicyError, Sidecar,
+    View, fixtures_dir, models_dir,
 };
 
 fn model(name: &str) -> PathBuf {
@@ -30,16 +30,27 @@ fn check_golden(stem: &str, threads: usize) {
 
 /// The same for a model in `dir`.
 fn check_golden_in(dir: &Path, stem: &str, threads: usize) {
+    check_golden_on(dir, stem, threads, Device::Cpu);
+}
+
+/// The same for a model in `dir` asked onto `device`: the golden tolerance where it runs on the CPU,
+/// [`GPU_TOLERANCE`] where it runs on the GPU.
+fn check_golden_on(dir: &Path, stem: &str, threads: usize, device: Device) {
     let model = |name: &str| dir.join(name);
     let doc: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(model(&format!("{stem}.golden.json"))).unwrap()).unwrap();
-    let tol = doc["tolerance_abs"].as_f64().unwrap() as f32;
+    let mut tol = doc["tolerance_abs"].as_f64().unwrap() as f32;
     assert!(tol <= 1e-4);
     let mut policy = Policy::load(
         &model(&format!("{stem}.onnx")),
-        &LoadOptions { threads, sidecar: Sidecar::Ignore, ..LoadOptions::default() },
+        &LoadOptions { threads, sidecar: Sidecar::Ignore, device, ..LoadOptions::default() },
     )
     .unwrap();
+    let placement = policy.placement().clone();
+    assert_eq!(placement.requested, device);
+    if placement.runs_on == "cuda" {
+        tol = GPU_TOLERANCE;
+    }
     let (chunk, dims) = (policy.contract().chunk_size, policy.contract().action_dim);
     for (ci, case) in doc["cases"].as_array().unwrap().iter().enumerate() {
         policy.reset();
@@ -62,9 +73,44 @@ fn check_golden_in(dir: &Path, stem: &str, threads: usize) {
                 worst = worst.max((result[step * dims + j] - w).abs());
             }
         }
-        assert!(worst <= tol, "{stem} case {ci} ({threads} threads): max abs error {worst:e} > {tol:e}");
-        eprintln!("{stem} case {ci} ({threads} threads): max abs error {worst:e}");
+        assert!(worst <= tol, "{stem} case {ci} ({threads} threads, {placement}): max abs error {worst:e} > {tol:e}");
+        eprintln!("{stem} case {ci} ({threads} threads, {placement}): max abs error {worst:e}");
     }
+}
+
+/// On a GPU the kernels' summation order differs from PyTorch's CPU run (and cuBLAS may use TF32),
+/// so a GPU run is held to 1e-2 in raw action units (radians) rather than the CPU's 1e-4.
+const GPU_TOLERANCE: f32 = 1e-2;
+
+/// `--device cuda|auto`: where a CUDA GPU is usable (a build with the `cuda` feature on such a
+/// machine) the fixtures and the shipped default run there and match their golden vectors to
+/// [`GPU_TOLERANCE`]; elsewhere they load on the CPU, say why, and match as the CPU does.
+#[test]
+fn a_policy_asked_onto_the_gpu_runs_there_or_on_the_cpu_saying_why() {
+    for device in [Device::Cuda, Device::Auto] {
+        let p = Policy::load(
+            &model("stageact_tiny.onnx"),
+            &LoadOptions { sidecar: Sidecar::Ignore, device, ..LoadOptions::default() },
+        )
+        .unwrap();
+        let placement = p.placement();
+        match (placement.runs_on, &placement.fallback) {
+            ("cuda", None) => eprintln!("--device {device}: on the GPU"),
+            ("cpu", Some(why)) if !stageact_policy::device::CUDA_BUILT => {
+                assert!(why.contains("no CUDA runtime") && why.contains("--features cuda"), "{why}");
+            }
+            ("cpu", Some(why)) => assert!(why.contains("CUDA"), "{why}"),
+            other => panic!("--device {device}: {other:?}"),
+        }
+        assert!(placement.to_string().contains(device.as_str()) || placement.runs_on == "cuda", "{placement}");
+        check_golden_on(&fixtures_dir(), "stageact_tiny", 1, device);
+        check_golden_on(&fixtures_dir(), "lerobot_act_tiny", 1, device);
+        check_golden_on(&models_dir(), "stageact_door", 1, device);
+    }
+    let cpu =
+        Policy::load(&model("stageact_tiny.onnx"), &LoadOptions { sidecar: Sidecar::Ignore, ..LoadOptions::default() })
+            .unwrap();
+    assert_eq!((cpu.placement().runs_on, cpu.placement().fallback.as_deref()), ("cpu", None));
 }
 
 #[test]

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 use serde::Serialize;
-use stageact_policy::{Contract, LoadOptions, ModelFile, Policy, Sidecar};
+use stageact_policy::{Contract, Device, LoadOptions, ModelFile, Policy, Sidecar};
 
 use crate::record::store::ModelInfo;
 
@@ -115,12 +115,15 @@ pub struct Loaded {
 #[derive(Debug, Clone, Default)]
 pub struct Catalog {
     entries: Vec<Entry>,
+    /// Where every model it loads runs (`--device`).
+    device: Device,
 }
 
 impl Catalog {
     /// The shipped models, then `model` (if given), then `model_dir`'s `*.onnx` files by name. A
     /// file that cannot be read or whose contract is refused is listed with the reason; an
     /// unreadable `model_dir` is an error.
+    /// Every model it loads is asked to run on the CPU ([`Catalog::on`] to ask for another device).
     pub fn new(model: Option<&Path>, model_dir: Option<&Path>) -> anyhow::Result<Catalog> {
         let mut c = Catalog::default();
         for (name, bytes) in SHIPPED {
@@ -172,6 +175,13 @@ impl Catalog {
         })
     }
 
+    /// The same catalog, loading every model on `device` (`--device cpu|cuda|auto`; a GPU that is
+    /// asked for and not usable falls back to the CPU, logged with the reason).
+    pub fn on(mut self, device: Device) -> Catalog {
+        self.device = device;
+        self
+    }
+
     /// Loads the model called `name` (reading its file again) into a runnable policy.
     pub fn load(&self, name: &str) -> anyhow::Result<Loaded> {
         let entry = self.entry(name).map_err(anyhow::Error::msg)?;
@@ -179,7 +189,8 @@ impl Catalog {
             anyhow::bail!("model {name}: {e}");
         }
         let (file, sha256) = read(&entry.source, &entry.path)?;
-        let policy = Policy::from_file(file, &LoadOptions::default())?;
+        let policy = Policy::from_file(file, &LoadOptions { device: self.device, ..LoadOptions::default() })?;
+        crate::cli::say_placement(&entry.name, &policy);
         let info = model_info(policy.contract(), &entry.path, sha256);
         Ok(Loaded { name: entry.name.clone(), policy, info })
     }

@@ -201,6 +201,32 @@ fn bench_reports_latency_at_each_thread_count() {
     }
 }
 
+/// `--device cuda` in a build without the GPU path (this test's) or on a machine without a usable
+/// GPU: the model still runs, on the CPU, the reason is on standard error, and the results say
+/// where it ran. An unknown device is refused by name.
+#[test]
+fn a_gpu_asked_for_and_not_usable_runs_on_the_cpu_and_says_why() {
+    let args = ["model", "bench", &model("stageact_tiny.onnx"), "--runs", "2", "--threads", "1", "--json"];
+    let out = stageact(&[&args[..], &["--device", "cuda"]].concat());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    match doc["results"][0]["device"].as_str() {
+        Some("cpu") => assert!(stderr.contains("--device cuda: running on the CPU: "), "{stderr}"),
+        Some("cuda") => {}
+        other => panic!("device {other:?}"),
+    }
+    let out = stageact(&[&args[..], &["--device", "cpu"]].concat());
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(doc["results"][0]["device"], "cpu");
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("running on the CPU"));
+
+    // clap's own refusal (its usage hint follows on later lines).
+    let out = stageact(&[&args[..], &["--device", "tpu"]].concat());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("device \"tpu\": expected cpu, cuda or auto"), "{stderr}");
+}
+
 #[test]
 fn bench_times_the_network_alone_with_idle_gaps_on_request() {
     let args = ["model", "bench", &model("stageact_tiny.onnx"), "--runs", "4", "--threads", "1", "--json"];

@@ -147,7 +147,7 @@ fn run_block(
         return Ok(());
     }
     // The bundled model gives the contract (state and action names, rate); it does not run.
-    let (policy, _, _) = super::serve::load_model(None)?;
+    let (policy, _, _) = super::serve::load_model(None, stageact_policy::Device::Cpu)?;
     let c = policy.contract().clone();
     let model = ModelInfo {
         path: "expert".into(),

@@ -39,6 +39,10 @@ pub struct EvalArgs {
     /// The models, comma-separated (default: the bundled one): one table row each.
     #[arg(long = "models", visible_alias = "model", value_name = "FILE,…", value_delimiter = ',')]
     pub models: Vec<PathBuf>,
+    /// Where the policies run: `cpu`, `cuda` or `auto` (see `serve --device`); each job loads its
+    /// own copy there.
+    #[arg(long, default_value = "cpu", value_name = "cpu|cuda|auto")]
+    pub device: stageact_policy::Device,
     /// Episodes per cell (seeds S, S+1, …).
     #[arg(long = "n", default_value_t = 10)]
     pub n: u64,
@@ -400,7 +404,8 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let mut model_names = Vec::new();
     let mut state_names = Vec::new();
     for m in &models {
-        let (policy, name, _) = super::serve::load_model(m.as_deref())?;
+        // The contract check only: the episodes' jobs load their own copies on --device.
+        let (policy, name, _) = super::serve::load_model(m.as_deref(), stageact_policy::Device::Cpu)?;
         if let Some(why) = crate::camera::simulator_refusal(&policy.contract().image.views) {
             anyhow::bail!("{name}: {why}");
         }
@@ -523,7 +528,7 @@ fn run_block(
     mut done: impl FnMut(EpisodeResult),
 ) -> anyhow::Result<()> {
     let seeds = work.seeds.clone();
-    let (policy, model_path, sha256) = super::serve::load_model(model.as_deref())?;
+    let (policy, model_path, sha256) = super::serve::load_model(model.as_deref(), args.device)?;
     let mut cfg = LoopConfig::for_contract(policy.contract());
     if args.estimator.is_some() || matches!(cell.source, EvalSource::Auto | EvalSource::AutoDoor) {
         cfg.estimator = Some(super::serve::load_estimator(args.estimator.as_deref())?);

@@ -95,6 +95,10 @@ pub struct RunArgs {
     /// Kernel threads.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// Where the graph runs: `cpu`, `cuda` or `auto` (a GPU not usable falls back to the CPU, said
+    /// on standard error).
+    #[arg(long, default_value = "cpu", value_name = "cpu|cuda|auto")]
+    pub device: stageact_policy::Device,
     #[command(flatten)]
     pub sidecar: SidecarArgs,
 }
@@ -116,6 +120,10 @@ pub struct BenchArgs {
     /// Load without the kernel choices of `stageact_policy::tune` (to measure what they save).
     #[arg(long)]
     pub no_rewrites: bool,
+    /// Where the graph runs: `cpu`, `cuda` or `auto`. The results say where it ran; a GPU asked
+    /// for and not usable falls back to the CPU, said on standard error.
+    #[arg(long, default_value = "cpu", value_name = "cpu|cuda|auto")]
+    pub device: stageact_policy::Device,
     /// Time the network alone, back to back: pre-process the frame once per run in a loop of its
     /// own first, then run inference `--runs` times in a row (how onnxruntime's side of
     /// `policy/train/bench_onnxruntime.py` is timed). Without it each run pre-processes, then
@@ -242,8 +250,16 @@ fn stage_index(c: &Contract, given: Option<&str>) -> anyhow::Result<usize> {
 fn run_once(a: &RunArgs) -> anyhow::Result<()> {
     let mut policy = Policy::load(
         &a.model,
-        &stageact_policy::LoadOptions { threads: a.threads, sidecar: Sidecar::from(&a.sidecar), ..Default::default() },
+        &stageact_policy::LoadOptions {
+            threads: a.threads,
+            sidecar: Sidecar::from(&a.sidecar),
+            device: a.device,
+            ..Default::default()
+        },
     )?;
+    if let Some(why) = &policy.placement().fallback {
+        eprintln!("--device {}: running on the CPU: {why}", a.device);
+    }
     let c = policy.contract().clone();
     let qpos: Vec<f32> = serde_json::from_str(&a.qpos)
         .with_context(|| format!("--qpos: expected a JSON array of {} numbers", c.state_dim))?;
@@ -299,9 +315,16 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     contract.one_hot(0, &mut stage);
     for &threads in &a.threads {
         let t0 = Instant::now();
-        let options =
-            stageact_policy::LoadOptions { threads, sidecar: Sidecar::from(&a.sidecar), rewrites: !a.no_rewrites };
+        let options = stageact_policy::LoadOptions {
+            threads,
+            sidecar: Sidecar::from(&a.sidecar),
+            rewrites: !a.no_rewrites,
+            device: a.device,
+        };
         let mut policy = Policy::load(&a.model, &options)?;
+        if let Some(why) = &policy.placement().fallback {
+            eprintln!("--device {}: running on the CPU: {why}", a.device);
+        }
         let this_load = t0.elapsed().as_secs_f64() * 1e3;
         let obs = Observation { frame: Frame::rgb(&pixels, w, h), qpos: &qpos, stage: &stage };
         for _ in 0..5 {
@@ -340,6 +363,7 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         let (infer_median, infer_p99, infer_min) = percentiles(&mut infer);
         results.push(serde_json::json!({
             "threads": threads,
+            "device": policy.placement().runs_on,
             "rewrites": !a.no_rewrites,
             "infer_only": a.infer_only,
             "gap_ms": a.gap_ms,
@@ -360,11 +384,12 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&doc)?);
     } else {
         println!(
-            "model {} · frame {h}×{w} → {}×{} · {} runs each",
+            "model {} · frame {h}×{w} → {}×{} · {} runs each · on {}",
             a.model.display(),
             contract.image.height,
             contract.image.width,
-            a.runs
+            a.runs,
+            results.first().and_then(|r| r["device"].as_str()).unwrap_or("cpu")
         );
         println!(
             "{:>7}  {:>8}  {:>22}  {:>22}  {:>23}",

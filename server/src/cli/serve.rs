@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
-use stageact_policy::{LoadOptions, ModelFile, Policy, Sidecar};
+use stageact_policy::{Device, LoadOptions, ModelFile, Policy, Sidecar};
 
 use super::bridge::ZenohArgs;
 #[cfg(feature = "sim")]
@@ -93,6 +93,11 @@ pub struct ServeArgs {
     /// The StageACT ONNX model to start with (default: the shipped stageact_door).
     #[arg(long, value_name = "FILE")]
     pub model: Option<PathBuf>,
+    /// Where the policy runs: `cpu`, `cuda` (tract's CUDA runtime; a build with `--features cuda`)
+    /// or `auto` (the GPU where one is usable). A GPU asked for and not usable falls back to the
+    /// CPU with a warning that says why.
+    #[arg(long, default_value = "cpu", value_name = "cpu|cuda|auto")]
+    pub device: Device,
     /// The stage estimator run beside the policy (its estimates are recorded with every run; the
     /// `suggest` and `auto` stage sources follow them). Default: the shipped one with the
     /// simulator, none with a robot (it has only seen the simulator's door).
@@ -181,18 +186,20 @@ pub fn data_dir(flag: Option<&std::path::Path>) -> PathBuf {
 
 /// The `--model` file (read once: parsed and hashed from the same bytes), or the bundled model:
 /// (policy, where it came from, SHA-256 of its bytes).
-pub fn load_model(model: Option<&std::path::Path>) -> anyhow::Result<(Policy, String, String)> {
-    let options = LoadOptions::default();
+pub fn load_model(model: Option<&std::path::Path>, device: Device) -> anyhow::Result<(Policy, String, String)> {
+    let options = LoadOptions { device, ..LoadOptions::default() };
     match model {
         Some(p) => {
             let bytes = std::fs::read(p).with_context(|| format!("reading --model {}", p.display()))?;
             let policy = Policy::from_file(ModelFile::from_bytes(&bytes, p, &options.sidecar)?, &options)?;
+            super::say_placement(&p.display().to_string(), &policy);
             Ok((policy, p.display().to_string(), sha256_hex(&bytes)))
         }
         None => {
             let file =
                 ModelFile::from_bytes(BUNDLED_MODEL, std::path::Path::new(BUNDLED_MODEL_NAME), &Sidecar::Ignore)?;
             let policy = Policy::from_file(file, &options)?;
+            super::say_placement(BUNDLED_MODEL_NAME, &policy);
             Ok((policy, BUNDLED_MODEL_NAME.to_owned(), sha256_hex(BUNDLED_MODEL)))
         }
     }
@@ -280,7 +287,7 @@ impl Console {
             None => auth::generate_token().map_err(anyhow::Error::msg)?,
         };
 
-        let catalog = crate::catalog::Catalog::new(args.model.as_deref(), args.model_dir.as_deref())?;
+        let catalog = crate::catalog::Catalog::new(args.model.as_deref(), args.model_dir.as_deref())?.on(args.device);
         let first = match &args.model {
             Some(m) => catalog.entries().iter().find(|e| e.path == m.display().to_string()).map(|e| e.name.clone()),
             None => None,

@@ -1059,7 +1059,7 @@ mod tests {
             state_names: Vec::new(),
             action_names: Vec::new(),
         };
-        let rec = Recorder::start(RecorderConfig::new(store.clone(), model, "test".into()), None).unwrap();
+        let rec = Recorder::start(RecorderConfig::new(store, model, "test".into()), None).unwrap();
         let tx = rec.sender().unwrap();
         tx.send_wait(Record::Start(Box::new(RunStart {
             id: 1,
