@@ -7,6 +7,9 @@
 //! checks the inferred output shape, and builds the plan and its state **once**; every
 //! [`Policy::run`] reuses them, as well as the pre-processing and output buffers.
 //!
+//! Device: the CPU unless [`LoadOptions::device`] asks for a CUDA GPU, with the fallback and its
+//! reason in [`Policy::placement`] ([`crate::device`]); the output shape is checked either way.
+//!
 //! Threads: tract runs single-threaded unless `tract-linalg`'s `multithread-mm` feature is on
 //! (this crate turns it on) and the plan gets a multi-threaded executor; [`LoadOptions::threads`]
 //! picks the pool size. The policy owns that rayon pool and starts each run on it, with the other
@@ -265,20 +268,6 @@ impl Policy {
             tensors.push(Arc::new(Tensor::zero::<f32>(shape).map_err(prepare_err)?));
         }
         let mut typed = model.into_typed().and_then(TypedModel::into_decluttered).map_err(prepare_err)?;
-        let mut fallback = None;
-        if device != Device::Cpu {
-            match crate::device::prepare_cuda(&typed) {
-                Ok(state) => {
-                    let placement = Placement { requested: device, runs_on: "cuda", fallback: None };
-                    return Ok(Self::with_state(file, Inputs { slots, tensors }, state, None, placement, threads));
-                }
-                Err(why) => fallback = Some(why),
-            }
-        }
-        if options.rewrites {
-            crate::tune::rewrite(&mut typed).map_err(prepare_err)?;
-        }
-        let typed = typed.into_optimized().map_err(prepare_err)?;
         let expected = contract.output_shape();
         let found = typed.output_fact(0).map_err(prepare_err)?.shape.as_concrete().map(<[usize]>::to_vec);
         if found.as_deref() != Some(expected.as_slice()) {
@@ -293,6 +282,20 @@ impl Policy {
                 path,
             });
         }
+        let mut fallback = None;
+        if device != Device::Cpu {
+            match crate::device::prepare_cuda(&typed) {
+                Ok(state) => {
+                    let placement = Placement { requested: device, runs_on: "cuda", fallback: None };
+                    return Ok(Self::with_state(file, Inputs { slots, tensors }, state, None, placement, threads));
+                }
+                Err(why) => fallback = Some(why),
+            }
+        }
+        if options.rewrites {
+            crate::tune::rewrite(&mut typed).map_err(prepare_err)?;
+        }
+        let typed = typed.into_optimized().map_err(prepare_err)?;
         let pool = crate::tune::kernel_pool(threads).map_err(|e| PolicyError::Prepare {
             message: format!("a {threads}-thread pool: {e}"),
             path: path.clone(),
