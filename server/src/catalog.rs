@@ -190,9 +190,20 @@ impl Catalog {
         }
         let (file, sha256) = read(&entry.source, &entry.path)?;
         let policy = Policy::from_file(file, &LoadOptions { device: self.device, ..LoadOptions::default() })?;
-        crate::cli::say_placement(&entry.name, &policy);
+        say_placement(&entry.name, &policy);
         let info = model_info(policy.contract(), &entry.path, sha256);
         Ok(Loaded { name: entry.name.clone(), policy, info })
+    }
+}
+
+/// Logs where a loaded policy runs: at info on the device asked for, as a warning with the reason
+/// where `--device cuda|auto` fell back to the CPU (the run goes on there).
+pub fn say_placement(model: &str, policy: &Policy) {
+    let p = policy.placement();
+    match &p.fallback {
+        None if p.requested == Device::Cpu => {}
+        None => tracing::info!(model, device = p.runs_on, "policy runs on the GPU"),
+        Some(why) => tracing::warn!(model, requested = %p.requested, "policy runs on the CPU: {why}"),
     }
 }
 

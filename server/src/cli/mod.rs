@@ -60,17 +60,6 @@ pub fn init_logging(format: LogFormat) {
     }
 }
 
-/// Logs where a loaded policy runs: at info on the device asked for, as a warning with the reason
-/// where `--device cuda|auto` fell back to the CPU (the run goes on there).
-pub fn say_placement(model: &str, policy: &stageact_policy::Policy) {
-    let p = policy.placement();
-    match &p.fallback {
-        None if p.requested == stageact_policy::Device::Cpu => {}
-        None => tracing::info!(model, device = p.runs_on, "policy runs on the GPU"),
-        Some(why) => tracing::warn!(model, requested = %p.requested, "policy runs on the CPU: {why}"),
-    }
-}
-
 /// Top-level subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {

@@ -192,14 +192,14 @@ pub fn load_model(model: Option<&std::path::Path>, device: Device) -> anyhow::Re
         Some(p) => {
             let bytes = std::fs::read(p).with_context(|| format!("reading --model {}", p.display()))?;
             let policy = Policy::from_file(ModelFile::from_bytes(&bytes, p, &options.sidecar)?, &options)?;
-            super::say_placement(&p.display().to_string(), &policy);
+            crate::catalog::say_placement(&p.display().to_string(), &policy);
             Ok((policy, p.display().to_string(), sha256_hex(&bytes)))
         }
         None => {
             let file =
                 ModelFile::from_bytes(BUNDLED_MODEL, std::path::Path::new(BUNDLED_MODEL_NAME), &Sidecar::Ignore)?;
             let policy = Policy::from_file(file, &options)?;
-            super::say_placement(BUNDLED_MODEL_NAME, &policy);
+            crate::catalog::say_placement(BUNDLED_MODEL_NAME, &policy);
             Ok((policy, BUNDLED_MODEL_NAME.to_owned(), sha256_hex(BUNDLED_MODEL)))
         }
     }
