@@ -23,17 +23,21 @@ fn main() -> TractResult<()> {
     let path = args.get(1).map_or("policy/models/fixtures/stageact_tiny.onnx", String::as_str);
     let runs: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(200);
     let threads: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(1);
+    let shapes = stageact_policy::ModelFile::open(std::path::Path::new(path), &stageact_policy::Sidecar::Auto)
+        .map_err(|e| TractError::msg(e.to_string()))?
+        .contract
+        .input_shapes();
     let mut model = onnx().model_for_path(path)?;
     let n_inputs = model.input_outlets()?.len();
     let mut inputs = TVec::new();
     for ix in 0..n_inputs {
         let name = model.node(model.input_outlets()?[ix].node).name.clone();
-        let shape: Vec<usize> = match name.as_str() {
-            "image" => vec![1, 3, 120, 160],
-            "qpos" => vec![1, 29],
-            "stage" => vec![1, 5],
-            other => panic!("unknown input {other}"),
-        };
+        // The input shapes the model's own contract declares (as `Policy::load` fixes them).
+        let shape: Vec<usize> = shapes
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, s)| s.clone())
+            .unwrap_or_else(|| panic!("input {name}: not in the model's contract"));
         model.set_input_fact(ix, InferenceFact::dt_shape(f32::datum_type(), shape.clone()))?;
         inputs.push(Tensor::zero::<f32>(&shape)?);
     }
