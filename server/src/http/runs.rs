@@ -307,15 +307,20 @@ pub async fn edit(
     let by = super::client_name(&headers);
     let store = store_of(&state);
     blocking(move || {
-        let id = store::parse_id(&id)?;
-        if store.summary(id)?.status == RecordingStatus::Recording {
-            return Err(ReviewError::Conflict(format!(
-                "run {id} is still being recorded; mark its outcome with mark_outcome, or edit it once it has finished"
-            )));
-        }
+        let id = finished_run(&store, &id, "mark its outcome with mark_outcome, or edit it once it has finished")?;
         Ok(Json(store.edit(id, edit, &by)?))
     })
     .await
+}
+
+/// The id in `id` of a run that has finished recording; a run still being recorded is a conflict
+/// whose message ends with `instead` (what to do).
+fn finished_run(store: &RunStore, id: &str, instead: &str) -> std::result::Result<u64, ReviewError> {
+    let id = store::parse_id(id)?;
+    if store.summary(id)?.status == RecordingStatus::Recording {
+        return Err(ReviewError::Conflict(format!("run {id} is still being recorded; {instead}")));
+    }
+    Ok(id)
 }
 
 /// The stages as recorded: the first of each run of equal stages in the ticks, as segments.
@@ -364,12 +369,7 @@ pub async fn annotate(
     let by = super::client_name(&headers);
     let store = store_of(&state);
     blocking(move || {
-        let id = store::parse_id(&id)?;
-        if store.summary(id)?.status == RecordingStatus::Recording {
-            return Err(ReviewError::Conflict(format!(
-                "run {id} is still being recorded; annotate it once it has finished"
-            )));
-        }
+        let id = finished_run(&store, &id, "annotate it once it has finished")?;
         let d = store.data(id)?;
         let a = annotation::annotate(&d, b.segments, &by).map_err(|m| ReviewError::Bad(format!("run {id}: {m}")))?;
         annotation::write(&store.run_dir(id), &a)?;
