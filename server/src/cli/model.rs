@@ -247,6 +247,14 @@ fn stage_index(c: &Contract, given: Option<&str>) -> anyhow::Result<usize> {
     }
 }
 
+/// Says on standard error where `--device cuda|auto` fell back to the CPU, and why.
+fn say_fallback(policy: &Policy) {
+    let p = policy.placement();
+    if let Some(why) = &p.fallback {
+        eprintln!("--device {}: running on the CPU: {why}", p.requested);
+    }
+}
+
 fn run_once(a: &RunArgs) -> anyhow::Result<()> {
     let mut policy = Policy::load(
         &a.model,
@@ -257,9 +265,7 @@ fn run_once(a: &RunArgs) -> anyhow::Result<()> {
             ..Default::default()
         },
     )?;
-    if let Some(why) = &policy.placement().fallback {
-        eprintln!("--device {}: running on the CPU: {why}", a.device);
-    }
+    say_fallback(&policy);
     let c = policy.contract().clone();
     let qpos: Vec<f32> = serde_json::from_str(&a.qpos)
         .with_context(|| format!("--qpos: expected a JSON array of {} numbers", c.state_dim))?;
@@ -322,9 +328,7 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
             device: a.device,
         };
         let mut policy = Policy::load(&a.model, &options)?;
-        if let Some(why) = &policy.placement().fallback {
-            eprintln!("--device {}: running on the CPU: {why}", a.device);
-        }
+        say_fallback(&policy);
         let this_load = t0.elapsed().as_secs_f64() * 1e3;
         let obs = Observation { frame: Frame::rgb(&pixels, w, h), qpos: &qpos, stage: &stage };
         for _ in 0..5 {
