@@ -168,11 +168,23 @@ impl StageSource {
         let moved = if self.sequence.is_empty() {
             follower.update(probs)?
         } else {
-            // The program's stages up to the next one; the rest of the estimate is no evidence.
+            // The program's stages up to the next one. A stage the program skips counts for the
+            // first of them after it: on a latch-free door (S1 S4 S5) an estimate of "approach
+            // the handle" or "press" (S2, S3) says the search is over, and the door's program
+            // says that means the push. A later stage of the program is no evidence yet.
             let reach = &self.sequence[..(self.index + 2).min(self.sequence.len())];
             let mut masked = [0.0f32; 5];
-            for s in reach {
-                masked[s.index()] = probs[s.index()];
+            for s in Stage::ALL {
+                let counts_for = if reach.contains(&s) {
+                    Some(s)
+                } else if self.sequence.contains(&s) {
+                    None
+                } else {
+                    reach.iter().copied().filter(|r| *r > s).min()
+                };
+                if let Some(r) = counts_for {
+                    masked[r.index()] += probs[s.index()];
+                }
             }
             let sum: f32 = masked.iter().sum();
             if sum.is_finite() && sum > 0.0 {
@@ -272,6 +284,18 @@ mod tests {
         let mut free = auto_along(&[Stage::S1, Stage::S4, Stage::S5]);
         let moves: Vec<_> = (0..5).map(|_| free.on_estimate(&push)).collect();
         assert_eq!(moves[4], Some(EstimateMove::Stage(Stage::S4)), "{moves:?}");
+        // At the door, an estimate split between "approach the handle" and "push" (the doors
+        // look alike): along the latch-free program the skipped S2 and S3 count for S4, so it
+        // moves on; along the latched one it is S2's turn.
+        let at_the_door = [0.15, 0.5, 0.05, 0.3, 0.0];
+        let mut free = auto_along(&[Stage::S1, Stage::S4, Stage::S5]);
+        let moves: Vec<_> = (0..5).map(|_| free.on_estimate(&at_the_door)).collect();
+        assert_eq!(moves, [None, None, None, None, Some(EstimateMove::Stage(Stage::S4))]);
+        // … and holds S4 on it (S2 and S3 are S4's there), never back to S1.
+        assert!((0..40).all(|_| free.on_estimate(&at_the_door).is_none()));
+        let mut latched = auto_along(&CANONICAL);
+        let moves: Vec<_> = (0..5).map(|_| latched.on_estimate(&at_the_door)).collect();
+        assert_eq!(moves[4], Some(EstimateMove::Stage(Stage::S2)), "{moves:?}");
         // Nothing on a stage it may reach: refused as no evidence.
         let mut none = auto_along(&[Stage::S1, Stage::S2]);
         assert_eq!(none.on_estimate(&[0.0, 0.0, 0.0, 1.0, 0.0]), None);
