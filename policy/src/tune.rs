@@ -5,8 +5,10 @@
 //! a user can A/B it with `stageact model bench --no-rewrites`): [`tiled_convs`] runs the image
 //! backbone's convolutions as [`TiledConv`], a direct AVX-512 (or AVX2) convolution with the
 //! following Relu folded in, and [`direct_convs_for_few_inputs`] runs what it left with few inputs
-//! per output point (a 3-channel stem on a host with neither) as tract's `DirectSpatialConv`. Both are
-//! exact up to float rounding. The pool side: [`kernel_pool`] builds the kernels' pool (and lowers
+//! per output point (a 3-channel stem on a host with neither) as tract's `DirectSpatialConv`, and
+//! on x86 [`row_softmaxes`] runs every softmax over trailing axes as
+//! [`crate::row_softmax::RowSoftmax`] (tract has a whole-row softmax kernel only on aarch64).
+//! All are exact up to float rounding. The pool side: [`kernel_pool`] builds the kernels' pool (and lowers
 //! tract's threading gate for it), [`run_on`] starts a run on it with the other workers awake
 //! ([`with_awake_workers`]).
 //!
@@ -27,10 +29,11 @@
 //! ([`MAX_DIRECT_K`]) is rewired to tract's own direct convolution instead (a filter along W, which
 //! tract only takes for output rows ≥ 128 points). `LoadOptions::rewrites = false` / `model bench
 //! --no-rewrites` turns both off for an A/B; `STAGEACT_TILED_ISA=avx2|off` caps `TiledConv` alone.
-//! [`TiledConv`] is the crate's only unsafe code (SIMD intrinsics and the tile's pointer
+//! [`TiledConv`] holds the crate's unsafe code (SIMD intrinsics and the tile's pointer
 //! arithmetic), confined to its module and tested against a direct convolution over odd shapes;
-//! results agree with tract's to float rounding, and the golden tests run through it. It is a tract
-//! op of ours (tract's `TypedOp`/`EvalOp` traits, no fork of tract).
+//! results agree with tract's to float rounding, and the golden tests run through it. The only other
+//! `unsafe` is `row_softmax`'s call into its AVX2 build once the CPU has been checked for AVX2. Both
+//! are tract ops of ours (tract's `TypedOp`/`EvalOp` traits, no fork of tract).
 
 use std::sync::Arc;
 
@@ -42,6 +45,7 @@ use tract_onnx::tract_core::ops::cnn::wire_reshape_bias_for_bin;
 use tract_onnx::tract_core::ops::math::Max;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
+use crate::row_softmax::row_softmaxes;
 use crate::tiled_conv::{Geometry, TiledConv};
 
 /// The most inputs per output point (input channels × kernel taps) a convolution may have to be
@@ -107,9 +111,9 @@ fn plain_f32_2d(conv: &Conv, x_fact: &TypedFact) -> bool {
 
 /// The rewrites `Policy::load` applies between declutter and codegen: [`tiled_convs`], then
 /// [`direct_convs_for_few_inputs`] for the convolutions the first left (all of them on a host
-/// without AVX-512F or AVX2). Returns how many nodes were rewired.
+/// without AVX-512F or AVX2), then [`row_softmaxes`] on x86. Returns how many nodes were rewired.
 pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
-    Ok(tiled_convs(model)? + direct_convs_for_few_inputs(model)?)
+    Ok(tiled_convs(model)? + direct_convs_for_few_inputs(model)? + row_softmaxes(model)?)
 }
 
 /// Runs every f32 2-D convolution that [`TiledConv`] takes as one, with the Relu that follows it
@@ -272,7 +276,9 @@ pub fn with_awake_workers<R: Send>(run: impl FnOnce() -> R + Send) -> R {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::row_softmax::RowSoftmax;
     use rayon::prelude::*;
+    use tract_onnx::tract_core::ops::nn::Softmax;
 
     /// Runs with nested parallel loops finish, give the serial result, and leave no spinner
     /// behind (the next run would hang on a busy pool otherwise), at 2 and 3 workers and
@@ -344,15 +350,21 @@ mod tests {
 
     /// `rewrite` on the bundled model: where `TiledConv` has an instruction set, all four
     /// backbone convs become one with their Relus folded in (no `Conv` and no `max` left in the
-    /// backbone); elsewhere the stem becomes the direct conv. Either way the chunk matches the
-    /// plain plan's.
+    /// backbone); elsewhere the stem becomes the direct conv. On x86 every softmax (the keypoint
+    /// token's and the attention's) becomes a `RowSoftmax`. Either way the chunk matches the plain
+    /// plan's.
     #[test]
     fn rewrite_tiles_the_backbone_and_keeps_the_output() {
         let mut tuned = bundled_decluttered();
+        let softmaxes = tuned.nodes().iter().filter(|n| n.op_is::<Softmax>()).count();
+        assert!(softmaxes >= 2, "the keypoint token's softmax and at least one attention's, found {softmaxes}");
         let rewired = rewrite(&mut tuned).unwrap();
         let count = |pred: &dyn Fn(&TypedNode) -> bool| tuned.nodes().iter().filter(|n| pred(n)).count();
+        let row_softmaxes = if cfg!(target_arch = "x86_64") { softmaxes } else { 0 };
+        assert_eq!(count(&|n| n.op_is::<RowSoftmax>()), row_softmaxes);
+        assert_eq!(count(&|n| n.op_is::<Softmax>()), softmaxes - row_softmaxes);
         if crate::tiled_conv::Isa::detect().is_some() {
-            assert_eq!(rewired, 4);
+            assert_eq!(rewired, 4 + row_softmaxes);
             assert_eq!(count(&|n| n.op_is::<TiledConv>()), 4);
             assert_eq!(count(&|n| n.op_is::<Conv>()), 0);
             let relus =

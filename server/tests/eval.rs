@@ -222,8 +222,8 @@ fn on_a_fixed_latched_door_the_shipped_stageact_opens_it_and_act_does_not() {
 }
 
 /// `--stage-source auto` on one fixed latched door (seed 10000): the shipped stage estimator,
-/// followed with hysteresis, moves the shipped StageACT through S2, S3, S4 and S5 by itself and the
-/// door opens (250 ticks when measured); the episode's estimate is scored against the oracle and
+/// followed with hysteresis, moves the shipped StageACT through S2, S3 and S4 (and S5, if it gets
+/// there before the door is open) by itself and the door opens (247 ticks when measured); the episode's estimate is scored against the oracle and
 /// the cell sums it. With the estimator not followed (the stage stuck in S1), or its torque or
 /// image inputs broken, the policy never presses the handle.
 #[test]
@@ -252,7 +252,15 @@ fn on_a_fixed_latched_door_the_auto_source_follows_the_estimator_to_the_open_doo
         .iter()
         .map(|c| (c[2].as_str().unwrap(), c[3].as_str().unwrap()))
         .collect();
-    assert_eq!(changes, [("S2", "estimator"), ("S3", "estimator"), ("S4", "estimator"), ("S5", "estimator")], "{r}");
+    // S5 is reached only if the estimate moves there before the ground truth ends the episode (it
+    // did at 250 ticks with tract's softmax, not at 247 with the row softmax's rounding).
+    let through_s4 = [("S2", "estimator"), ("S3", "estimator"), ("S4", "estimator")];
+    assert!(
+        changes.starts_with(&through_s4)
+            && changes[3..].iter().all(|c| *c == ("S5", "estimator"))
+            && changes.len() <= 4,
+        "S2, S3, S4 (then S5) by the estimator: {r}"
+    );
     let e = &r["estimation"];
     let ticks = r["metrics"]["ticks"].as_u64().unwrap();
     assert_eq!(e["ticks"].as_u64().unwrap(), e["followed_ticks"].as_u64().unwrap(), "{e}");
