@@ -141,8 +141,14 @@ impl Op for RowSoftmax {
 impl EvalOp for RowSoftmax {
     op_out_of_plan!();
 
-    fn eval(&self, _ctx: &EvalContext<'_>, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+    fn eval(&self, ctx: &EvalContext<'_>, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let input = args_1!(inputs);
+        if input.strides() != &*Tensor::natural_strides(input.shape()) {
+            // Not one row after another in memory: tract's own softmax walks any layout.
+            let rank = input.rank();
+            let axes = (rank - self.trailing_axes..rank).collect();
+            return Softmax::new(axes, None, SoftmaxKind::Softmax).eval(ctx, tvec!(input));
+        }
         let mut output = input.into_tensor();
         let row_len = self.row_len(output.shape());
         softmax_rows(output.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?, row_len);
