@@ -214,7 +214,7 @@ test("live supervision, prompting, lease, abort, then review", { timeout: 240000
   assert.ok(await page.$('button.stage.current[data-stage="S4"]'), "still S4 after bob's refused prompt");
 
   // Main-thread work with the camera at ~30 fps and telemetry at 30 Hz, over 5 s.
-  const perf = await page.evaluate(async () => {
+  const measure = () => page.evaluate(async () => {
     const s = window.stageact;
     const long = [];
     const obs = new PerformanceObserver((l) => long.push(...l.getEntries().map((e) => e.duration)));
@@ -247,6 +247,7 @@ test("live supervision, prompting, lease, abort, then review", { timeout: 240000
       ourLongestScriptMs: ours.reduce((x, y) => Math.max(x, y), 0),
     };
   });
+  const perf = await measure();
   console.log(`main-thread work: ${JSON.stringify(perf)}`);
   writeFileSync(join(artifacts, "main-thread.json"), JSON.stringify(perf, null, 2));
   assert.ok(perf.messagesPerS > 20, `messages per second: ${perf.messagesPerS}`);
@@ -261,9 +262,22 @@ test("live supervision, prompting, lease, abort, then review", { timeout: 240000
   // runs on the two cores. One CI run saw 23 of them, 2288 ms in 5 s, while the page's own
   // handlers and drawing took 46 ms/s. What is ours in them is asserted: the long animation
   // frames name their scripts, and no script of the page may run 200 ms at a stretch (a handler
-  // that blocks the thread — a synchronous decode, a redraw of all history — does).
+  // that blocks the thread — a synchronous decode, a redraw of all history — does). A script's
+  // duration is wall-clock, and one CI run saw a single 208.5 ms script while the host stalled the
+  // whole page once (one 456 ms long task; handlers 37 ms/s; the next two runs: 21 and 0 ms): so a
+  // window that fails is measured once more, and the second must pass. A handler that blocks does
+  // so again (busy-waiting 250 ms on every 20th status message fails both windows).
   assert.ok(perf.loafSupported, "this Chromium reports long animation frames");
-  assert.ok(perf.ourLongestScriptMs < 200, `the page's longest script in a long frame: ${perf.ourLongestScriptMs} ms (bound 200)`);
+  let longest = perf.ourLongestScriptMs;
+  if (longest >= 200) {
+    const again = await measure();
+    console.log(`a ${longest} ms script; the same 5 s measured again: ${JSON.stringify(again)}`);
+    longest = again.ourLongestScriptMs;
+    assert.ok(
+      longest < 200,
+      `the page's longest script in a long frame: ${perf.ourLongestScriptMs} ms, and ${longest} ms in a second window (bound 200)`,
+    );
+  }
 
   await page.screenshot({ path: join(artifacts, "live.png") });
 
