@@ -223,8 +223,8 @@ fn on_a_fixed_latched_door_the_shipped_stageact_opens_it_and_act_does_not() {
 
 /// `--stage-source auto` on one fixed latched door (seed 10000): the shipped stage estimator,
 /// followed with hysteresis, moves the shipped StageACT through S2, S3 and S4 (and S5, if it gets
-/// there before the door is open) by itself and the door opens (247 ticks when measured); the episode's estimate is scored against the oracle and
-/// the cell sums it. With the estimator not followed (the stage stuck in S1), or its torque or
+/// there before the door is open) by itself and the door opens (247 ticks when measured); the
+/// episode's estimate is scored against the oracle and the cell sums it. With the estimator not followed (the stage stuck in S1), or its torque or
 /// image inputs broken, the policy never presses the handle.
 #[test]
 fn on_a_fixed_latched_door_the_auto_source_follows_the_estimator_to_the_open_door() {
