@@ -11,7 +11,11 @@
 //! no float-to-int conversion), built twice: for the target's baseline (SSE2 on x86-64) and, where
 //! the CPU has it, for AVX2 — the same operations in the same order, so the same bits on either
 //! (tested). The one `unsafe` is the call into the AVX2 build after the CPU was checked for it.
-//! [`row_softmaxes`] puts [`RowSoftmax`] where tract's `Softmax` was.
+//! [`row_softmaxes`] puts [`RowSoftmax`] where tract's `Softmax` was. Where the exported attention
+//! padded its scores with −∞ keys for tract's own softmax (`Attention` in
+//! `policy/train/stageact/model.py`: a concatenation before the softmax, a slice after it), the
+//! row softmax runs on the unpadded scores and the concatenation and slice drop out: e^−∞ = 0, so
+//! the padding changes no weight (tested bit for bit).
 //!
 //! The exponential is Cephes' single-precision `expf` (range reduction by ln 2 in two parts, a
 //! degree-5 polynomial, the power of two built in the exponent bits): within 2 ulp of `f32::exp`
@@ -20,6 +24,7 @@
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
+use tract_onnx::tract_core::ops::array::{Slice, TypedConcat};
 use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
 
 /// Lanes the row loops are written for: one AVX register of f32, two SSE ones.
@@ -55,34 +60,51 @@ fn exp_nonpositive(x: f32) -> f32 {
 /// Runs the AVX2 build of [`softmax_rows_portable`] where the CPU has AVX2 (the same
 /// operations in the same order, so the same bits, 8 lanes at a time instead of SSE's 4).
 pub fn softmax_rows(buf: &mut [f32], row_len: usize) {
+    softmax_rows_padded(buf, row_len, row_len);
+}
+
+/// [`softmax_rows`] of rows padded with −∞ to `padded_len` values, without the padding: each
+/// row of `row_len` values in `buf` gets the first `row_len` values of the softmax of itself
+/// followed by `padded_len − row_len` times −∞, bit for bit (the sums are taken in the padded
+/// row's order, the padding's e^−∞ included).
+pub fn softmax_rows_padded(buf: &mut [f32], row_len: usize, padded_len: usize) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         #[allow(unsafe_code)]
         // SAFETY: `softmax_rows_avx2` only needs AVX2, which the CPU was just found to have.
         unsafe {
-            softmax_rows_avx2(buf, row_len)
+            softmax_rows_avx2(buf, row_len, padded_len)
         };
         return;
     }
-    softmax_rows_portable(buf, row_len);
+    softmax_rows_portable(buf, row_len, padded_len);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn softmax_rows_avx2(buf: &mut [f32], row_len: usize) {
-    softmax_rows_portable(buf, row_len);
+fn softmax_rows_avx2(buf: &mut [f32], row_len: usize, padded_len: usize) {
+    softmax_rows_portable(buf, row_len, padded_len);
 }
 
-/// [`softmax_rows`] for any CPU, written so that the compiler vectorises it for the instruction
-/// set it is compiled for (SSE2 on a plain x86-64 build; AVX2 inlined into `softmax_rows_avx2`).
+/// [`softmax_rows_padded`] for any CPU, written so that the compiler vectorises it for the
+/// instruction set it is compiled for (SSE2 on a plain x86-64 build; AVX2 inlined into
+/// `softmax_rows_avx2`). The row's sum is taken as eight running sums (one AVX register) over
+/// the padded row's whole chunks of eight, added up, then its last values one by one.
 #[inline(always)]
-pub fn softmax_rows_portable(buf: &mut [f32], row_len: usize) {
+pub fn softmax_rows_portable(buf: &mut [f32], row_len: usize, padded_len: usize) {
     if row_len == 0 {
         return;
     }
     debug_assert!(buf.len().is_multiple_of(row_len), "{} values are not whole rows of {row_len}", buf.len());
+    let padded_len = padded_len.max(row_len);
+    // The padded row: whole chunks up to `padded_body`, then its tail.
+    let padded_body = padded_len - padded_len % LANES;
+    // The row's values in whole chunks of the padded row; the rest of the row follows them.
+    let whole = row_len.min(padded_body) / LANES * LANES;
+    // What the padded row's exponential gives a −∞ (its clamp: e^−87, not 0).
+    let pad = exp_nonpositive(f32::NEG_INFINITY);
     for row in buf.chunks_exact_mut(row_len) {
-        let (body, tail) = row.split_at_mut(row_len - row_len % LANES);
+        let (body, tail) = row.split_at(row_len - row_len % LANES);
         let mut m = [f32::NEG_INFINITY; LANES];
         for chunk in body.chunks_exact(LANES) {
             for (m, &x) in m.iter_mut().zip(chunk) {
@@ -90,6 +112,7 @@ pub fn softmax_rows_portable(buf: &mut [f32], row_len: usize) {
             }
         }
         let max = tail.iter().chain(&m).fold(f32::NEG_INFINITY, |a, &x| if x > a { x } else { a });
+        let (body, rest) = row.split_at_mut(whole);
         let mut s = [0.0f32; LANES];
         for chunk in body.chunks_exact_mut(LANES) {
             for (s, x) in s.iter_mut().zip(chunk) {
@@ -97,10 +120,31 @@ pub fn softmax_rows_portable(buf: &mut [f32], row_len: usize) {
                 *s += *x;
             }
         }
+        // Past the row's whole chunks: its last values, then the padding, in the padded order.
+        let mut rest = rest.iter_mut();
+        let mut next = || match rest.next() {
+            Some(x) => {
+                *x = exp_nonpositive(*x - max);
+                *x
+            }
+            None => pad,
+        };
+        let mut pad_chunks = (padded_body - whole) / LANES;
+        if pad_chunks > 0 && whole < row_len {
+            // The chunk the row ends in.
+            for s in s.iter_mut() {
+                *s += next();
+            }
+            pad_chunks -= 1;
+        }
+        for _ in 0..pad_chunks {
+            for s in s.iter_mut() {
+                *s += pad;
+            }
+        }
         let mut sum: f32 = s.iter().sum();
-        for x in tail.iter_mut() {
-            *x = exp_nonpositive(*x - max);
-            sum += *x;
+        for _ in padded_body..padded_len {
+            sum += next();
         }
         let inv = 1.0 / sum;
         for x in row.iter_mut() {
@@ -109,11 +153,14 @@ pub fn softmax_rows_portable(buf: &mut [f32], row_len: usize) {
     }
 }
 
-/// tract's f32 `Softmax` over trailing axes, run by [`softmax_rows`].
+/// tract's f32 `Softmax` over trailing axes, run by [`softmax_rows_padded`].
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct RowSoftmax {
     /// How many trailing axes a row spans.
     pub trailing_axes: usize,
+    /// Where the row stands for the first values of a row padded with −∞ to this many (the
+    /// exported attention's padding, taken out by [`row_softmaxes`]); `None`: the row itself.
+    pub padded_len: Option<usize>,
 }
 
 impl RowSoftmax {
@@ -128,7 +175,10 @@ impl Op for RowSoftmax {
     }
 
     fn info(&self) -> TractResult<Vec<String>> {
-        Ok(vec![format!("over the last {} axes", self.trailing_axes)])
+        Ok(vec![match self.padded_len {
+            Some(p) => format!("over the last {} axes, as padded with −∞ to {p}", self.trailing_axes),
+            None => format!("over the last {} axes", self.trailing_axes),
+        }])
     }
 
     fn validation(&self) -> Validation {
@@ -151,7 +201,8 @@ impl EvalOp for RowSoftmax {
         }
         let mut output = input.into_tensor();
         let row_len = self.row_len(output.shape());
-        softmax_rows(output.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?, row_len);
+        let padded_len = self.padded_len.unwrap_or(row_len);
+        softmax_rows_padded(output.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?, row_len, padded_len);
         Ok(tvec!(output.into_tvalue()))
     }
 }
@@ -194,19 +245,112 @@ pub fn row_softmaxes(model: &mut TypedModel) -> TractResult<usize> {
         {
             continue;
         }
-        let op = RowSoftmax { trailing_axes: axes.len() };
+        let op = RowSoftmax { trailing_axes: axes.len(), padded_len: None };
         let (name, x) = (node.name.clone(), node.inputs[0]);
-        let patch =
-            TypedModelPatch::replace_single_op(model, node, &[x], op)?.with_context(format!("row softmax for {name}"));
+        let patch = if let Some((scores, sliced, padded_len)) = padding_around(model, node)? {
+            let op = RowSoftmax { padded_len: Some(padded_len), ..op };
+            let mut patch = TypedModelPatch::new(format!("row softmax for {name}, unpadded"));
+            let scores = patch.tap_model(model, scores)?;
+            let weights = patch.wire_node(format!("{name}.unpadded"), op, &[scores])?[0];
+            patch.shunt_outside(model, sliced, weights)?;
+            patch
+        } else {
+            TypedModelPatch::replace_single_op(model, node, &[x], op)?.with_context(format!("row softmax for {name}"))
+        };
         patch.apply(model)?;
         rewired += 1;
     }
     Ok(rewired)
 }
 
+/// For a softmax over the last axis whose input is its scores concatenated with −∞ constants on
+/// that axis, and whose only use is the slice of the scores' own keys: the scores, the slice's
+/// output and the padded row's length. The concatenation and the slice must have no other use,
+/// the softmax's output must not be a model output.
+fn padding_around(model: &TypedModel, softmax: &TypedNode) -> TractResult<Option<(OutletId, OutletId, usize)>> {
+    let rank = model.outlet_fact(softmax.inputs[0])?.rank();
+    let concat = model.node(softmax.inputs[0].node);
+    let Some(cat) = concat.op_as::<TypedConcat>() else { return Ok(None) };
+    if cat.axis + 1 != rank || concat.inputs.len() < 2 || concat.outputs[0].successors.len() != 1 {
+        return Ok(None);
+    }
+    for pad in &concat.inputs[1..] {
+        let Some(k) = &model.outlet_fact(*pad)?.konst else { return Ok(None) };
+        if k.datum_type() != f32::datum_type()
+            || !k.try_as_plain_ram()?.as_slice::<f32>()?.iter().all(|&v| v == f32::NEG_INFINITY)
+        {
+            return Ok(None);
+        }
+    }
+    let scores = concat.inputs[0];
+    let keys = model.outlet_fact(scores)?.shape[cat.axis].clone();
+    let [use_] = &*softmax.outputs[0].successors else { return Ok(None) };
+    if model.output_outlets()?.contains(&softmax.id.into()) {
+        return Ok(None);
+    }
+    let slice = model.node(use_.node);
+    match slice.op_as::<Slice>() {
+        Some(sl) if sl.axis == cat.axis && sl.start == TDim::from(0) && sl.end == keys => {
+            let padded = model.outlet_fact(softmax.inputs[0])?.shape[cat.axis].to_usize()?;
+            Ok(Some((scores, slice.id.into(), padded)))
+        }
+        _ => Ok(None),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The exported attention's pattern: 23 keys padded with 41 −∞ to 64, the softmax, the slice
+    /// back to 23. Rewritten on x86 to one row softmax over the 23 keys (no concatenation or
+    /// slice left in the plan), with the same bits as the row softmax of the padded rows.
+    #[test]
+    fn a_softmax_over_minus_infinity_padding_runs_on_the_unpadded_scores() -> TractResult<()> {
+        let build = |pad: f32| -> TractResult<TypedModel> {
+            let mut model = TypedModel::default();
+            let x = model.add_source("scores", f32::fact([2, 3, 23]))?;
+            let fill = model.add_const("fill", tensor3(&[[[pad; 41]; 3]; 2]))?;
+            let cat = model.wire_node("cat", TypedConcat { axis: 2 }, &[x, fill])?[0];
+            let sm = model.wire_node("softmax", Softmax::new(tvec![2], None, SoftmaxKind::Softmax), &[cat])?[0];
+            let sl = model.wire_node("slice", Slice::new(2, 0, 23), &[sm])?[0];
+            model.select_output_outlets(&[sl])?;
+            Ok(model)
+        };
+        let input = Tensor::from_shape(&[2, 3, 23], &values(138, 5, 8.0))?;
+        let run = |m: TypedModel| -> TractResult<(Vec<f32>, Vec<String>)> {
+            let plan = m.into_optimized()?.into_runnable()?;
+            let ops = plan.model().nodes().iter().map(|n| n.op().name().to_string()).collect();
+            let out = plan.run(tvec!(input.clone().into()))?.remove(0).into_tensor();
+            Ok((out.try_as_plain_ram()?.as_slice::<f32>()?.to_vec(), ops))
+        };
+        let mut tuned = build(f32::NEG_INFINITY)?;
+        let rewired = row_softmaxes(&mut tuned)?;
+        let (got, ops) = run(tuned)?;
+        if !cfg!(target_arch = "x86_64") {
+            assert_eq!(rewired, 0);
+            return Ok(());
+        }
+        assert_eq!(rewired, 1);
+        assert!(!ops.iter().any(|o| o.contains("Concat") || o.contains("Slice") || o == "Softmax"), "{ops:?}");
+        assert_eq!(ops.iter().filter(|o| *o == "RowSoftmax").count(), 1, "{ops:?}");
+        // The padded rows through the row softmax, sliced: the same bits.
+        let mut padded: Vec<f32> = input
+            .try_as_plain_ram()?
+            .as_slice::<f32>()?
+            .chunks(23)
+            .flat_map(|row| row.iter().copied().chain([f32::NEG_INFINITY; 41]))
+            .collect();
+        softmax_rows(&mut padded, 64);
+        let want: Vec<f32> = padded.chunks(64).flat_map(|r| r[..23].to_vec()).collect();
+        assert_eq!(got, want);
+        // Padding that is not −∞ is left alone: the softmax is rewired in place, the rest kept.
+        let mut other = build(-1e9)?;
+        assert_eq!(row_softmaxes(&mut other)?, 1);
+        let (_, ops) = run(other)?;
+        assert!(ops.iter().any(|o| o.contains("Concat")), "{ops:?}");
+        Ok(())
+    }
 
     fn reference(buf: &[f32], row_len: usize) -> Vec<f32> {
         let mut out = Vec::with_capacity(buf.len());
@@ -268,16 +412,42 @@ mod tests {
     fn every_instruction_set_gives_the_same_bits() {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
-            for row_len in [1, 7, 8, 20, 64, 67] {
-                let input = values(9 * row_len, 3 + row_len as u32, 12.0);
-                let (mut fast, mut portable) = (input.clone(), input);
-                softmax_rows(&mut fast, row_len);
-                softmax_rows_portable(&mut portable, row_len);
-                assert!(fast.iter().zip(&portable).all(|(a, b)| a.to_bits() == b.to_bits()), "row_len {row_len}");
+            for row_len in [1usize, 7, 8, 20, 23, 64, 67] {
+                for padded_len in [row_len, row_len.next_multiple_of(64)] {
+                    let input = values(9 * row_len, 3 + row_len as u32, 12.0);
+                    let (mut fast, mut portable) = (input.clone(), input);
+                    softmax_rows_padded(&mut fast, row_len, padded_len);
+                    softmax_rows_portable(&mut portable, row_len, padded_len);
+                    let same = fast.iter().zip(&portable).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "row_len {row_len} padded to {padded_len}");
+                }
             }
             return;
         }
         eprintln!("skipped: one instruction set on this host (no AVX2), nothing to compare");
+    }
+
+    /// A row without its −∞ padding gets the bits the padded row gets, for every length against
+    /// paddings of whole, partial and several chunks.
+    #[test]
+    fn an_unpadded_row_gets_the_padded_rows_bits() {
+        for row_len in 1usize..=70 {
+            for padded_len in
+                [row_len, row_len + 1, row_len + 5, row_len.next_multiple_of(64), row_len.next_multiple_of(64) + 64]
+            {
+                let input = values(3 * row_len, 11 + row_len as u32, 9.0);
+                let mut got = input.clone();
+                softmax_rows_padded(&mut got, row_len, padded_len);
+                let mut padded: Vec<f32> = input
+                    .chunks(row_len)
+                    .flat_map(|r| r.iter().copied().chain(std::iter::repeat_n(f32::NEG_INFINITY, padded_len - row_len)))
+                    .collect();
+                softmax_rows(&mut padded, padded_len);
+                let want: Vec<f32> = padded.chunks(padded_len).flat_map(|r| r[..row_len].to_vec()).collect();
+                let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{row_len} values padded to {padded_len}");
+            }
+        }
     }
 
     #[test]

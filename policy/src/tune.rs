@@ -357,12 +357,20 @@ mod tests {
     fn rewrite_tiles_the_backbone_and_keeps_the_output() {
         let mut tuned = bundled_decluttered();
         let softmaxes = tuned.nodes().iter().filter(|n| n.op_is::<Softmax>()).count();
+        let attention = tuned.nodes().iter().filter(|n| n.op_is::<Softmax>() && n.name.contains("attn")).count();
         assert!(softmaxes >= 2, "the keypoint token's softmax and at least one attention's, found {softmaxes}");
         let rewired = rewrite(&mut tuned).unwrap();
-        let count = |pred: &dyn Fn(&TypedNode) -> bool| tuned.nodes().iter().filter(|n| pred(n)).count();
+        // The nodes still in use (a padded softmax's replacement leaves the old nodes unwired).
+        let live = tuned.eval_order().unwrap();
+        let count = |pred: &dyn Fn(&TypedNode) -> bool| live.iter().filter(|&&id| pred(tuned.node(id))).count();
         let row_softmaxes = if cfg!(target_arch = "x86_64") { softmaxes } else { 0 };
         assert_eq!(count(&|n| n.op_is::<RowSoftmax>()), row_softmaxes);
         assert_eq!(count(&|n| n.op_is::<Softmax>()), softmaxes - row_softmaxes);
+        // Every attention softmax (padded by the export) runs on its unpadded scores.
+        let unpadded = count(&|n| n.op_as::<RowSoftmax>().is_some_and(|r| r.padded_len.is_some()));
+        let want = if cfg!(target_arch = "x86_64") { attention } else { 0 };
+        assert!(attention >= 1, "the fixture's attention softmaxes");
+        assert_eq!(unpadded, want, "attention softmaxes without their padding");
         if crate::tiled_conv::Isa::detect().is_some() {
             assert_eq!(rewired, 4 + row_softmaxes);
             assert_eq!(count(&|n| n.op_is::<TiledConv>()), 4);

@@ -87,7 +87,9 @@ class Attention(nn.Module):
     and sliced back after it: exp(-inf) = 0, so the weights are unchanged (exact). It is there for
     tract, whose x86 softmax runs a row through its 64-lane kernels whole only when the row is a
     multiple of 64 floats and starts aligned; an 83-key row goes through scratch copies at about
-    three times the cost (BENCHMARKS.md, "Closing the gap").
+    three times the cost (BENCHMARKS.md, "Closing the gap"). On x86 the runtime now takes the
+    padding out again at load (``row_softmaxes`` in ``policy/src/row_softmax.rs``, with the padded
+    row's bits); exported models keep it, so that older runtimes and aarch64 run them unchanged.
     """
 
     KEY_MULTIPLE = 64
