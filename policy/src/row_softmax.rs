@@ -14,8 +14,9 @@
 //! [`row_softmaxes`] puts [`RowSoftmax`] where tract's `Softmax` was. Where the exported attention
 //! padded its scores with −∞ keys for tract's own softmax (`Attention` in
 //! `policy/train/stageact/model.py`: a concatenation before the softmax, a slice after it), the
-//! row softmax runs on the unpadded scores and the concatenation and slice drop out: e^−∞ = 0, so
-//! the padding changes no weight (tested bit for bit).
+//! row softmax runs on the unpadded scores and the concatenation and slice drop out; it sums each
+//! row in the padded row's order, the padding's e^−∞ included, so the weights keep their bits
+//! (tested for every row length against several paddings).
 //!
 //! The exponential is Cephes' single-precision `expf` (range reduction by ln 2 in two parts, a
 //! degree-5 polynomial, the power of two built in the exponent bits): within 2 ulp of `f32::exp`
@@ -194,7 +195,8 @@ impl EvalOp for RowSoftmax {
     fn eval(&self, ctx: &EvalContext<'_>, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let input = args_1!(inputs);
         if input.strides() != &*Tensor::natural_strides(input.shape()) {
-            // Not one row after another in memory: tract's own softmax walks any layout.
+            // Not one row after another in memory: tract's own softmax walks any layout (for an
+            // unpadded row, the same weights to rounding, without the padded row's bits).
             let rank = input.rank();
             let axes = (rank - self.trailing_axes..rank).collect();
             return Softmax::new(axes, None, SoftmaxKind::Softmax).eval(ctx, tvec!(input));
@@ -247,7 +249,9 @@ pub fn row_softmaxes(model: &mut TypedModel) -> TractResult<usize> {
         }
         let op = RowSoftmax { trailing_axes: axes.len(), padded_len: None };
         let (name, x) = (node.name.clone(), node.inputs[0]);
-        let patch = if let Some((scores, sliced, padded_len)) = padding_around(model, node)? {
+        // A padded row is one axis long (the attention's keys).
+        let padding = if axes.len() == 1 { padding_around(model, node)? } else { None };
+        let patch = if let Some((scores, sliced, padded_len)) = padding {
             let op = RowSoftmax { padded_len: Some(padded_len), ..op };
             let mut patch = TypedModelPatch::new(format!("row softmax for {name}, unpadded"));
             let scores = patch.tap_model(model, scores)?;
@@ -345,6 +349,17 @@ mod tests {
         let want: Vec<f32> = padded.chunks(64).flat_map(|r| r[..23].to_vec()).collect();
         assert_eq!(got, want);
         // Padding that is not −∞ is left alone: the softmax is rewired in place, the rest kept.
+        // A softmax over the last two axes of a padded concatenation is not an attention's: kept.
+        let mut two = TypedModel::default();
+        let x = two.add_source("scores", f32::fact([2, 3, 23]))?;
+        let fill = two.add_const("fill", tensor3(&[[[f32::NEG_INFINITY; 41]; 3]; 2]))?;
+        let cat = two.wire_node("cat", TypedConcat { axis: 2 }, &[x, fill])?[0];
+        let sm = two.wire_node("softmax", Softmax::new(tvec![1, 2], None, SoftmaxKind::Softmax), &[cat])?[0];
+        let sl = two.wire_node("slice", Slice::new(2, 0, 23), &[sm])?[0];
+        two.select_output_outlets(&[sl])?;
+        assert_eq!(row_softmaxes(&mut two)?, 1);
+        let (_, ops) = run(two)?;
+        assert!(ops.iter().any(|o| o.contains("Concat")), "{ops:?}");
         let mut other = build(-1e9)?;
         assert_eq!(row_softmaxes(&mut other)?, 1);
         let (_, ops) = run(other)?;
