@@ -8,7 +8,7 @@
 //! against JPEGs that Pillow's libjpeg-turbo made (`tests/golden.rs`).
 //!
 //! Its SIMD encoder (built with NASM where `nasm` is installed; without it the C code: the same
-//! bytes, at four to five times the cost) encodes a 640×480 frame in under a millisecond on an AVX2
+//! bytes, at four to six times the cost) encodes a 640×480 frame in under a millisecond on an AVX2
 //! host (BENCHMARKS.md, "Simulator"). The workspace `Cargo.toml` compiles the C library at
 //! opt-level 3 in dev builds too.
 

@@ -272,7 +272,8 @@ pub fn row_softmaxes(model: &mut TypedModel) -> TractResult<usize> {
 /// output and the padded row's length. The concatenation and the slice must have no other use,
 /// the softmax's output must not be a model output.
 fn padding_around(model: &TypedModel, softmax: &TypedNode) -> TractResult<Option<(OutletId, OutletId, usize)>> {
-    let rank = model.outlet_fact(softmax.inputs[0])?.rank();
+    let padded = model.outlet_fact(softmax.inputs[0])?;
+    let rank = padded.rank();
     let concat = model.node(softmax.inputs[0].node);
     let Some(cat) = concat.op_as::<TypedConcat>() else { return Ok(None) };
     if cat.axis + 1 != rank || concat.inputs.len() < 2 || concat.outputs[0].successors.len() != 1 {
@@ -295,8 +296,7 @@ fn padding_around(model: &TypedModel, softmax: &TypedNode) -> TractResult<Option
     let slice = model.node(use_.node);
     match slice.op_as::<Slice>() {
         Some(sl) if sl.axis == cat.axis && sl.start == TDim::from(0) && sl.end == keys => {
-            let padded = model.outlet_fact(softmax.inputs[0])?.shape[cat.axis].to_usize()?;
-            Ok(Some((scores, slice.id.into(), padded)))
+            Ok(Some((scores, slice.id.into(), padded.shape[cat.axis].to_usize()?)))
         }
         _ => Ok(None),
     }
@@ -311,12 +311,12 @@ mod tests {
     /// slice left in the plan), with the same bits as the row softmax of the padded rows.
     #[test]
     fn a_softmax_over_minus_infinity_padding_runs_on_the_unpadded_scores() -> TractResult<()> {
-        let build = |pad: f32| -> TractResult<TypedModel> {
+        let build = |pad: f32, axes: TVec<usize>| -> TractResult<TypedModel> {
             let mut model = TypedModel::default();
             let x = model.add_source("scores", f32::fact([2, 3, 23]))?;
             let fill = model.add_const("fill", tensor3(&[[[pad; 41]; 3]; 2]))?;
             let cat = model.wire_node("cat", TypedConcat { axis: 2 }, &[x, fill])?[0];
-            let sm = model.wire_node("softmax", Softmax::new(tvec![2], None, SoftmaxKind::Softmax), &[cat])?[0];
+            let sm = model.wire_node("softmax", Softmax::new(axes, None, SoftmaxKind::Softmax), &[cat])?[0];
             let sl = model.wire_node("slice", Slice::new(2, 0, 23), &[sm])?[0];
             model.select_output_outlets(&[sl])?;
             Ok(model)
@@ -328,7 +328,7 @@ mod tests {
             let out = plan.run(tvec!(input.clone().into()))?.remove(0).into_tensor();
             Ok((out.try_as_plain_ram()?.as_slice::<f32>()?.to_vec(), ops))
         };
-        let mut tuned = build(f32::NEG_INFINITY)?;
+        let mut tuned = build(f32::NEG_INFINITY, tvec![2])?;
         let rewired = row_softmaxes(&mut tuned)?;
         let (got, ops) = run(tuned)?;
         if !cfg!(target_arch = "x86_64") {
@@ -348,22 +348,13 @@ mod tests {
         softmax_rows(&mut padded, 64);
         let want: Vec<f32> = padded.chunks(64).flat_map(|r| r[..23].to_vec()).collect();
         assert_eq!(got, want);
-        // Padding that is not −∞ is left alone: the softmax is rewired in place, the rest kept.
-        // A softmax over the last two axes of a padded concatenation is not an attention's: kept.
-        let mut two = TypedModel::default();
-        let x = two.add_source("scores", f32::fact([2, 3, 23]))?;
-        let fill = two.add_const("fill", tensor3(&[[[f32::NEG_INFINITY; 41]; 3]; 2]))?;
-        let cat = two.wire_node("cat", TypedConcat { axis: 2 }, &[x, fill])?[0];
-        let sm = two.wire_node("softmax", Softmax::new(tvec![1, 2], None, SoftmaxKind::Softmax), &[cat])?[0];
-        let sl = two.wire_node("slice", Slice::new(2, 0, 23), &[sm])?[0];
-        two.select_output_outlets(&[sl])?;
-        assert_eq!(row_softmaxes(&mut two)?, 1);
-        let (_, ops) = run(two)?;
-        assert!(ops.iter().any(|o| o.contains("Concat")), "{ops:?}");
-        let mut other = build(-1e9)?;
-        assert_eq!(row_softmaxes(&mut other)?, 1);
-        let (_, ops) = run(other)?;
-        assert!(ops.iter().any(|o| o.contains("Concat")), "{ops:?}");
+        // Padding that is not −∞, or a softmax over the last two axes of a padded concatenation
+        // (not an attention's): the softmax is rewired in place, the concatenation kept.
+        for mut other in [build(-1e9, tvec![2])?, build(f32::NEG_INFINITY, tvec![1, 2])?] {
+            assert_eq!(row_softmaxes(&mut other)?, 1);
+            let (_, ops) = run(other)?;
+            assert!(ops.iter().any(|o| o.contains("Concat")), "{ops:?}");
+        }
         Ok(())
     }
 
