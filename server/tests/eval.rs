@@ -269,3 +269,51 @@ fn on_a_fixed_latched_door_the_auto_source_follows_the_estimator_to_the_open_doo
     assert_eq!(cell["ticks"], e["ticks"], "{cell}");
     assert!(cell["accuracy"].as_f64().unwrap() > 0.5, "{cell}");
 }
+
+#[test]
+fn expert_labels_record_the_experts_command_for_the_states_the_policy_reached() {
+    use stageact_server::record::read::run_data;
+    use stageact_server::record::store::RunStore;
+
+    let dir = std::env::temp_dir().join(format!("stageact-eval-labels-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    // The same episode twice (the shipped StageACT, a latched door), recorded with the policy's
+    // actions and with the expert's labels.
+    let mut runs = Vec::new();
+    for (name, extra) in [("policy", None), ("labels", Some("--expert-labels"))] {
+        let out = dir.join(name);
+        let mut args =
+            vec!["--n", "1", "--seed", "22", "--timeout", "3", "--jobs", "1", "--record", out.to_str().unwrap()];
+        args.extend(extra);
+        eval(&args);
+        let store = RunStore::open(&out).unwrap();
+        let summary = store.summary(1).unwrap();
+        runs.push((run_data(&store.mcap_path(1)).unwrap(), summary.robot.clone()));
+    }
+    let (policy, policy_robot) = &runs[0];
+    let (labels, labels_robot) = &runs[1];
+    assert!(!policy_robot.contains("DAgger") && labels_robot.contains("DAgger"), "{policy_robot} / {labels_robot}");
+    let acting = |d: &stageact_server::record::read::RunData| -> Vec<_> {
+        d.ticks.iter().filter(|t| !t.action.is_empty()).cloned().collect()
+    };
+    let (p, l) = (acting(policy), acting(labels));
+    assert!(p.len() > 60, "{} acting ticks in 3 s", p.len());
+    assert_eq!(p.len(), l.len());
+    let mut differ = 0;
+    let mut s1 = 0;
+    for (a, b) in p.iter().zip(&l) {
+        // The labeller changes nothing the robot does: the same states, the same commands sent.
+        assert_eq!(a.model_state, b.model_state, "tick {}: the labels moved the robot", a.tick);
+        assert_eq!(a.velocity, b.velocity, "tick {}", a.tick);
+        assert_eq!(a.stage, b.stage, "tick {}", a.tick);
+        differ += usize::from(a.action != b.action);
+        // In S1 the expert only turns: its label walks nowhere (a policy's vx is never exactly 0).
+        if b.stage == Some(stageact_server::stage::Stage::S1) {
+            s1 += 1;
+            assert_eq!(&b.action[29..31], &[0.0, 0.0], "tick {}: an S1 label that walks", b.tick);
+        }
+    }
+    assert!(s1 > 0, "the episode starts in S1");
+    assert!(differ * 10 > p.len() * 9, "only {differ} of {} ticks carry a label unlike the policy's action", p.len());
+    let _ = std::fs::remove_dir_all(&dir);
+}

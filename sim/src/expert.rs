@@ -231,6 +231,28 @@ impl Expert {
         self.stage
     }
 
+    /// Puts the expert in `stage` as if it had just begun it there (nothing, when it is in it
+    /// already): for labelling a run someone else drives (DAgger), whose stage is the oracle's,
+    /// not the expert's. Entering S3 starts the press from above the lever; entering S4 starts
+    /// the push afresh (the handle held again on a latched door, the right arm not yet up).
+    pub fn follow(&mut self, stage: Stage) {
+        if stage == self.stage {
+            return;
+        }
+        self.stage = stage;
+        match stage {
+            Stage::S3 => self.press_depth = 0.07,
+            Stage::S4 => {
+                self.push_ready = false;
+                self.let_go = false;
+                self.relatched = 0.0;
+                self.settle = 0.0;
+            }
+            Stage::S5 => self.settle = 0.0,
+            Stage::S1 | Stage::S2 => {}
+        }
+    }
+
     /// Whether it has finished (S5 and settled).
     pub fn done(&self) -> bool {
         self.stage == Stage::S5 && self.settle > 1.0

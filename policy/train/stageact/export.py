@@ -106,9 +106,23 @@ def main(argv: list[str] | None = None) -> int:
         "torch": meta["torch"],
         "final_loss": meta["history"][-1] if meta["history"] else None,
     }
+    if meta.get("init_from"):
+        # The lineage: the run these weights started from (and the export it was imported from).
+        base = meta["init_from"]
+        training["init_from"] = {"checkpoint": base["checkpoint"], "step": base["step"], "kind": base["kind"]}
+        if base.get("imported_from"):
+            imported = base["imported_from"]
+            earlier = imported.get("training") or {}
+            training["init_from"]["imported_from"] = {
+                "model": imported["model"], "steps": earlier.get("steps"), "git_commit": earlier.get("git_commit"),
+                "init_from": earlier.get("init_from")}
     seeds = meta["data"]["seeds"]
-    source = (f"stageact-console {meta['kind']} ({args.name or stem}), trained {step} steps on {len(meta['data']['runs'])} "
-              f"expert demonstrations (seeds {seeds[0]}–{seeds[-1]}), commit {meta['git_commit']}, torch {meta['torch']}")
+    trained = f"trained {step} steps"
+    if meta.get("init_from"):
+        base = meta["init_from"].get("imported_from", {}).get("model") or meta["init_from"]["checkpoint"]
+        trained = f"fine-tuned {step} steps from {Path(base).name} (step {meta['init_from']['step']})"
+    source = (f"stageact-console {meta['kind']} ({args.name or stem}), {trained} on {len(meta['data']['runs'])} "
+              f"recorded runs (seeds {seeds[0]}–{seeds[-1]}), commit {meta['git_commit']}, torch {meta['torch']}")
     props = metadata(cfg, stats, source, {"stageact.training": json.dumps(training)})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     export_onnx(policy, cfg, args.out, props)

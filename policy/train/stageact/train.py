@@ -422,6 +422,11 @@ def main(argv: list[str] | None = None) -> int:
         trainer.load_state_dict(init["model"])
         meta["init_from"] = {"checkpoint": str(args.init_from), "step": init["step"], "args": init["meta"].get("args"),
                              "kind": init["meta"]["kind"]}
+        if init["meta"].get("frozen_batch_norm"):
+            meta["frozen_batch_norm"] = True  # weights imported from an export (import_onnx.py)
+        if "imported_from" in init["meta"]:
+            imported = init["meta"]["imported_from"]
+            meta["init_from"]["imported_from"] = {"model": imported["model"], "training": imported.get("training")}
         print(f"starting from the weights of {args.init_from} (step {init['step']})", file=sys.stderr)
     batches = Batches(episodes, cfg, stats, args.augment_shift, device, args.stage_balance)
     stop = {"now": False}
@@ -432,6 +437,11 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     trainer.train()
+    if meta.get("frozen_batch_norm"):
+        # The batch norms' statistics are folded into the imported weights: keep them fixed.
+        for m in trainer.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.eval()
     bar = None
     if not args.no_progress:
         from tqdm import tqdm

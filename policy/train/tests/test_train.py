@@ -170,6 +170,74 @@ class Pipeline(unittest.TestCase):
             estimate.decode_effort(Path(self.tmp.name))
         self.assertIn("summary.json", str(e.exception))
 
+    def test_a_shipped_export_comes_back_as_a_checkpoint_that_trains_and_exports_the_same_model(self):
+        import onnx
+        import onnxruntime as ort
+        import torch
+
+        from stageact import import_onnx
+
+        models = Path(__file__).resolve().parents[2] / "models"
+        for name in ("stageact_door", "act_history_door"):
+            with self.subTest(model=name):
+                shipped = models / f"{name}.onnx"
+                ckpt = Path(self.tmp.name) / f"import-{name}" / "checkpoint.pt"
+                self.assertEqual(import_onnx.main(["--model", str(shipped), "--out", str(ckpt)]), 0)
+                state = torch.load(ckpt, weights_only=False)
+                self.assertTrue(state["meta"]["frozen_batch_norm"])
+                self.assertLess(state["meta"]["imported_from"]["max_abs_diff"], 1e-4)
+                kind = state["meta"]["kind"]
+                # A step at learning rate 0 from the import, then the export: the shipped function.
+                out = Path(self.tmp.name) / f"reimport-{name}"
+                args = ["--data", str(self.data), "--out", str(out), "--kind", kind, "--include-failed", "--batch", "4",
+                        "--cache", str(Path(self.tmp.name) / "cache-import"), "--no-progress", "--height", "60",
+                        "--width", "80", "--init-from", str(ckpt), "--steps", "1", "--lr", "0"]
+                if kind == "act-history":
+                    args += ["--history", "5"]
+                self.assertEqual(train.main(args), 0)
+                again = out / f"{name}.onnx"
+                self.assertEqual(export.main(["--checkpoint", str(out / "checkpoint.pt"), "--out", str(again)]), 0)
+                a = ort.InferenceSession(str(shipped), providers=["CPUExecutionProvider"])
+                b = ort.InferenceSession(str(again), providers=["CPUExecutionProvider"])
+                rng = np.random.default_rng(1)
+                feeds = {i.name: rng.normal(size=[d if isinstance(d, int) else 1 for d in i.shape]).astype(np.float32)
+                         for i in a.get_inputs()}
+                np.testing.assert_allclose(b.run(None, feeds)[0], a.run(None, feeds)[0], atol=1e-4)
+                props = {p.key: p.value for p in onnx.load(str(again)).metadata_props}
+                lineage = json.loads(props["stageact.training"])["init_from"]
+                self.assertEqual(lineage["imported_from"]["model"], str(shipped))
+                self.assertEqual(lineage["imported_from"]["steps"], 4000)
+                # With a learning rate the batch norms stay as imported (their statistics are in the
+                # weights); everything else moves.
+                tuned = Path(self.tmp.name) / f"tuned-{name}"
+                moved = args[:]
+                moved[moved.index("--out") + 1] = str(tuned)
+                moved[moved.index("--lr") + 1] = "1e-3"
+                self.assertEqual(train.main(moved), 0)
+                after = torch.load(tuned / "checkpoint.pt", weights_only=False)["model"]
+                before = state["model"]
+                for key in ("policy.backbone.body.1.running_mean", "policy.backbone.body.1.running_var"):
+                    self.assertTrue(torch.equal(after[key], before[key]), key)
+                self.assertFalse(torch.equal(after["policy.action_head.weight"], before["policy.action_head.weight"]))
+
+    def test_an_export_that_is_not_this_network_is_refused_naming_what_is_missing(self):
+        import onnx
+
+        from stageact import import_onnx
+
+        model = onnx.load(str(Path(__file__).resolve().parents[2] / "models" / "act_door.onnx"))
+        for init in model.graph.initializer:
+            if init.name == "decoder.ff2.bias":
+                init.name = "renamed"
+        for node in model.graph.node:
+            node.input[:] = ["renamed" if i == "decoder.ff2.bias" else i for i in node.input]
+        path = Path(self.tmp.name) / "renamed.onnx"
+        onnx.save(model, str(path))
+        with self.assertRaises(import_onnx.NotAnExport) as e:
+            import_onnx.policy_state(onnx.load(str(path)), path)
+        self.assertIn("expected one named bias added after it", str(e.exception))
+        self.assertIn(str(path), str(e.exception))
+
     def test_a_fixed_seed_reproduces_the_batches(self):
         eps = load_episodes([self.data], 120, 160, Path(self.tmp.name) / "cache-c", include_failed=True, workers=1)
         cfg = train.Config(num_stages=5)

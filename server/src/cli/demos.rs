@@ -175,6 +175,7 @@ fn run_block(
             first_seed: seeds.start,
             camera: CameraPath::Jpeg,
             expert: Some(Perturbation { scale: args.noise }),
+            expert_labels: false,
             inject: None,
         },
     )?;

@@ -103,6 +103,12 @@ pub struct EvalArgs {
     /// for the runs viewer or `serve --data-dir DIR`), to look at what a policy saw and did.
     #[arg(long, value_name = "DIR")]
     pub record: Option<PathBuf>,
+    /// With `--record`: each tick records the scripted expert's command for the state the policy
+    /// reached (the expert told the run's stage) as the run's action, in place of the policy's —
+    /// DAgger data for `python -m stageact.train --data DIR --include-failed`. What the robot
+    /// is sent, and so every outcome and metric, stays the policy's.
+    #[arg(long, requires = "record")]
+    pub expert_labels: bool,
     /// Write the JSON result here as well.
     #[arg(long, value_name = "FILE")]
     pub out: Option<PathBuf>,
@@ -550,8 +556,11 @@ fn run_block(
                 state_names: c.state_names.clone(),
                 action_names: c.action_names.clone(),
             };
-            let robot =
+            let mut robot =
                 format!("simulator (lockstep eval), doors {}, stage source {:?}", cell.doors.name(), cell.source);
+            if args.expert_labels {
+                robot.push_str(", actions recorded: the expert's labels for the policy's states (DAgger)");
+            }
             let rec = crate::record::recorder::Recorder::start(
                 crate::record::recorder::RecorderConfig::new(store.clone(), info, robot),
                 None,
@@ -571,6 +580,7 @@ fn run_block(
             first_seed: seeds.start,
             camera: args.camera_path,
             expert: None,
+            expert_labels: args.expert_labels,
             inject: args.inject,
         },
     )?;

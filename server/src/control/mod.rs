@@ -85,7 +85,7 @@ mod tick;
 mod worker;
 
 pub use self::handle::{CommandError, ControlHandle, Input, start};
-pub use self::lockstep::{LOCKSTEP_CLIENT, Lockstep, lockstep, lockstep_with_demonstrator};
+pub use self::lockstep::{LOCKSTEP_CLIENT, Lockstep, lockstep, lockstep_with_demonstrator, lockstep_with_labeler};
 pub use self::status::{CurrentModel, LoopHealth, Outputs, RunStatus, Status, StreamHealth, status};
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -140,6 +140,10 @@ pub trait Demonstrator: Send {
     fn reset(&mut self, seed: u64);
     /// This tick's demonstration, `dt` seconds after the last.
     fn act(&mut self, dt: f32) -> Demonstration;
+    /// What the demonstrator would command now, told that the run is in `stage`, for a run the
+    /// policy drives (`stageact eval --expert-labels`, DAgger): the label recorded in place of the
+    /// policy's action, `dt` seconds after the last.
+    fn label(&mut self, stage: Stage, dt: f32) -> Command;
 }
 
 /// One tick of a demonstration.
@@ -226,6 +230,9 @@ struct Loop {
     pacing: Pacing,
     /// Drives `expert` runs instead of the policy (lockstep only).
     demonstrator: Option<Box<dyn Demonstrator>>,
+    /// Runs the policy drives record the demonstrator's label for each tick's state as their
+    /// action, not the policy's (DAgger data; lockstep only).
+    label_policy_runs: bool,
     /// The last camera frame handed to the recorder (lockstep).
     recorded_frame: Option<u64>,
     cfg: LoopConfig,
@@ -332,6 +339,7 @@ fn build(
     let l = Loop {
         pacing,
         demonstrator: None,
+        label_policy_runs: false,
         recorded_frame: None,
         safety: SafetyFilter::new(cfg.safety, Command::default()),
         health: LoopHealth { hz: cfg.hz, ..LoopHealth::default() },

@@ -158,10 +158,17 @@ impl Loop {
                     self.take_inference(now);
                 }
             }
+            let label = match (&mut self.demonstrator, &self.run) {
+                (Some(d), Some(run)) if self.label_policy_runs => Some(d.label(run.stage, (1.0 / self.cfg.hz) as f32)),
+                _ => None,
+            };
             match self.scheduler.next(self.tick) {
                 Some(a) => {
                     action_len = a.len();
-                    action[..action_len].copy_from_slice(a);
+                    match &label {
+                        Some(l) => self.map.fill_action(l, &mut action[..action_len]),
+                        None => action[..action_len].copy_from_slice(a),
+                    }
                     let mut cmd = self.safety.hold();
                     self.map.apply(a, &mut cmd);
                     match self.safety.apply(&mut cmd) {

@@ -181,6 +181,12 @@ impl Demonstrator for ExpertDemonstrator {
         self.perturb(stage, dt, &mut applied);
         Demonstration { stage, label, applied }
     }
+
+    fn label(&mut self, stage: Stage, dt: f32) -> Command {
+        let p = lock(&self.sim).privileged();
+        self.expert.follow(stage);
+        self.expert.act(&p, dt)
+    }
 }
 
 /// A disturbance the driver injects into an episode, to measure recovery.
@@ -287,6 +293,9 @@ pub struct DriverConfig {
     pub camera: CameraPath,
     /// Drive `expert` runs with the scripted expert and these perturbations.
     pub expert: Option<Perturbation>,
+    /// Record, in runs the policy drives, the scripted expert's command for each tick's state
+    /// (told the run's stage) as the action: DAgger labels (`eval --expert-labels`).
+    pub expert_labels: bool,
     /// A disturbance to inject into every episode.
     pub inject: Option<Injection>,
 }
@@ -304,12 +313,17 @@ impl EpisodeDriver {
         let dt = Duration::try_from_secs_f64(1.0 / c.cfg.hz).context("the model's control rate")?;
         let robot_dyn: Arc<dyn crate::bridge::Robot> = robot.clone();
         let feed_opt = Some(Arc::clone(&feed));
+        let hooks = Some(Box::new(hooks) as control::BoxedSimHooks);
         let lockstep = match c.expert {
             Some(noise) => {
                 let demo = Box::new(ExpertDemonstrator::new(Arc::clone(&sim), noise));
-                control::lockstep_with_demonstrator(c.cfg, policy, robot_dyn, feed_opt, Some(Box::new(hooks)), demo)
+                control::lockstep_with_demonstrator(c.cfg, policy, robot_dyn, feed_opt, hooks, demo)
             }
-            None => control::lockstep(c.cfg, policy, robot_dyn, feed_opt, Some(Box::new(hooks))),
+            None if c.expert_labels => {
+                let labeler = Box::new(ExpertDemonstrator::new(Arc::clone(&sim), Perturbation::default()));
+                control::lockstep_with_labeler(c.cfg, policy, robot_dyn, feed_opt, hooks, labeler)
+            }
+            None => control::lockstep(c.cfg, policy, robot_dyn, feed_opt, hooks),
         }
         .map_err(anyhow::Error::msg)?;
         let ticks = lockstep.outputs().ticks.subscribe();
