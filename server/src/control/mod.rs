@@ -134,7 +134,9 @@ pub type BoxedSimHooks = Box<dyn SimHooks>;
 
 /// Actions from a demonstrator instead of the policy: the simulator's scripted expert, which
 /// drives runs whose stage source is `expert` (`stageact demos`). Its commands go through the
-/// same safety filter and robot interface as the policy's, and each tick records its label.
+/// same safety filter and robot interface as the policy's, and each tick records its label. In a
+/// loop built by [`lockstep_with_labeler`] it drives nothing: runs the policy drives record its
+/// [`label`](Demonstrator::label) for each tick's state instead of the policy's action (DAgger).
 pub trait Demonstrator: Send {
     /// A new episode with `seed` starts (the simulator was just reset).
     fn reset(&mut self, seed: u64);
