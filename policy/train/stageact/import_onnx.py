@@ -66,7 +66,7 @@ def _backbone_convs(model: onnx.ModelProto, inits: dict[str, np.ndarray], path: 
     return convs
 
 
-def _config(model: onnx.ModelProto, inits: dict[str, np.ndarray], path: Path) -> Config:
+def _config(model: onnx.ModelProto, inits: dict[str, np.ndarray], convs: list[onnx.NodeProto], path: Path) -> Config:
     props = _props(model)
     for key in ("stageact.image", "stageact.num_stages", "stageact.chunk_size", "stageact.state_dim",
                 "stageact.action_dim"):
@@ -79,7 +79,6 @@ def _config(model: onnx.ModelProto, inits: dict[str, np.ndarray], path: Path) ->
     if w_in is None:
         raise NotAnExport(f"{path}: initializer input_proj.weight missing: not this project's network")
     d_model = int(w_in.shape[0])
-    convs = _backbone_convs(model, inits, path)
     channels = [int(inits[n.input[1]].shape[0]) for n in convs]
     ff = inits.get("encoder.0.ff1.bias")
     n_enc = len({k.split(".")[1] for k in inits if k.startswith("encoder.")})
@@ -115,7 +114,8 @@ def _norms(props: dict[str, str]) -> dict:
 def policy_state(model: onnx.ModelProto, path: Path) -> tuple[Config, dict[str, torch.Tensor]]:
     """The configuration and the policy's ``state_dict`` recovered from an export."""
     inits = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
-    cfg = _config(model, inits, path)
+    convs = _backbone_convs(model, inits, path)
+    cfg = _config(model, inits, convs, path)
     policy = StageACT(cfg)
     expected = policy.state_dict()
     out: dict[str, torch.Tensor] = {}
@@ -148,7 +148,6 @@ def policy_state(model: onnx.ModelProto, path: Path) -> tuple[Config, dict[str, 
         elif name.startswith("onnx::Expand_") and value.shape == (1, cfg.chunk_size, cfg.d_model):
             out["query_embed.weight"] = torch.from_numpy(value[0].copy())
     # Backbone: conv + batch norm folded into one conv with a bias.
-    convs = _backbone_convs(model, inits, path)
     eps = 1e-5
     for i, node in enumerate(convs):
         conv, bn = f"backbone.body.{3 * i}", f"backbone.body.{3 * i + 1}"

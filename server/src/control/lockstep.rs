@@ -54,23 +54,16 @@ pub fn lockstep_with_demonstrator(
     Ok(l)
 }
 
-/// [`lockstep`] whose policy-driven runs record `labeler`'s label for each tick as the action
-/// (the policy's action is still what the robot is sent): DAgger data, the expert's correction of
-/// the states the policy itself visits. The labeler is told the run's stage every tick.
-pub fn lockstep_with_labeler(
-    cfg: LoopConfig,
-    policy: Policy,
-    robot: Arc<dyn Robot>,
-    camera: Option<Arc<CameraFeed>>,
-    sim: Option<BoxedSimHooks>,
-    labeler: Box<dyn Demonstrator>,
-) -> Result<Lockstep, String> {
-    let mut l = lockstep_with_demonstrator(cfg, policy, robot, camera, sim, labeler)?;
-    l.l.label_policy_runs = true;
-    Ok(l)
-}
-
 impl Lockstep {
+    /// Runs the policy drives record the demonstrator's label for each tick as the action (the
+    /// policy's action is still what the robot is sent): DAgger data, the expert's correction of
+    /// the states the policy itself visits, the demonstrator told the run's stage every tick. For a
+    /// loop built by [`lockstep_with_demonstrator`].
+    pub fn labelling_policy_runs(mut self) -> Lockstep {
+        self.l.label_policy_runs = true;
+        self
+    }
+
     /// One control tick, one period after the last.
     pub fn step(&mut self) {
         self.now += self.period;

@@ -85,7 +85,7 @@ mod tick;
 mod worker;
 
 pub use self::handle::{CommandError, ControlHandle, Input, start};
-pub use self::lockstep::{LOCKSTEP_CLIENT, Lockstep, lockstep, lockstep_with_demonstrator, lockstep_with_labeler};
+pub use self::lockstep::{LOCKSTEP_CLIENT, Lockstep, lockstep, lockstep_with_demonstrator};
 pub use self::status::{CurrentModel, LoopHealth, Outputs, RunStatus, Status, StreamHealth, status};
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -135,8 +135,9 @@ pub type BoxedSimHooks = Box<dyn SimHooks>;
 /// Actions from a demonstrator instead of the policy: the simulator's scripted expert, which
 /// drives runs whose stage source is `expert` (`stageact demos`). Its commands go through the
 /// same safety filter and robot interface as the policy's, and each tick records its label. In a
-/// loop built by [`lockstep_with_labeler`] it drives nothing: runs the policy drives record its
-/// [`label`](Demonstrator::label) for each tick's state instead of the policy's action (DAgger).
+/// loop [`labelling_policy_runs`](Lockstep::labelling_policy_runs) it drives nothing: runs the
+/// policy drives record its [`label`](Demonstrator::label) for each tick's state instead of the
+/// policy's action (DAgger).
 pub trait Demonstrator: Send {
     /// A new episode with `seed` starts (the simulator was just reset).
     fn reset(&mut self, seed: u64);

@@ -321,7 +321,8 @@ impl EpisodeDriver {
             }
             None if c.expert_labels => {
                 let labeler = Box::new(ExpertDemonstrator::new(Arc::clone(&sim), Perturbation::default()));
-                control::lockstep_with_labeler(c.cfg, policy, robot_dyn, feed_opt, hooks, labeler)
+                control::lockstep_with_demonstrator(c.cfg, policy, robot_dyn, feed_opt, hooks, labeler)
+                    .map(Lockstep::labelling_policy_runs)
             }
             None => control::lockstep(c.cfg, policy, robot_dyn, feed_opt, hooks),
         }
