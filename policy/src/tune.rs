@@ -28,7 +28,8 @@
 //! (aarch64), the convs stay with tract, and a first conv with ≤ 64 inputs per output point
 //! ([`MAX_DIRECT_K`]) is rewired to tract's own direct convolution instead (a filter along W, which
 //! tract only takes for output rows ≥ 128 points). `LoadOptions::rewrites = false` / `model bench
-//! --no-rewrites` turns both off for an A/B; `STAGEACT_TILED_ISA=avx2|off` caps `TiledConv` alone.
+//! --no-rewrites` turns both off for an A/B; `STAGEACT_TILED_ISA=avx2|off` caps `TiledConv` alone,
+//! `STAGEACT_TILED_LAYOUT=planar` keeps its padded inputs planar (same bits, the old reads).
 //! [`TiledConv`] holds the crate's unsafe code (SIMD intrinsics and the tile's pointer
 //! arithmetic), confined to its module and tested against a direct convolution over odd shapes;
 //! results agree with tract's to float rounding, and the golden tests run through it. The only other
