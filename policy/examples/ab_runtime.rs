@@ -13,7 +13,10 @@
 //!   the rest);
 //! - `install`: + each run started on the pool (`ThreadPool::install`);
 //! - `awake`: + `tune::with_awake_workers` inside it and the threading gate at
-//!   `tune::THREADING_PANELS` (what `Policy` does).
+//!   `tune::THREADING_PANELS` (what `Policy` does);
+//! - `home`: + the calling loop itself on a worker of the pool (`tune::on_home`), so a run
+//!   starts there instead of being handed to the pool and waited for (what the console's
+//!   inference thread does).
 //!
 //! A `/P` suffix (`awake@2/16`) sets tract's threading panel threshold to P for that variant's
 //! runs (`multithread::set_threading_panel_threshold`; default 64, `tune::THREADING_PANELS` for
@@ -39,6 +42,7 @@ enum Variant {
     Tiled,
     Install,
     Awake,
+    Home,
 }
 
 struct Loaded {
@@ -57,13 +61,11 @@ fn load(
     threads: usize,
 ) -> TractResult<(TypedSimpleState, Option<Arc<rayon::ThreadPool>>)> {
     let mut model = onnx().model_for_path(path)?;
+    let shapes = input_shapes(path)?;
     for ix in 0..model.input_outlets()?.len() {
         let name = model.node(model.input_outlets()?[ix].node).name.clone();
-        let shape: &[usize] = match name.as_str() {
-            "image" => &[1, 3, 120, 160],
-            "qpos" => &[1, 29],
-            "stage" => &[1, 5],
-            other => bail!("unknown input {other}"),
+        let Some((_, shape)) = shapes.iter().find(|(n, _)| *n == name) else {
+            bail!("input {name}: not in the contract")
         };
         model.set_input_fact(ix, f32::fact(shape).into())?;
     }
@@ -79,10 +81,17 @@ fn load(
     Ok((plan.spawn()?, pool))
 }
 
+/// The input shapes the model's own contract declares, in its input order.
+fn input_shapes(path: &str) -> TractResult<Vec<(String, Vec<usize>)>> {
+    let file = stageact_policy::ModelFile::open(std::path::Path::new(path), &stageact_policy::Sidecar::Auto)
+        .map_err(|e| TractError::msg(e.to_string()))?;
+    Ok(file.contract.input_shapes().into_iter().map(|(n, s)| (n.to_string(), s)).collect())
+}
+
 fn run(m: &mut Loaded, inputs: &TVec<TValue>) -> TractResult<TVec<TValue>> {
     let state = &mut m.state;
     match (&m.pool, m.variant) {
-        (pool, Variant::Awake) => tune::run_on(pool.as_deref(), || state.run(inputs.clone())),
+        (pool, Variant::Awake | Variant::Home) => tune::run_on(pool.as_deref(), || state.run(inputs.clone())),
         (Some(pool), Variant::Install) => pool.install(|| state.run(inputs.clone())),
         _ => state.run(inputs.clone()),
     }
@@ -91,12 +100,14 @@ fn run(m: &mut Loaded, inputs: &TVec<TValue>) -> TractResult<TVec<TValue>> {
 fn main() -> TractResult<()> {
     let args: Vec<String> = std::env::args().collect();
     if args.len() < 5 {
-        bail!("usage: ab_runtime MODEL ROUNDS RUNS VARIANT@THREADS ... (variants: plain direct tiled install awake)");
+        bail!(
+            "usage: ab_runtime MODEL ROUNDS RUNS VARIANT@THREADS ... (variants: plain direct tiled install awake home)"
+        );
     }
     let (path, rounds, runs): (&str, usize, usize) = (&args[1], args[2].parse()?, args[3].parse()?);
-    let inputs: TVec<TValue> = [&[1usize, 3, 120, 160][..], &[1, 29], &[1, 5]]
+    let inputs: TVec<TValue> = input_shapes(path)?
         .iter()
-        .map(|shape| {
+        .map(|(_, shape)| {
             let n: usize = shape.iter().product();
             let data: Vec<f32> = (0..n).map(|i| ((i * 2_654_435_761) >> 13) as u8 as f32 / 128.0 - 1.0).collect();
             Ok(Tensor::from_shape(shape, &data)?.into_tvalue())
@@ -106,7 +117,7 @@ fn main() -> TractResult<()> {
     for spec in &args[4..] {
         let (spec_main, gates) = spec.split_once('/').unwrap_or((spec.as_str(), ""));
         let (name, threads) = spec_main.split_once('@').unwrap_or((spec_main, "1"));
-        let default_panels = if name == "awake" { tune::THREADING_PANELS } else { 64 };
+        let default_panels = if name == "awake" || name == "home" { tune::THREADING_PANELS } else { 64 };
         let (panels, elements) = gates.split_once(':').unwrap_or((gates, "32768"));
         let panels = if panels.is_empty() { default_panels.to_string() } else { panels.to_string() };
         let variant = match name {
@@ -115,7 +126,8 @@ fn main() -> TractResult<()> {
             "tiled" => Variant::Tiled,
             "install" => Variant::Install,
             "awake" => Variant::Awake,
-            other => bail!("{spec}: unknown variant {other} (plain, direct, tiled, install, awake)"),
+            "home" => Variant::Home,
+            other => bail!("{spec}: unknown variant {other} (plain, direct, tiled, install, awake, home)"),
         };
         let (state, pool) = load(path, variant, threads.parse()?)?;
         models.push(Loaded {
@@ -147,14 +159,18 @@ fn main() -> TractResult<()> {
         for m in &mut models {
             multithread::set_threading_panel_threshold(m.panels);
             multithread::set_threading_element_threshold(m.elements);
-            for _ in 0..runs {
-                let t = Instant::now();
-                run(m, &inputs)?;
-                m.times.push(t.elapsed().as_secs_f64() * 1e3);
-                if !gap.is_zero() {
-                    std::thread::sleep(gap);
+            let home = if m.variant == Variant::Home { m.pool.clone() } else { None };
+            tune::on_home(home.as_deref(), || -> TractResult<()> {
+                for _ in 0..runs {
+                    let t = Instant::now();
+                    run(m, &inputs)?;
+                    m.times.push(t.elapsed().as_secs_f64() * 1e3);
+                    if !gap.is_zero() {
+                        std::thread::sleep(gap);
+                    }
                 }
-            }
+                Ok(())
+            })?;
         }
     }
     for m in &mut models {

@@ -341,6 +341,14 @@ impl Policy {
         }
     }
 
+    /// Where a thread that runs this policy's inferences one after another should live
+    /// ([`crate::tune::Home`]: on a worker of its kernel pool, at more than one thread), so that
+    /// each [`Self::infer`] starts there rather than handing its run to the pool and waiting.
+    /// Inference from any other thread works the same, with two wake-ups more a run.
+    pub fn home(&self) -> crate::tune::Home {
+        crate::tune::Home::new(self.pool.clone())
+    }
+
     /// Where the graph runs, and why not on the device asked for (see [`crate::device`]).
     pub fn placement(&self) -> &Placement {
         &self.placement

@@ -235,6 +235,37 @@ pub fn run_on<R: Send>(pool: Option<&rayon::ThreadPool>, run: impl FnOnce() -> R
     }
 }
 
+/// Runs `body` on a worker of `pool` (the caller waits for it), or on the caller when there is
+/// no pool: a thread that runs inference after inference lives there, so that each
+/// [`run_on`] starts on the spot instead of handing the run to the pool and sleeping until it
+/// is done — two wake-ups a run (a worker's, then the caller's), which at 30 Hz, when the
+/// pool has gone to sleep between runs, cost more than the second thread saves (BENCHMARKS.md,
+/// "A run's thread inside its pool"). The worker that `body` occupies is one of the pool's: a
+/// run splits with the others.
+pub fn on_home<R: Send>(pool: Option<&rayon::ThreadPool>, body: impl FnOnce() -> R + Send) -> R {
+    match pool {
+        Some(pool) => pool.install(body),
+        None => body(),
+    }
+}
+
+/// Where a thread that runs a policy's inferences should live: a handle on the policy's kernel
+/// pool (none at one thread), from `Policy::home`. [`Home::run`] is [`on_home`].
+#[derive(Debug, Clone, Default)]
+pub struct Home(Option<Arc<rayon::ThreadPool>>);
+
+impl Home {
+    /// The handle for `pool`.
+    pub fn new(pool: Option<Arc<rayon::ThreadPool>>) -> Home {
+        Home(pool)
+    }
+
+    /// Runs `body` on a worker of the pool (the caller waits), or on the caller without one.
+    pub fn run<R: Send>(&self, body: impl FnOnce() -> R + Send) -> R {
+        on_home(self.0.as_deref(), body)
+    }
+}
+
 /// Runs `run` (one inference, started on a worker of the kernels' pool by `install`) while the
 /// pool's other workers stay awake for it.
 ///

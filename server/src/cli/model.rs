@@ -331,35 +331,40 @@ fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         say_fallback(&policy);
         let this_load = t0.elapsed().as_secs_f64() * 1e3;
         let obs = Observation { frame: Frame::rgb(&pixels, w, h), qpos: &qpos, stage: &stage };
-        for _ in 0..5 {
-            policy.run(&obs)?;
-        }
         let mut pre = Vec::with_capacity(a.runs);
         let mut infer = Vec::with_capacity(a.runs);
-        if a.infer_only {
-            for _ in 0..a.runs {
-                idle();
-                let t = Instant::now();
-                policy.prepare(&obs)?;
-                pre.push(t.elapsed());
+        // Timed where the console's inference thread runs: on the policy's kernel pool.
+        let home = policy.home();
+        home.run(|| -> Result<(), stageact_policy::PolicyError> {
+            for _ in 0..5 {
+                policy.run(&obs)?;
             }
-            for _ in 0..a.runs {
-                idle();
-                let t = Instant::now();
-                policy.infer()?;
-                infer.push(t.elapsed());
+            if a.infer_only {
+                for _ in 0..a.runs {
+                    idle();
+                    let t = Instant::now();
+                    policy.prepare(&obs)?;
+                    pre.push(t.elapsed());
+                }
+                for _ in 0..a.runs {
+                    idle();
+                    let t = Instant::now();
+                    policy.infer()?;
+                    infer.push(t.elapsed());
+                }
+            } else {
+                for _ in 0..a.runs {
+                    idle();
+                    let t = Instant::now();
+                    policy.prepare(&obs)?;
+                    let p = t.elapsed();
+                    policy.infer()?;
+                    pre.push(p);
+                    infer.push(t.elapsed() - p);
+                }
             }
-        } else {
-            for _ in 0..a.runs {
-                idle();
-                let t = Instant::now();
-                policy.prepare(&obs)?;
-                let p = t.elapsed();
-                policy.infer()?;
-                pre.push(p);
-                infer.push(t.elapsed() - p);
-            }
-        }
+            Ok(())
+        })?;
         // Per run, pre-processing + inference (with --infer-only, of the i-th of each loop).
         let mut total: Vec<Duration> = pre.iter().zip(&infer).map(|(p, i)| *p + *i).collect();
         let (median, p99, min) = percentiles(&mut total);

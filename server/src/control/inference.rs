@@ -94,6 +94,10 @@ impl Job for Run {
     fn publish(&mut self, outcome: &mut Outcome) {
         outcome.copy_from(&self.out);
     }
+
+    fn home(&self) -> stageact_policy::tune::Home {
+        self.policy.home()
+    }
 }
 
 /// The running worker. Dropping it stops the thread (after the inference in progress).

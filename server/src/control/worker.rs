@@ -6,7 +6,8 @@
 //! worker is free (the caller fills the request slot in place, nothing is allocated) and
 //! [`Worker::poll`] takes the newest finished result, once. Lockstep ([`Worker::wait`]) blocks
 //! until the job in progress has published, woken by the worker, not by polling. Dropping the
-//! worker stops the thread after the job in progress.
+//! worker stops the thread after the job in progress. A job with a kernel pool (the policy at
+//! more than one thread) runs its loop on one of that pool's workers ([`Job::home`]).
 //!
 //! The locks stay short: with the request slot locked the worker swaps the pending request with a
 //! spare of its own (a second request made at start, so nothing is copied or allocated),
@@ -18,6 +19,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, PoisonError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
+
+use stageact_policy::tune::Home;
 
 use crate::sync::lock;
 
@@ -34,6 +37,13 @@ pub(super) trait Job: Send + 'static {
 
     /// Copies the result into `outcome` (the outcome slot is locked).
     fn publish(&mut self, outcome: &mut Self::Outcome);
+
+    /// Where the worker's loop runs: on a worker of the job's kernel pool when it has one
+    /// (`Policy::home`), so each run starts there instead of being handed to the pool and waited
+    /// for; by default on the worker's own thread.
+    fn home(&self) -> Home {
+        Home::default()
+    }
 }
 
 struct Shared<Req, Out> {
@@ -84,27 +94,32 @@ impl<J: Job> Worker<J> {
         let thread = {
             let shared = Arc::clone(&shared);
             std::thread::Builder::new().name(name.into()).spawn(move || {
-                loop {
-                    {
-                        let mut r = lock(&shared.request);
-                        while !r.0 && !shared.stop.load(Ordering::Acquire) {
-                            r = shared.ready.wait(r).unwrap_or_else(PoisonError::into_inner);
+                // The loop runs on `home` (this thread waits there); the job comes back out so
+                // that it is dropped here, outside the pool it may own.
+                let home = job.home();
+                let _job = home.run(move || {
+                    loop {
+                        {
+                            let mut r = lock(&shared.request);
+                            while !r.0 && !shared.stop.load(Ordering::Acquire) {
+                                r = shared.ready.wait(r).unwrap_or_else(PoisonError::into_inner);
+                            }
+                            if shared.stop.load(Ordering::Acquire) {
+                                return job;
+                            }
+                            r.0 = false;
+                            std::mem::swap(&mut r.1, &mut mine);
                         }
-                        if shared.stop.load(Ordering::Acquire) {
-                            return;
+                        job.run(&mut mine);
+                        {
+                            let mut slot = lock(&shared.outcome);
+                            job.publish(&mut slot.1);
+                            slot.0 = true;
+                            shared.busy.store(false, Ordering::Release);
                         }
-                        r.0 = false;
-                        std::mem::swap(&mut r.1, &mut mine);
+                        shared.done.notify_all();
                     }
-                    job.run(&mut mine);
-                    {
-                        let mut slot = lock(&shared.outcome);
-                        job.publish(&mut slot.1);
-                        slot.0 = true;
-                        shared.busy.store(false, Ordering::Release);
-                    }
-                    shared.done.notify_all();
-                }
+                });
             })?
         };
         Ok(Worker { shared, thread: Some(thread) })
@@ -219,6 +234,48 @@ mod tests {
         assert!(!w.wait(Duration::from_millis(20)), "the job takes longer than the wait");
         assert!(started.elapsed() < Duration::from_millis(250), "wait returned at its timeout");
         drop(w); // joins after the job in progress
+    }
+
+    /// Records the name of the thread each run ran on; lives on a 2-worker kernel pool.
+    struct Named {
+        home: Home,
+        ran_on: String,
+    }
+
+    impl Job for Named {
+        type Request = u32;
+        type Outcome = String;
+        fn run(&mut self, _request: &mut u32) {
+            self.ran_on = std::thread::current().name().unwrap_or("").to_owned();
+        }
+        fn publish(&mut self, outcome: &mut String) {
+            outcome.clone_from(&self.ran_on);
+        }
+        fn home(&self) -> Home {
+            self.home.clone()
+        }
+    }
+
+    #[test]
+    fn a_job_with_a_kernel_pool_runs_on_one_of_its_workers_and_stops_on_drop() {
+        let pool = stageact_policy::tune::kernel_pool(2).unwrap();
+        assert!(pool.is_some(), "two threads make a pool");
+        let job = Named { home: Home::new(pool), ran_on: String::new() };
+        let w = Worker::start("worker-test", job, 0, String::new()).unwrap();
+        for i in 0..3 {
+            assert!(w.submit(|r| *r = i));
+            assert!(w.wait(Duration::from_secs(30)));
+            let name = w.poll(String::clone).unwrap();
+            assert!(name.starts_with("policy-"), "run {i} ran on {name:?}, not on the pool");
+        }
+        let started = Instant::now();
+        drop(w);
+        assert!(started.elapsed() < Duration::from_secs(5), "the worker stopped");
+        // Without a pool, the worker's own thread.
+        let w = Worker::start("worker-test", Named { home: Home::default(), ran_on: String::new() }, 0, String::new())
+            .unwrap();
+        assert!(w.submit(|r| *r = 0) && w.wait(Duration::from_secs(30)));
+        assert_eq!(w.poll(String::clone).as_deref(), Some("worker-test"));
     }
 
     #[test]
