@@ -11,8 +11,8 @@
 //! (input channel, kernel row, kernel column) loads two 16-channel weight vectors and broadcasts
 //! one input value per output point from a zero-padded copy of the input, whose channels are
 //! interleaved by 8 from 8 channels on ([`Interleave`]: a tile's reads are then whole cache lines
-//! rather than `c · kh` rows a plane apart — ResNet-18's convolutions at 480 × 640 run in 0.6 of
-//! the planar copy's time, the same bits). With AVX2 (no AVX-512: most laptops) the same kernel
+//! rather than `c · kh` rows a plane apart — ResNet-18's layers 1–3 at 480 × 640 run in 0.51–0.66
+//! of the planar copy's time on AVX2, the same bits). With AVX2 (no AVX-512: most laptops) the same kernel
 //! runs on 8-lane ymm registers, 16 channels × up to 6 points ([`Isa`]). Same sums as tract's in a
 //! different order: results agree to float rounding.
 //!
@@ -138,8 +138,8 @@ impl Geometry {
         (self.padded_w() - self.kw) / self.stride_w + 1
     }
 
-    /// Elements of the zero-padded copy of the input in the interleave `cb` (see
-    /// [`Interleave`]): `⌈c / cb⌉` planes of `padded_h × padded_w × cb`.
+    /// Elements of the zero-padded copy of the input with `cb` channels side by side
+    /// ([`Interleave::width`]): `⌈c / cb⌉` planes of `padded_h × padded_w × cb`.
     fn padded_len(&self, cb: usize) -> usize {
         self.c.div_ceil(cb) * cb * self.padded_h() * self.padded_w()
     }
@@ -213,6 +213,7 @@ impl TiledConv {
     /// The op for `geo` with `weights` in OIHW order (`[oc, c, kh, kw]`) and one bias per output
     /// channel, followed by a Relu when `relu`, for the widest [`Isa`] of this host; `None` when
     /// the host has neither or the kernel does not take the shape.
+    ///
     /// `STAGEACT_TILED_LAYOUT=planar` keeps every padded input planar (an A/B of the layouts;
     /// the same bits).
     pub fn new(geo: Geometry, weights: &[f32], bias: &[f32], relu: bool) -> Option<TiledConv> {

@@ -240,8 +240,8 @@ pub fn run_on<R: Send>(pool: Option<&rayon::ThreadPool>, run: impl FnOnce() -> R
 /// [`run_on`] starts on the spot instead of handing the run to the pool and sleeping until it
 /// is done — two wake-ups a run (a worker's, then the caller's), which at 30 Hz, when the
 /// pool has gone to sleep between runs, cost more than the second thread saves (BENCHMARKS.md,
-/// "A run's thread inside its pool"). The worker that `body` occupies is one of the pool's: a
-/// run splits with the others.
+/// "On an AVX2 host: … a run's thread inside its pool"). The worker that `body` occupies is one
+/// of the pool's: a run splits with the others.
 pub fn on_home<R: Send>(pool: Option<&rayon::ThreadPool>, body: impl FnOnce() -> R + Send) -> R {
     match pool {
         Some(pool) => pool.install(body),
