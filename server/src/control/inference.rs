@@ -162,3 +162,59 @@ impl Inference {
         Some(&self.received)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use stageact_policy::LoadOptions;
+
+    fn frame(w: usize, h: usize) -> Arc<CameraFrame> {
+        Arc::new(CameraFrame {
+            frame_id: 1,
+            capture_time: None,
+            received: Instant::now(),
+            decode_time: Duration::ZERO,
+            width: w,
+            height: h,
+            rgb: (0..w * h * 3).map(|i| ((i * 2_654_435_761usize) >> 13) as u8).collect(),
+            color: stageact_policy::ColorOrder::Rgb,
+            jpeg: bytes::Bytes::new(),
+            source_size: (w, h),
+        })
+    }
+
+    /// At two threads the worker's loop lives on the policy's kernel pool (`Job::home`): its
+    /// chunks are the one-thread worker's, run after run (nothing deadlocks between the loop on
+    /// the pool and the runs splitting over it), and dropping it stops the thread.
+    #[test]
+    fn two_threads_on_the_pool_give_the_one_thread_chunks() {
+        let path = stageact_policy::fixtures_dir().join("stageact_tiny.onnx");
+        let chunks = |threads: usize| {
+            let policy = Policy::load(&path, &LoadOptions { threads, ..LoadOptions::default() }).unwrap();
+            let c = policy.contract().clone();
+            let mut inference = Inference::start(policy).unwrap();
+            let frame = frame(160, 120);
+            let mut out = Vec::new();
+            for tick in 0..4u64 {
+                let qpos: Vec<f32> = (0..c.state_dim).map(|i| (i as f32 + tick as f32).sin() * 0.3).collect();
+                let mut stage = vec![0.0; c.num_stages];
+                stage[tick as usize % c.num_stages] = 1.0;
+                assert!(inference.submit(None, tick, &frame, &qpos, &stage, false));
+                assert!(inference.wait(Duration::from_secs(60)), "{threads} threads: run {tick} finished");
+                let o = inference.poll().expect("an outcome");
+                assert_eq!((o.tick, &o.error), (tick, &None));
+                out.push(o.chunk.clone());
+            }
+            let started = Instant::now();
+            drop(inference);
+            assert!(started.elapsed() < Duration::from_secs(5), "{threads} threads: the worker stopped");
+            out
+        };
+        let (one, two) = (chunks(1), chunks(2));
+        for (tick, (a, b)) in one.iter().zip(&two).enumerate() {
+            assert_eq!(a.len(), b.len());
+            let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            assert!(worst <= 1e-4, "run {tick}: two threads differ from one by {worst}");
+        }
+    }
+}
