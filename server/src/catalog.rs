@@ -117,6 +117,8 @@ pub struct Catalog {
     entries: Vec<Entry>,
     /// Where every model it loads runs (`--device`).
     device: Device,
+    /// Threads each loaded model's inference uses (`--threads`; 0 is taken as 1).
+    threads: usize,
 }
 
 impl Catalog {
@@ -182,6 +184,12 @@ impl Catalog {
         self
     }
 
+    /// The same catalog, each model it loads inferring on `threads` threads (`--threads`).
+    pub fn with_threads(mut self, threads: usize) -> Catalog {
+        self.threads = threads;
+        self
+    }
+
     /// Loads the model called `name` (reading its file again) into a runnable policy.
     pub fn load(&self, name: &str) -> anyhow::Result<Loaded> {
         let entry = self.entry(name).map_err(anyhow::Error::msg)?;
@@ -189,7 +197,8 @@ impl Catalog {
             anyhow::bail!("model {name}: {e}");
         }
         let (file, sha256) = read(&entry.source, &entry.path)?;
-        let policy = Policy::from_file(file, &LoadOptions { device: self.device, ..LoadOptions::default() })?;
+        let options = LoadOptions { device: self.device, threads: self.threads.max(1), ..LoadOptions::default() };
+        let policy = Policy::from_file(file, &options)?;
         say_placement(&entry.name, &policy);
         let info = model_info(policy.contract(), &entry.path, sha256);
         Ok(Loaded { name: entry.name.clone(), policy, info })

@@ -98,6 +98,11 @@ pub struct ServeArgs {
     /// CPU with a warning that says why.
     #[arg(long, default_value = "cpu", value_name = "cpu|cuda|auto")]
     pub device: Device,
+    /// Threads each inference uses on the CPU (tract's kernel pool). 1 leaves the other cores to
+    /// the control loop, the camera and the browser streams; from 2 the inference thread lives
+    /// on the pool, so a run starts at once and splits with the others.
+    #[arg(long, default_value_t = 1, value_name = "N", value_parser = clap::value_parser!(u16).range(1..=64))]
+    pub threads: u16,
     /// The stage estimator run beside the policy (its estimates are recorded with every run; the
     /// `suggest` and `auto` stage sources follow them). Default: the shipped one with the
     /// simulator, none with a robot (it has only seen the simulator's door).
@@ -287,7 +292,9 @@ impl Console {
             None => auth::generate_token().map_err(anyhow::Error::msg)?,
         };
 
-        let catalog = crate::catalog::Catalog::new(args.model.as_deref(), args.model_dir.as_deref())?.on(args.device);
+        let catalog = crate::catalog::Catalog::new(args.model.as_deref(), args.model_dir.as_deref())?
+            .on(args.device)
+            .with_threads(usize::from(args.threads));
         let first = match &args.model {
             Some(m) => catalog.entries().iter().find(|e| e.path == m.display().to_string()).map(|e| e.name.clone()),
             None => None,
