@@ -716,6 +716,16 @@ mod tests {
         (0..n).map(|i| (((i + salt) * 2_654_435_761) >> 7) as u16 as f32 / 32768.0 - 1.0).collect()
     }
 
+    /// Weights, bias and input for shape `g`, the `n`-th of a test's shapes.
+    fn operands(g: &Geometry, n: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        (values(g.oc * g.c * g.kh * g.kw, n), values(g.oc, n + 100), values(g.c * g.h * g.w, n + 200))
+    }
+
+    /// The instruction sets of [`Isa`] this host has.
+    fn host_isas() -> impl Iterator<Item = Isa> {
+        [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.supported())
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn geo(
         c: usize,
@@ -749,7 +759,7 @@ mod tests {
     /// stay zero), serially and split over a 3-worker pool.
     #[test]
     fn matches_a_direct_convolution() {
-        let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.supported()).collect();
+        let isas: Vec<Isa> = host_isas().collect();
         if isas.is_empty() {
             eprintln!("neither AVX-512F nor AVX2 + FMA on this host: TiledConv is never built here");
         }
@@ -773,9 +783,7 @@ mod tests {
             geo(16, 12, 14, 16, (7, 7), (2, 2), [3, 3, 3, 3]),
         ];
         for (n, g) in shapes.iter().enumerate() {
-            let weights = values(g.oc * g.c * g.kh * g.kw, n);
-            let bias = values(g.oc, n + 100);
-            let input = values(g.c * g.h * g.w, n + 200);
+            let (weights, bias, input) = operands(g, n);
             let relu = n % 2 == 1;
             let op = TiledConv::with_isa(isa, *g, &weights, &bias, relu).expect("supported shape");
             let mut expected = reference(g, &weights, &bias, &input);
@@ -819,12 +827,10 @@ mod tests {
             geo(64, 20, 24, 128, (1, 1), (2, 2), [0, 0, 0, 0]), // its 1×1 downsample
         ];
         const GUARD: usize = 64;
-        let isas = [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.supported());
+        let isas = host_isas();
         for isa in isas {
             for (n, g) in shapes.iter().enumerate() {
-                let weights = values(g.oc * g.c * g.kh * g.kw, n);
-                let bias = values(g.oc, n + 100);
-                let input = values(g.c * g.h * g.w, n + 200);
+                let (weights, bias, input) = operands(g, n);
                 let op = TiledConv::with_isa(isa, *g, &weights, &bias, n % 2 == 0).expect("supported shape");
                 let len = g.oc * g.ho() * g.wo();
                 let mut expected = vec![0.0; len];
@@ -866,12 +872,10 @@ mod tests {
             geo(64, 24, 30, 128, (1, 1), (2, 2), [0, 0, 0, 0]),
             geo(24, 30, 40, 32, (7, 7), (2, 2), [3, 3, 3, 3]),
         ];
-        let isas = [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.supported());
+        let isas = host_isas();
         for isa in isas {
             for (n, g) in shapes.iter().enumerate() {
-                let weights = values(g.oc * g.c * g.kh * g.kw, n);
-                let bias = values(g.oc, n + 100);
-                let input = values(g.c * g.h * g.w, n + 200);
+                let (weights, bias, input) = operands(g, n);
                 let run = |interleave| {
                     let op = TiledConv::with_layout(isa, interleave, *g, &weights, &bias, n % 2 == 0).unwrap();
                     let mut out = vec![f32::NAN; g.oc * g.ho() * g.wo()];
