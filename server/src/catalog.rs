@@ -115,10 +115,9 @@ pub struct Loaded {
 #[derive(Debug, Clone, Default)]
 pub struct Catalog {
     entries: Vec<Entry>,
-    /// Where every model it loads runs (`--device`).
-    device: Device,
-    /// Threads each loaded model's inference uses (`--threads`; 0 is taken as 1).
-    threads: usize,
+    /// How every model it loads is loaded: where it runs (`--device`) and on how many threads
+    /// (`--threads`).
+    options: LoadOptions,
 }
 
 impl Catalog {
@@ -180,13 +179,13 @@ impl Catalog {
     /// The same catalog, loading every model on `device` (`--device cpu|cuda|auto`; a GPU that is
     /// asked for and not usable falls back to the CPU, logged with the reason).
     pub fn on(mut self, device: Device) -> Catalog {
-        self.device = device;
+        self.options.device = device;
         self
     }
 
     /// The same catalog, each model it loads inferring on `threads` threads (`--threads`).
     pub fn with_threads(mut self, threads: usize) -> Catalog {
-        self.threads = threads;
+        self.options.threads = threads;
         self
     }
 
@@ -197,8 +196,7 @@ impl Catalog {
             anyhow::bail!("model {name}: {e}");
         }
         let (file, sha256) = read(&entry.source, &entry.path)?;
-        let options = LoadOptions { device: self.device, threads: self.threads.max(1), ..LoadOptions::default() };
-        let policy = Policy::from_file(file, &options)?;
+        let policy = Policy::from_file(file, &self.options)?;
         say_placement(&entry.name, &policy);
         let info = model_info(policy.contract(), &entry.path, sha256);
         Ok(Loaded { name: entry.name.clone(), policy, info })
