@@ -33,7 +33,10 @@ fn main() {
         pad_bottom: p,
         pad_right: p,
     };
-    let isa = Isa::detect().expect("neither AVX-512F nor AVX2 + FMA: TiledConv does not run here");
+    let Some(isa) = Isa::detect() else {
+        println!("neither AVX-512F nor AVX2 + FMA: TiledConv does not run here");
+        return;
+    };
     let values =
         |n: usize| (0..n).map(|i| ((i * 2_654_435_761) >> 13) as u8 as f32 / 128.0 - 1.0).collect::<Vec<f32>>();
     let (weights, bias, input) = (values(oc * c * k * k), values(oc), values(c * h * w));
