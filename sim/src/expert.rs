@@ -17,6 +17,14 @@
 //! fist slipped off the handle, or the door swung shut before it was out of the frame) goes back to
 //! S2 after [`RELATCHED_FOR`], approaches and presses again. So the demonstrations show the retry
 //! that a prompt back to S2 asks a policy for, from where a failed push leaves the robot.
+//!
+//! With [`StageHolds`] the expert waits, at some of its own stage changes, in the stage it is
+//! finishing — as a policy must when the operator has not yet prompted the next stage: looking at
+//! the handle without walking up (S1), standing ready above the lever without pressing (S2),
+//! holding the lever down without pushing (S3). Demonstrations without holds show a stage's label
+//! only where that stage's work is still to do, so a policy can learn to read the next step from
+//! the image alone and ignore its stage input; held stages show the same view under two stages
+//! with two different actions.
 
 use rapier3d::glamx::Vec3;
 
@@ -155,6 +163,28 @@ pub fn oracle(p: &Privileged, previous: Stage) -> Stage {
     }
 }
 
+/// Stage changes the expert delays (module docs): at each of its own changes S1 → S2, S1 → S4,
+/// S2 → S3 and S3 → S4, with probability `share` it stays in the stage it is finishing for a time
+/// drawn uniformly from `seconds`, doing what that stage does at its end, then moves on.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StageHolds {
+    /// The share of stage changes held, 0–1 (0: none).
+    pub share: f32,
+    /// How long a held stage lasts, s (min, max).
+    pub seconds: (f32, f32),
+}
+
+/// Where the expert is in a stage change it may delay.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Hold {
+    /// Not yet at a change, or at one not yet drawn.
+    Undrawn,
+    /// Holding the stage it is finishing, this long still, s.
+    For(f32),
+    /// This change is not held (or its hold is over): the next attempt goes through.
+    Through,
+}
+
 /// The scripted expert.
 #[derive(Debug, Clone)]
 pub struct Expert {
@@ -173,6 +203,10 @@ pub struct Expert {
     last_reach: [Option<[f32; BODY_JOINTS]>; 2],
     /// This tick's solutions (next tick's `last_reach`; an arm not reached drops its own).
     this_reach: [Option<[f32; BODY_JOINTS]>; 2],
+    /// Which stage changes it delays, and the state of its draws (splitmix64).
+    holds: StageHolds,
+    rng: u64,
+    hold: Hold,
 }
 
 impl Default for Expert {
@@ -187,8 +221,21 @@ impl Default for Expert {
             relatched: 0.0,
             last_reach: [None, None],
             this_reach: [None, None],
+            holds: StageHolds::default(),
+            rng: 0,
+            hold: Hold::Undrawn,
         }
     }
+}
+
+/// splitmix64's next value, as a uniform draw in [0, 1).
+fn uniform(state: &mut u64) -> f32 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    (z >> 40) as f32 / (1u64 << 24) as f32
 }
 
 fn clamp(v: f32, m: f32) -> f32 {
@@ -204,6 +251,12 @@ impl Expert {
     /// latched door it must fail).
     pub fn skipping_the_press() -> Self {
         Expert { skip_press: true, ..Expert::default() }
+    }
+
+    /// An expert that delays some of its stage changes ([`StageHolds`]), its draws seeded by
+    /// `seed` (the same seed, the same holds).
+    pub fn holding_stages(holds: StageHolds, seed: u64) -> Self {
+        Expert { holds, rng: seed, ..Expert::default() }
     }
 
     /// The IK for one arm, solved from the default pose and from last tick's solution; the latter
@@ -240,6 +293,7 @@ impl Expert {
             return;
         }
         self.stage = stage;
+        self.hold = Hold::Undrawn;
         match stage {
             Stage::S3 => self.press_depth = 0.07,
             Stage::S4 => {
@@ -261,7 +315,42 @@ impl Expert {
     /// The next command, `dt` after the previous one.
     pub fn act(&mut self, p: &Privileged, dt: f32) -> Command {
         self.last_reach = std::mem::take(&mut self.this_reach);
-        self.act_now(p, dt)
+        let before = self.stage;
+        let cmd = self.act_now(p, dt);
+        if self.stage != before {
+            self.stage = self.held_back(before, self.stage, dt);
+        }
+        cmd
+    }
+
+    /// The stage after the expert's own change `from` → `to` this tick: `from` while a hold drawn
+    /// for this change lasts (the tick's command is already `from`'s), else `to`. Only the
+    /// changes [`StageHolds`] names are held; a change's other effects (the press starting from
+    /// above the lever, S4's counters) are the entry's, made again when it goes through.
+    fn held_back(&mut self, from: Stage, to: Stage, dt: f32) -> Stage {
+        let holdable =
+            matches!((from, to), (Stage::S1, Stage::S2 | Stage::S4) | (Stage::S2, Stage::S3) | (Stage::S3, Stage::S4));
+        if !holdable || self.holds.share <= 0.0 {
+            return to;
+        }
+        if self.hold == Hold::Undrawn {
+            self.hold = if uniform(&mut self.rng) < self.holds.share {
+                let (lo, hi) = self.holds.seconds;
+                Hold::For(lo + (hi - lo).max(0.0) * uniform(&mut self.rng))
+            } else {
+                Hold::Through
+            };
+        }
+        match self.hold {
+            Hold::For(left) if left > 0.0 => {
+                self.hold = Hold::For(left - dt);
+                from
+            }
+            _ => {
+                self.hold = Hold::Undrawn;
+                to
+            }
+        }
     }
 
     fn act_now(&mut self, p: &Privileged, dt: f32) -> Command {

@@ -46,7 +46,7 @@ pub mod world;
 use rapier3d::glamx::{Quat, Vec3};
 
 pub use episode::{DoorMix, DoorVariant, EpisodeParams, GroundTruth};
-pub use expert::{Expert, Privileged, oracle};
+pub use expert::{Expert, Privileged, StageHolds, oracle};
 pub use robot::SimRobot;
 pub use world::{DoorState, World};
 

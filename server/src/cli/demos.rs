@@ -19,7 +19,8 @@ use crate::control::LoopConfig;
 use crate::protocol::{Advance, ClientMessage, StageSourceKind};
 use crate::record::recorder::{Recorder, RecorderConfig};
 use crate::record::store::{ModelInfo, RunStore};
-use crate::sim::driver::{CameraPath, DriverConfig, EpisodeDriver, Mark, Perturbation, View};
+use crate::sim::StageHolds;
+use crate::sim::driver::{CameraPath, DriverConfig, EpisodeDriver, Mark, Perturbation, Variation, View};
 use crate::sim::{DoorMix, DoorVariant};
 use crate::stage::Stage;
 
@@ -41,6 +42,15 @@ pub struct DemosArgs {
     /// the expert's own.
     #[arg(long, default_value_t = 0.0)]
     pub noise: f32,
+    /// The share of the expert's stage changes (S1 → S2, S1 → S4, S2 → S3, S3 → S4) it holds
+    /// back, 0–1: it stays in the stage it is finishing for `--hold-seconds`, doing what that
+    /// stage does at its end (looking at the handle, ready above the lever, the lever held down),
+    /// as a policy waiting for the operator's next prompt; the label is the held stage.
+    #[arg(long, default_value_t = 0.0)]
+    pub stage_holds: f32,
+    /// How long a held stage lasts, s: MIN,MAX (drawn uniformly per hold).
+    #[arg(long, value_name = "MIN,MAX", default_value = "1,4", value_parser = parse_seconds)]
+    pub hold_seconds: (f32, f32),
     /// Episode time limit, s (virtual).
     #[arg(long, default_value_t = 40.0)]
     pub timeout: f64,
@@ -50,6 +60,17 @@ pub struct DemosArgs {
     /// The data directory the runs go to (`DIR/runs/<id>/`; `serve --data-dir DIR` shows them).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
+}
+
+/// `MIN,MAX` seconds, 0 ≤ MIN ≤ MAX.
+fn parse_seconds(s: &str) -> Result<(f32, f32), String> {
+    let (lo, hi) = s.split_once(',').ok_or_else(|| format!("expected MIN,MAX seconds, found {s:?}"))?;
+    let parse = |v: &str| v.trim().parse::<f32>().map_err(|e| format!("{v:?} is not a number of seconds: {e}"));
+    let (lo, hi) = (parse(lo)?, parse(hi)?);
+    if !(lo >= 0.0 && hi >= lo && hi.is_finite()) {
+        return Err(format!("expected 0 ≤ MIN ≤ MAX, found {lo},{hi}"));
+    }
+    Ok((lo, hi))
 }
 
 /// The expert's stop rule: S5 held for a second with the task done, or the time limit.
@@ -75,6 +96,11 @@ pub fn run(args: &DemosArgs) -> anyhow::Result<()> {
         args.variant_mix
     );
     anyhow::ensure!(args.noise >= 0.0 && args.noise.is_finite(), "--noise: expected ≥ 0, found {}", args.noise);
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&args.stage_holds),
+        "--stage-holds: expected a share between 0 and 1, found {}",
+        args.stage_holds
+    );
     anyhow::ensure!(args.timeout.is_finite() && args.timeout > 0.0, "--timeout: expected seconds > 0");
     let store = RunStore::open(&args.out).with_context(|| format!("opening --out {}", args.out.display()))?;
     let first_id = store.next_id()?;
@@ -160,9 +186,12 @@ fn run_block(
         action_names: c.action_names.clone(),
     };
     let robot = format!(
-        "simulator (lockstep), doors {}, expert perturbation {}, camera render → JPEG → decode",
+        "simulator (lockstep), doors {}, expert perturbation {}, stage holds {} for {}–{} s, camera render → JPEG → decode",
         doors.describe(),
-        args.noise
+        args.noise,
+        args.stage_holds,
+        args.hold_seconds.0,
+        args.hold_seconds.1
     );
     let recorder =
         Recorder::start(RecorderConfig::new(store.clone(), model, robot), None).context("starting the recorder")?;
@@ -174,7 +203,10 @@ fn run_block(
             doors,
             first_seed: seeds.start,
             camera: CameraPath::Jpeg,
-            expert: Some(Perturbation { scale: args.noise }),
+            expert: Some(Variation {
+                noise: Perturbation { scale: args.noise },
+                holds: StageHolds { share: args.stage_holds, seconds: args.hold_seconds },
+            }),
             expert_labels: false,
             inject: None,
         },
@@ -197,4 +229,19 @@ fn run_block(
     // Dropping the recorder drains its queue and closes the last run.
     drop(recorder);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_seconds;
+
+    #[test]
+    fn hold_seconds_are_min_comma_max_and_a_bad_range_is_named() {
+        assert_eq!(parse_seconds("1,4"), Ok((1.0, 4.0)));
+        assert_eq!(parse_seconds(" 0.5 , 0.5"), Ok((0.5, 0.5)));
+        assert!(parse_seconds("4").unwrap_err().contains("expected MIN,MAX"));
+        assert!(parse_seconds("3,1").unwrap_err().contains("0 ≤ MIN ≤ MAX, found 3,1"));
+        assert!(parse_seconds("-1,2").unwrap_err().contains("found -1,2"));
+        assert!(parse_seconds("a,2").unwrap_err().contains("\"a\" is not a number"));
+    }
 }

@@ -23,7 +23,7 @@ use tokio::sync::broadcast;
 
 use super::camera::HeadCamera;
 use super::episode::{DoorMix, GroundTruth};
-use super::expert::Expert;
+use super::expert::{Expert, StageHolds};
 use super::lockstep::{LockstepHooks, LockstepRobot};
 use super::render::{HEIGHT, WIDTH};
 use super::{EpisodeParams, Sim};
@@ -108,12 +108,23 @@ pub struct Perturbation {
     pub scale: f32,
 }
 
+/// How `stageact demos` varies the expert's demonstrations: DART-style noise on what is sent,
+/// and stage changes held back ([`StageHolds`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Variation {
+    /// Noise on what is sent.
+    pub noise: Perturbation,
+    /// Stage changes the expert delays.
+    pub holds: StageHolds,
+}
+
 /// The scripted expert as the loop's [`Demonstrator`].
 #[derive(Debug)]
 pub struct ExpertDemonstrator {
     sim: Arc<Mutex<Sim>>,
     expert: Expert,
     noise: Perturbation,
+    holds: StageHolds,
     rng: Xoshiro256PlusPlus,
     offset_v: [f32; 3],
     offset_q: [f32; BODY_JOINTS],
@@ -122,11 +133,12 @@ pub struct ExpertDemonstrator {
 
 impl ExpertDemonstrator {
     /// An expert acting on `sim`.
-    pub fn new(sim: Arc<Mutex<Sim>>, noise: Perturbation) -> ExpertDemonstrator {
+    pub fn new(sim: Arc<Mutex<Sim>>, variation: Variation) -> ExpertDemonstrator {
         ExpertDemonstrator {
             sim,
             expert: Expert::default(),
-            noise,
+            noise: variation.noise,
+            holds: variation.holds,
             rng: Xoshiro256PlusPlus::seed_from_u64(0),
             offset_v: [0.0; 3],
             offset_q: [0.0; BODY_JOINTS],
@@ -166,7 +178,7 @@ impl ExpertDemonstrator {
 
 impl Demonstrator for ExpertDemonstrator {
     fn reset(&mut self, seed: u64) {
-        self.expert = Expert::default();
+        self.expert = Expert::holding_stages(self.holds, seed ^ 0x57A6_E000_0000_0001);
         self.rng = Xoshiro256PlusPlus::seed_from_u64(seed ^ 0xDA27_0000_0000_0001);
         self.hold = 0;
     }
@@ -291,8 +303,8 @@ pub struct DriverConfig {
     pub first_seed: u64,
     /// How frames reach the policy.
     pub camera: CameraPath,
-    /// Drive `expert` runs with the scripted expert and these perturbations.
-    pub expert: Option<Perturbation>,
+    /// Drive `expert` runs with the scripted expert, varied so.
+    pub expert: Option<Variation>,
     /// Record, in runs the policy drives, the scripted expert's command for each tick's state
     /// (told the run's stage) as the action: DAgger labels (`eval --expert-labels`).
     pub expert_labels: bool,
@@ -315,12 +327,12 @@ impl EpisodeDriver {
         let feed_opt = Some(Arc::clone(&feed));
         let hooks = Some(Box::new(hooks) as control::BoxedSimHooks);
         let lockstep = match c.expert {
-            Some(noise) => {
-                let demo = Box::new(ExpertDemonstrator::new(Arc::clone(&sim), noise));
+            Some(variation) => {
+                let demo = Box::new(ExpertDemonstrator::new(Arc::clone(&sim), variation));
                 control::lockstep_with_demonstrator(c.cfg, policy, robot_dyn, feed_opt, hooks, demo)
             }
             None if c.expert_labels => {
-                let labeler = Box::new(ExpertDemonstrator::new(Arc::clone(&sim), Perturbation::default()));
+                let labeler = Box::new(ExpertDemonstrator::new(Arc::clone(&sim), Variation::default()));
                 control::lockstep_with_demonstrator(c.cfg, policy, robot_dyn, feed_opt, hooks, labeler)
                     .map(Lockstep::labelling_policy_runs)
             }

@@ -54,7 +54,7 @@ pub fn run_observed<E>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::{DoorVariant, kinematics};
+    use crate::sim::{DoorVariant, StageHolds, kinematics};
 
     #[test]
     fn the_expert_opens_the_door_and_walks_through_in_95_percent_of_50_episodes() {
@@ -135,6 +135,43 @@ mod tests {
         assert!(labels.contains(&Stage::S3), "pressed again");
         let truth = sim.finish();
         assert!(truth.success, "and opened the door: {truth:?}");
+    }
+
+    #[test]
+    fn held_stages_wait_where_each_stage_ends_and_the_expert_still_opens_the_door() {
+        let holds = StageHolds { share: 1.0, seconds: (2.0, 2.0) };
+        for (seed, variant, held_stages) in [
+            (3, DoorVariant::Latched, &[Stage::S1, Stage::S2, Stage::S3][..]),
+            (7, DoorVariant::NoLatch, &[Stage::S1][..]),
+        ] {
+            let params = EpisodeParams::from_seed(seed, variant);
+            let (_, plain) = run_expert(params.clone(), 30.0, 60.0);
+            let count = |labels: &[Stage], s: Stage| labels.iter().filter(|l| **l == s).count();
+            let first_s1 = count(&plain, Stage::S1);
+            // Where the base is on each tick the expert holds S1 past its own change.
+            let mut s1_xy = vec![];
+            let (truth, labels) =
+                run_observed(params, Expert::holding_stages(holds, seed), 30.0, 60.0, |sim, stage| {
+                    if stage == Stage::S1 {
+                        let b = sim.privileged().base;
+                        s1_xy.push((b.x, b.y));
+                    }
+                    Ok::<(), std::convert::Infallible>(())
+                })
+                .unwrap_or_else(|never| match never {});
+            assert!(truth.success, "seed {seed}: {truth:?}");
+            for &s in held_stages {
+                let (a, b) = (count(&plain, s), count(&labels, s));
+                assert!(
+                    (a + 55..=a + 65).contains(&b),
+                    "seed {seed}: {s:?} {a} ticks without holds, {b} with 2 s holds"
+                );
+            }
+            // Held in S1, it only turns to the handle: the base does not walk up to the door.
+            let (x0, y0) = s1_xy[first_s1 - 1];
+            let walked = s1_xy[first_s1..].iter().map(|(x, y)| (x - x0).hypot(y - y0)).fold(0.0f32, f32::max);
+            assert!(walked < 0.03, "seed {seed}: the base moved {walked} m while S1 was held");
+        }
     }
 
     #[test]
