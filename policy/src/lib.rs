@@ -58,6 +58,7 @@ pub mod error;
 pub mod estimator;
 pub mod norm;
 pub mod preprocess;
+pub mod row_layer_norm;
 pub mod row_softmax;
 pub mod runner;
 pub mod scheduler;

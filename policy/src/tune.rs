@@ -46,6 +46,7 @@ use tract_onnx::tract_core::ops::cnn::wire_reshape_bias_for_bin;
 use tract_onnx::tract_core::ops::math::Max;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
+use crate::row_layer_norm::row_layer_norms;
 use crate::row_softmax::row_softmaxes;
 use crate::tiled_conv::{Geometry, TiledConv};
 
@@ -112,9 +113,10 @@ fn plain_f32_2d(conv: &Conv, x_fact: &TypedFact) -> bool {
 
 /// The rewrites `Policy::load` applies between declutter and codegen: [`tiled_convs`], then
 /// [`direct_convs_for_few_inputs`] for the convolutions the first left (all of them on a host
-/// without AVX-512F or AVX2), then [`row_softmaxes`] on x86. Returns how many nodes were rewired.
+/// without AVX-512F or AVX2), then [`row_softmaxes`] and [`row_layer_norms`] on x86. Returns how
+/// many nodes were rewired.
 pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
-    Ok(tiled_convs(model)? + direct_convs_for_few_inputs(model)? + row_softmaxes(model)?)
+    Ok(tiled_convs(model)? + direct_convs_for_few_inputs(model)? + row_softmaxes(model)? + row_layer_norms(model)?)
 }
 
 /// Runs every f32 2-D convolution that [`TiledConv`] takes as one, with the Relu that follows it
@@ -308,9 +310,10 @@ pub fn with_awake_workers<R: Send>(run: impl FnOnce() -> R + Send) -> R {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::row_layer_norm::RowLayerNorm;
     use crate::row_softmax::RowSoftmax;
     use rayon::prelude::*;
-    use tract_onnx::tract_core::ops::nn::Softmax;
+    use tract_onnx::tract_core::ops::nn::{LayerNorm, Softmax};
 
     /// Runs with nested parallel loops finish, give the serial result, and leave no spinner
     /// behind (the next run would hang on a busy pool otherwise), at 2 and 3 workers and
@@ -383,14 +386,16 @@ mod tests {
     /// `rewrite` on the bundled model: where `TiledConv` has an instruction set, all four
     /// backbone convs become one with their Relus folded in (no `Conv` and no `max` left in the
     /// backbone); elsewhere the stem becomes the direct conv. On x86 every softmax (the keypoint
-    /// token's and the attention's) becomes a `RowSoftmax`. Either way the chunk matches the plain
-    /// plan's.
+    /// token's and the attention's) becomes a `RowSoftmax`, and every layer norm with its scale and
+    /// shift a `RowLayerNorm`. Either way the chunk matches the plain plan's.
     #[test]
     fn rewrite_tiles_the_backbone_and_keeps_the_output() {
         let mut tuned = bundled_decluttered();
         let softmaxes = tuned.nodes().iter().filter(|n| n.op_is::<Softmax>()).count();
         let attention = tuned.nodes().iter().filter(|n| n.op_is::<Softmax>() && n.name.contains("attn")).count();
         assert!(softmaxes >= 2, "the keypoint token's softmax and at least one attention's, found {softmaxes}");
+        let norms = tuned.nodes().iter().filter(|n| n.op_is::<LayerNorm>()).count();
+        assert!(norms >= 3, "the encoder's and decoder's layer norms, found {norms}");
         let rewired = rewrite(&mut tuned).unwrap();
         // The nodes still in use (a padded softmax's replacement leaves the old nodes unwired).
         let live = tuned.eval_order().unwrap();
@@ -403,8 +408,12 @@ mod tests {
         let want = if cfg!(target_arch = "x86_64") { attention } else { 0 };
         assert!(attention >= 1, "the fixture's attention softmaxes");
         assert_eq!(unpadded, want, "attention softmaxes without their padding");
+        // Every layer norm, its scale and shift folded in.
+        let row_norms = if cfg!(target_arch = "x86_64") { norms } else { 0 };
+        assert_eq!(count(&|n| n.op_is::<RowLayerNorm>()), row_norms);
+        assert_eq!(count(&|n| n.op_is::<LayerNorm>()), norms - row_norms);
         if crate::tiled_conv::Isa::detect().is_some() {
-            assert_eq!(rewired, 4 + row_softmaxes);
+            assert_eq!(rewired, 4 + row_softmaxes + row_norms);
             assert_eq!(count(&|n| n.op_is::<TiledConv>()), 4);
             assert_eq!(count(&|n| n.op_is::<Conv>()), 0);
             let relus =
