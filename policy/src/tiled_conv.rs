@@ -207,6 +207,26 @@ pub struct TiledConv {
     bias: Arc<Tensor>,
     /// The output is `max(conv, 0)`: a Relu after the conv, folded in.
     relu: bool,
+    /// Channel pairs (2 L-channel blocks) whose weights a run sweeps the rows with together
+    /// ([`pair_group`]; 1: one pair after another, each over every row).
+    group: usize,
+}
+
+/// The packed weights of the channel pairs one sweep over the rows keeps in reach, bytes: about
+/// half a Zen 2 core's 512 KB L2, so the rows read for one pair are read from cache for the others.
+const GROUP_WEIGHT_BYTES: usize = 192 * 1024;
+
+/// How many channel pairs of `g` to run row by row together: the most that divides the pair
+/// count and whose packed weights fit [`GROUP_WEIGHT_BYTES`] (at least 1). One pair after another,
+/// every pair reads the whole padded input again — for ResNet-18's layer 1 (64 channels at
+/// 120 × 160, 5 MB padded) four times, from L3 or memory; with its four pairs together (144 KB of
+/// weights), each input row is read once from memory and three times from L2. Layers with more
+/// channels have more weights per pair than the budget holds, and keep one pair at a time (their
+/// weights are then read once, the input again per pair).
+fn pair_group(g: &Geometry, lanes: usize) -> usize {
+    let pairs = g.oc.div_ceil(2 * lanes);
+    let per_pair = 2 * lanes * g.c * g.kh * g.kw * size_of::<f32>();
+    (1..=pairs).rev().find(|n| pairs.is_multiple_of(*n) && n * per_pair <= GROUP_WEIGHT_BYTES).unwrap_or(1)
 }
 
 impl TiledConv {
@@ -221,7 +241,24 @@ impl TiledConv {
             Ok("planar") => Interleave::Planar,
             _ => Interleave::for_channels(geo.c),
         };
-        TiledConv::with_layout(Isa::detect()?, interleave, geo, weights, bias, relu)
+        let op = TiledConv::with_layout(Isa::detect()?, interleave, geo, weights, bias, relu)?;
+        match std::env::var("STAGEACT_TILED_GROUP").ok().and_then(|v| v.parse().ok()) {
+            Some(n) => op.with_group(n),
+            None => Some(op),
+        }
+    }
+
+    /// This op with `n` channel pairs swept over the rows together (the same bits for any `n`);
+    /// `None` unless `n` divides the pair count. `STAGEACT_TILED_GROUP=N` sets it for an A/B
+    /// (1: one pair at a time).
+    pub fn with_group(self, n: usize) -> Option<TiledConv> {
+        let pairs = self.geo.oc.div_ceil(2 * self.isa.lanes());
+        (n >= 1 && pairs.is_multiple_of(n)).then_some(TiledConv { group: n, ..self })
+    }
+
+    /// How many channel pairs a run sweeps the rows with together.
+    pub fn group(&self) -> usize {
+        self.group
     }
 
     /// [`Self::new`] for a chosen instruction set (`None` if the host lacks it).
@@ -256,7 +293,8 @@ impl TiledConv {
         }
         let packed = Tensor::from_shape(&[packed.len()], &packed).ok()?;
         let bias = Tensor::from_shape(&[bias.len()], bias).ok()?;
-        Some(TiledConv { geo, isa, interleave, packed: Arc::new(packed), bias: Arc::new(bias), relu })
+        let group = pair_group(&geo, l);
+        Some(TiledConv { geo, isa, interleave, packed: Arc::new(packed), bias: Arc::new(bias), relu, group })
     }
 
     /// The shape this op computes.
@@ -336,10 +374,11 @@ impl TiledConv {
             bias,
             padded,
             relu: self.relu,
+            group: self.group,
             out: Out(out.as_mut_ptr()),
         };
-        // Units of work: (pair of L-channel blocks, output row). Pairs never overlap, so no two
-        // units write the same output element.
+        // Units of work: (pair of L-channel blocks, output row), the pairs of a group row by row.
+        // Pairs never overlap, so no two units write the same output element.
         let units = g.oc.div_ceil(2 * self.isa.lanes()) * ho;
         if rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1 {
             use rayon::prelude::*;
@@ -388,16 +427,20 @@ struct Job<'a> {
     bias: &'a [f32],
     padded: &'a [f32],
     relu: bool,
+    /// Pairs swept over the rows together ([`TiledConv::group`]).
+    group: usize,
     out: Out,
 }
 
 impl Job<'_> {
-    /// Output row `u % ho` of the channel pair `u / ho`, in tiles of at most
-    /// `Isa::max_tile_w` points, of balanced widths.
+    /// One output row of one channel pair — in group `u / (group · ho)`, row by row, the group's
+    /// pairs in turn — in tiles of at most `Isa::max_tile_w` points, of balanced widths.
     fn unit(&self, u: usize) {
         let g = &self.g;
         let (ho, wo, l) = (g.ho(), g.wo(), self.isa.lanes());
-        let (pair, y) = (u / ho, u % ho);
+        let n = self.group;
+        let (first, within) = (u / (n * ho) * n, u % (n * ho));
+        let (pair, y) = (first + within % n, within / n);
         let oc0 = pair * 2 * l;
         let blocks = if g.oc - oc0 >= 2 * l { 2 } else { 1 };
         let tiles = wo.div_ceil(self.isa.max_tile_w());
@@ -611,7 +654,7 @@ impl Op for TiledConv {
     fn info(&self) -> TractResult<Vec<String>> {
         let g = &self.geo;
         Ok(vec![format!(
-            "{}→{} {}×{} stride {}×{} on {}×{} → {}×{}{}{}",
+            "{}→{} {}×{} stride {}×{} on {}×{} → {}×{}{}{}{}",
             g.c,
             g.oc,
             g.kh,
@@ -623,7 +666,8 @@ impl Op for TiledConv {
             g.ho(),
             g.wo(),
             if self.relu { ", Relu" } else { "" },
-            if self.interleave == Interleave::By8 { ", input by 8 channels" } else { "" }
+            if self.interleave == Interleave::By8 { ", input by 8 channels" } else { "" },
+            if self.group > 1 { format!(", {} channel pairs a sweep", self.group) } else { String::new() }
         )])
     }
 
@@ -894,6 +938,40 @@ mod tests {
             let op = TiledConv::with_isa(isa, stem, &values(16 * 27, 0), &[0.0; 16], false).unwrap();
             assert_eq!(op.interleave(), Interleave::Planar);
         }
+    }
+
+    /// With each instruction set the host has: every group of channel pairs swept together gives
+    /// the bits of one pair at a time (the same sums, in another order of tiles), with an odd
+    /// last block; a group that does not divide the pairs is refused; layer 1 of ResNet-18 takes
+    /// all four pairs at once, layer 3 one.
+    #[test]
+    fn sweeping_channel_pairs_together_gives_the_same_bits() {
+        let shapes =
+            [geo(16, 7, 11, 48, (3, 3), (1, 1), [1, 1, 1, 1]), geo(8, 9, 13, 64, (3, 3), (2, 2), [1, 0, 1, 1])];
+        for isa in host_isas() {
+            for (n, g) in shapes.iter().enumerate() {
+                let (weights, bias, input) = operands(g, n);
+                let pairs = g.oc.div_ceil(2 * isa.lanes());
+                let run = |group| {
+                    let op = TiledConv::with_isa(isa, *g, &weights, &bias, true).unwrap().with_group(group).unwrap();
+                    let mut out = vec![f32::NAN; g.oc * g.ho() * g.wo()];
+                    op.run(&input, &mut vec![0.0; op.scratch_len()], &mut out);
+                    out
+                };
+                let one = run(1);
+                assert!(one.iter().all(|v| v.is_finite()), "{isa:?} {g:?}: an output not written");
+                for group in (2..=pairs).filter(|k| pairs.is_multiple_of(*k)) {
+                    let together = run(group);
+                    let same = one.iter().zip(&together).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "{isa:?} {g:?}: {group} pairs together differ from one at a time");
+                }
+                let op = TiledConv::with_isa(isa, *g, &weights, &bias, true).unwrap();
+                assert!(op.clone().with_group(pairs + 1).is_none() && op.with_group(0).is_none());
+            }
+        }
+        let layer = |c| geo(c, 120, 160, c, (3, 3), (1, 1), [1, 1, 1, 1]);
+        assert_eq!(pair_group(&layer(64), 8), 4, "layer 1 on AVX2: 4 pairs, 144 KB of weights");
+        assert_eq!(pair_group(&layer(256), 8), 1, "layer 3: 144 KB a pair");
     }
 
     #[test]
