@@ -47,12 +47,11 @@ fn main() {
     };
     let chosen = TiledConv::with_layout(isa, Interleave::for_channels(c), geo, &weights, &bias, true)
         .expect("a shape TiledConv takes");
-    let names = ["planar, one pair at a time".to_string(), "by 8, one pair at a time".to_string(), {
-        match chosen.group() {
-            1 => format!("{:?}, one pair at a time (the default)", chosen.interleave()),
-            n => format!("{:?}, {n} pairs together (the default)", chosen.interleave()),
-        })
-    }];
+    let default = match chosen.group() {
+        1 => format!("{:?}, one pair at a time (the default)", chosen.interleave()),
+        n => format!("{:?}, {n} pairs together (the default)", chosen.interleave()),
+    };
+    let names = ["planar, one pair at a time".to_string(), "by 8, one pair at a time".to_string(), default];
     let ops = [one_pair(Interleave::Planar), one_pair(Interleave::By8), chosen];
     let mut scratch: Vec<Vec<f32>> = ops.iter().map(|op| vec![0.0; op.scratch_len()]).collect();
     let mut out = vec![0.0f32; oc * geo.ho() * geo.wo()];
