@@ -13,7 +13,8 @@
 //! for the target's baseline and, where the CPU has it, for AVX2: the same operations in the same
 //! order, so the same bits on either (tested). The one `unsafe` is the call into the AVX2 build
 //! after the CPU was checked for it. [`row_layer_norms`] puts [`RowLayerNorm`] where the three
-//! nodes were. The values agree with tract's to float rounding (the sums are taken in another
+//! nodes were (where tract folded an untrained γ = 1, β = 0 away, as in an export of random
+//! weights, where the norm alone was). The values agree with tract's to float rounding (the sums are taken in another
 //! order; tested against a double-precision reference and against tract's plan).
 
 use std::sync::Arc;
@@ -182,8 +183,23 @@ fn sole_reader(model: &TypedModel, outlet: OutletId) -> TractResult<Option<&Type
     Ok(Some(model.node(reader.node)))
 }
 
-/// Replaces every f32 `LayerNorm` over the last axis that is followed by `· γ` and `+ β` (constants
-/// along that axis, each the only reader of what it reads) with [`RowLayerNorm`]. Returns how many
+/// γ, β and the outlet their `+ β` writes.
+type Affine = (Arc<Tensor>, Arc<Tensor>, OutletId);
+
+/// The `· γ` then `+ β` that follow the norm's output `normed` (constants of `n` values along the
+/// last axis, each op the only reader of what it reads): γ, β and the output of the `+ β`.
+fn affine_after(model: &TypedModel, normed: OutletId, n: usize) -> TractResult<Option<Affine>> {
+    let Some(mul) = sole_reader(model, normed)? else { return Ok(None) };
+    let Some(gamma) = last_axis_const::<Mul>(model, mul, normed, n) else { return Ok(None) };
+    let scaled = OutletId::new(mul.id, 0);
+    let Some(add) = sole_reader(model, scaled)? else { return Ok(None) };
+    let Some(beta) = last_axis_const::<Add>(model, add, scaled, n) else { return Ok(None) };
+    Ok(Some((gamma, beta, OutletId::new(add.id, 0))))
+}
+
+/// Replaces every f32 `LayerNorm` over the last axis with [`RowLayerNorm`], the `· γ` and `+ β`
+/// that follow it folded in (constants along that axis, each the only reader of what it reads);
+/// a norm without them gets γ = 1, β = 0. Returns how many
 /// it rewired. Call it on a decluttered model, before `into_optimized`. Only on x86-64, where it
 /// was measured (BENCHMARKS.md); elsewhere tract's own stays.
 pub fn row_layer_norms(model: &mut TypedModel) -> TractResult<usize> {
@@ -201,12 +217,17 @@ pub fn row_layer_norms(model: &mut TypedModel) -> TractResult<usize> {
             continue;
         }
         let normed = OutletId::new(id, 0);
-        let Some(mul) = sole_reader(model, normed)? else { continue };
-        let Some(gamma) = last_axis_const::<Mul>(model, mul, normed, n) else { continue };
-        let scaled = OutletId::new(mul.id, 0);
-        let Some(add) = sole_reader(model, scaled)? else { continue };
-        let Some(beta) = last_axis_const::<Add>(model, add, scaled, n) else { continue };
-        let (name, out) = (node.name.clone(), OutletId::new(add.id, 0));
+        let (gamma, beta, out) = match affine_after(model, normed, n)? {
+            Some(affine) => affine,
+            // A norm whose γ = 1 and β = 0 were folded away at declutter (as in an export of
+            // untrained weights): the same op with those.
+            None => {
+                let ones = Arc::new(Tensor::from_shape(&[n], &vec![1.0f32; n])?);
+                let zeros = Arc::new(Tensor::from_shape(&[n], &vec![0.0f32; n])?);
+                (ones, zeros, normed)
+            }
+        };
+        let name = node.name.clone();
         let op = RowLayerNorm { eps: ln.eps.clone(), gamma, beta };
         let mut patch = TypedModelPatch::new(format!("row layer norm for {name}"));
         let tapped = patch.tap_model(model, x)?;
@@ -290,7 +311,7 @@ mod tests {
 
     /// tract's layer norm with γ and β (as the ONNX import leaves it: `LayerNorm`, `Mul`, `Add`
     /// with rank-3 constants, β added on the left), rewired to one `RowLayerNorm`, the output
-    /// kept; a norm whose scaled value is read twice is left alone.
+    /// kept; where the scaled value is read twice, only the norm.
     #[test]
     fn the_rewrite_folds_scale_and_shift_and_keeps_the_output() -> TractResult<()> {
         let build = |shared: bool| -> TractResult<TypedModel> {
@@ -326,8 +347,21 @@ mod tests {
         let got = run(&tuned)?;
         let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
         assert!(worst < 1e-5, "{worst}");
-        let mut shared = build(true)?;
-        assert_eq!(row_layer_norms(&mut shared)?, 0, "the scaled value has a second reader");
+        // The scaled value read twice: the norm alone is rewired (γ = 1, β = 0), the scale and shift
+        // stay, and the outputs are kept.
+        let shared = build(true)?;
+        let want = run(&shared)?;
+        let mut tuned = shared.clone();
+        assert_eq!(row_layer_norms(&mut tuned)?, usize::from(x86));
+        if x86 {
+            let live = tuned.eval_order()?;
+            let norm = live.iter().find_map(|&id| tuned.node(id).op_as::<RowLayerNorm>()).expect("a row norm");
+            let gamma = norm.gamma.try_as_plain_ram()?.as_slice::<f32>()?.to_vec();
+            assert!(gamma.iter().all(|&g| g == 1.0), "the norm alone");
+        }
+        let got = run(&tuned)?;
+        let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "{worst}");
         Ok(())
     }
 }
