@@ -7,8 +7,10 @@
 //! following Relu folded in, and [`direct_convs_for_few_inputs`] runs what it left with few inputs
 //! per output point (a 3-channel stem on a host with neither) as tract's `DirectSpatialConv`, and
 //! on x86 [`row_softmaxes`] runs every softmax over trailing axes as
-//! [`crate::row_softmax::RowSoftmax`] (tract has a whole-row softmax kernel only on aarch64).
-//! All are exact up to float rounding. The pool side: [`kernel_pool`] builds the kernels' pool (and lowers
+//! [`crate::row_softmax::RowSoftmax`] (tract has a whole-row softmax kernel only on aarch64), and
+//! [`row_layer_norms`] every layer norm with its scale and shift as one
+//! [`crate::row_layer_norm::RowLayerNorm`] (tract's norm, then a second pass for the affine part,
+//! each split over the pool). All are exact up to float rounding. The pool side: [`kernel_pool`] builds the kernels' pool (and lowers
 //! tract's threading gate for it), [`run_on`] starts a run on it with the other workers awake
 //! ([`with_awake_workers`]).
 //!
@@ -29,12 +31,14 @@
 //! ([`MAX_DIRECT_K`]) is rewired to tract's own direct convolution instead (a filter along W, which
 //! tract only takes for output rows ≥ 128 points). `LoadOptions::rewrites = false` / `model bench
 //! --no-rewrites` turns both off for an A/B; `STAGEACT_TILED_ISA=avx2|off` caps `TiledConv` alone,
-//! `STAGEACT_TILED_LAYOUT=planar` keeps its padded inputs planar (same bits, the old reads).
+//! `STAGEACT_TILED_LAYOUT=planar` keeps its padded inputs planar (same bits, the old reads),
+//! `STAGEACT_TILED_GROUP=N` sweeps N channel pairs together (default: as many as have their
+//! weights in 192 KB; same bits).
 //! [`TiledConv`] holds the crate's unsafe code (SIMD intrinsics and the tile's pointer
 //! arithmetic), confined to its module and tested against a direct convolution over odd shapes;
 //! results agree with tract's to float rounding, and the golden tests run through it. The only other
-//! `unsafe` is `row_softmax`'s call into its AVX2 build once the CPU has been checked for AVX2. Both
-//! are tract ops of ours (tract's `TypedOp`/`EvalOp` traits, no fork of tract).
+//! `unsafe` is `row_softmax`'s and `row_layer_norm`'s calls into their AVX2 builds once the CPU has
+//! been checked for AVX2. All three are tract ops of ours (tract's `TypedOp`/`EvalOp` traits, no fork of tract).
 
 use std::sync::Arc;
 
