@@ -186,12 +186,10 @@ fn run_block(
         action_names: c.action_names.clone(),
     };
     let robot = format!(
-        "simulator (lockstep), doors {}, expert perturbation {}, stage holds {} for {}–{} s, camera render → JPEG → decode",
+        "simulator (lockstep), doors {}, expert perturbation {}, {}, camera render → JPEG → decode",
         doors.describe(),
         args.noise,
-        args.stage_holds,
-        args.hold_seconds.0,
-        args.hold_seconds.1
+        describe_holds(args.stage_holds, args.hold_seconds)
     );
     let recorder =
         Recorder::start(RecorderConfig::new(store.clone(), model, robot), None).context("starting the recorder")?;
@@ -231,9 +229,20 @@ fn run_block(
     Ok(())
 }
 
+/// The stage holds as the run store's robot line names them.
+fn describe_holds(share: f32, (min, max): (f32, f32)) -> String {
+    if share > 0.0 { format!("stage holds {share} for {min}–{max} s") } else { "no stage holds".to_owned() }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::parse_seconds;
+    use super::{describe_holds, parse_seconds};
+
+    #[test]
+    fn the_robot_line_names_holds_only_where_there_are_some() {
+        assert_eq!(describe_holds(0.8, (1.0, 4.0)), "stage holds 0.8 for 1–4 s");
+        assert_eq!(describe_holds(0.0, (1.0, 4.0)), "no stage holds");
+    }
 
     #[test]
     fn hold_seconds_are_min_comma_max_and_a_bad_range_is_named() {
