@@ -174,17 +174,6 @@ pub struct StageHolds {
     pub seconds: (f32, f32),
 }
 
-/// Where the expert is in a stage change it may delay.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Hold {
-    /// Not yet at a change, or at one not yet drawn.
-    Undrawn,
-    /// Holding the stage it is finishing, this long still, s.
-    For(f32),
-    /// This change is not held (or its hold is over): the next attempt goes through.
-    Through,
-}
-
 /// The scripted expert.
 #[derive(Debug, Clone)]
 pub struct Expert {
@@ -206,7 +195,8 @@ pub struct Expert {
     /// Which stage changes it delays, and the state of its draws (splitmix64).
     holds: StageHolds,
     rng: u64,
-    hold: Hold,
+    /// The stage change being held, seconds still to hold it (`None`: no hold drawn).
+    hold: Option<f32>,
 }
 
 impl Default for Expert {
@@ -223,7 +213,7 @@ impl Default for Expert {
             this_reach: [None, None],
             holds: StageHolds::default(),
             rng: 0,
-            hold: Hold::Undrawn,
+            hold: None,
         }
     }
 }
@@ -293,7 +283,7 @@ impl Expert {
             return;
         }
         self.stage = stage;
-        self.hold = Hold::Undrawn;
+        self.hold = None;
         match stage {
             Stage::S3 => self.press_depth = 0.07,
             Stage::S4 => {
@@ -333,23 +323,20 @@ impl Expert {
         if !holdable || self.holds.share <= 0.0 {
             return to;
         }
-        if self.hold == Hold::Undrawn {
-            self.hold = if uniform(&mut self.rng) < self.holds.share {
+        let left = match self.hold {
+            Some(left) => left,
+            None if uniform(&mut self.rng) < self.holds.share => {
                 let (lo, hi) = self.holds.seconds;
-                Hold::For(lo + (hi - lo).max(0.0) * uniform(&mut self.rng))
-            } else {
-                Hold::Through
-            };
-        }
-        match self.hold {
-            Hold::For(left) if left > 0.0 => {
-                self.hold = Hold::For(left - dt);
-                from
+                lo + (hi - lo).max(0.0) * uniform(&mut self.rng)
             }
-            _ => {
-                self.hold = Hold::Undrawn;
-                to
-            }
+            None => return to,
+        };
+        if left > 0.0 {
+            self.hold = Some(left - dt);
+            from
+        } else {
+            self.hold = None;
+            to
         }
     }
 
