@@ -62,6 +62,8 @@ pub mod row_layer_norm;
 pub mod row_softmax;
 pub mod runner;
 pub mod scheduler;
+#[cfg(test)]
+mod test_values;
 pub mod tiled_conv;
 pub mod tune;
 

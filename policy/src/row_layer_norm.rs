@@ -14,8 +14,9 @@
 //! order, so the same bits on either (tested). The one `unsafe` is the call into the AVX2 build
 //! after the CPU was checked for it. [`row_layer_norms`] puts [`RowLayerNorm`] where the three
 //! nodes were (where tract folded an untrained γ = 1, β = 0 away, as in an export of random
-//! weights, where the norm alone was). The values agree with tract's to float rounding (the sums are taken in another
-//! order; tested against a double-precision reference and against tract's plan).
+//! weights, where the norm alone was). The values agree with tract's to float rounding (the sums
+//! are taken in another order; tested against a double-precision reference and against tract's
+//! plan).
 
 use std::sync::Arc;
 
@@ -242,15 +243,7 @@ pub fn row_layer_norms(model: &mut TypedModel) -> TractResult<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn values(n: usize, salt: u32, scale: f32) -> Vec<f32> {
-        (0..n as u32)
-            .map(|i| {
-                let h = (i.wrapping_mul(2_654_435_761) ^ salt.wrapping_mul(40_503)).rotate_left(13);
-                ((h % 20_001) as f32 / 10_000.0 - 1.0) * scale
-            })
-            .collect()
-    }
+    use crate::test_values::values;
 
     fn reference(buf: &[f32], gamma: &[f32], beta: &[f32], eps: f32) -> Vec<f32> {
         let n = gamma.len();

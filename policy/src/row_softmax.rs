@@ -305,6 +305,7 @@ fn padding_around(model: &TypedModel, softmax: &TypedNode) -> TractResult<Option
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_values::values;
 
     /// The exported attention's pattern: 23 keys padded with 41 −∞ to 64, the softmax, the slice
     /// back to 23. Rewritten on x86 to one row softmax over the 23 keys (no concatenation or
@@ -367,15 +368,6 @@ mod tests {
             out.extend(exps.iter().map(|e| (e / sum) as f32));
         }
         out
-    }
-
-    fn values(n: usize, salt: u32, scale: f32) -> Vec<f32> {
-        (0..n as u32)
-            .map(|i| {
-                let h = (i.wrapping_mul(2_654_435_761) ^ salt.wrapping_mul(40_503)).rotate_left(13);
-                ((h % 20_001) as f32 / 10_000.0 - 1.0) * scale
-            })
-            .collect()
     }
 
     #[test]

@@ -138,6 +138,12 @@ impl Geometry {
         (self.padded_w() - self.kw) / self.stride_w + 1
     }
 
+    /// Output channel pairs (two blocks of `lanes` channels, the last pair maybe one block): a
+    /// unit of the kernel's work is one pair's output row.
+    fn pairs(&self, lanes: usize) -> usize {
+        self.oc.div_ceil(2 * lanes)
+    }
+
     /// Elements of the zero-padded copy of the input with `cb` channels side by side
     /// ([`Interleave::width`]): `⌈c / cb⌉` planes of `padded_h × padded_w × cb`.
     fn padded_len(&self, cb: usize) -> usize {
@@ -224,7 +230,7 @@ const GROUP_WEIGHT_BYTES: usize = 192 * 1024;
 /// channels have more weights per pair than the budget holds, and keep one pair at a time (their
 /// weights are then read once, the input again per pair).
 fn pair_group(g: &Geometry, lanes: usize) -> usize {
-    let pairs = g.oc.div_ceil(2 * lanes);
+    let pairs = g.pairs(lanes);
     let per_pair = 2 * lanes * g.c * g.kh * g.kw * size_of::<f32>();
     (1..=pairs).rev().find(|n| pairs.is_multiple_of(*n) && n * per_pair <= GROUP_WEIGHT_BYTES).unwrap_or(1)
 }
@@ -252,7 +258,7 @@ impl TiledConv {
     /// `None` unless `n` divides the pair count. `STAGEACT_TILED_GROUP=N` sets it for an A/B
     /// (1: one pair at a time).
     pub fn with_group(self, n: usize) -> Option<TiledConv> {
-        let pairs = self.geo.oc.div_ceil(2 * self.isa.lanes());
+        let pairs = self.geo.pairs(self.isa.lanes());
         (n >= 1 && pairs.is_multiple_of(n)).then_some(TiledConv { group: n, ..self })
     }
 
@@ -379,7 +385,7 @@ impl TiledConv {
         };
         // Units of work: (pair of L-channel blocks, output row), the pairs of a group row by row.
         // Pairs never overlap, so no two units write the same output element.
-        let units = g.oc.div_ceil(2 * self.isa.lanes()) * ho;
+        let units = g.pairs(self.isa.lanes()) * ho;
         if rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1 {
             use rayon::prelude::*;
             (0..units).into_par_iter().with_min_len(2).for_each(|u| job.unit(u));
@@ -951,7 +957,7 @@ mod tests {
         for isa in host_isas() {
             for (n, g) in shapes.iter().enumerate() {
                 let (weights, bias, input) = operands(g, n);
-                let pairs = g.oc.div_ceil(2 * isa.lanes());
+                let pairs = g.pairs(isa.lanes());
                 let run = |group| {
                     let op = TiledConv::with_isa(isa, *g, &weights, &bias, true).unwrap().with_group(group).unwrap();
                     let mut out = vec![f32::NAN; g.oc * g.ho() * g.wo()];

@@ -10,9 +10,9 @@
 //! [`crate::row_softmax::RowSoftmax`] (tract has a whole-row softmax kernel only on aarch64), and
 //! [`row_layer_norms`] every layer norm with its scale and shift as one
 //! [`crate::row_layer_norm::RowLayerNorm`] (tract's norm, then a second pass for the affine part,
-//! each split over the pool). All are exact up to float rounding. The pool side: [`kernel_pool`] builds the kernels' pool (and lowers
-//! tract's threading gate for it), [`run_on`] starts a run on it with the other workers awake
-//! ([`with_awake_workers`]).
+//! each split over the pool). All are exact up to float rounding. The pool side: [`kernel_pool`]
+//! builds the kernels' pool (and lowers tract's threading gate for it), [`run_on`] starts a run on
+//! it with the other workers awake ([`with_awake_workers`]).
 //!
 //! Why, measured on the bundled model (BENCHMARKS.md): tract lowers every convolution to a
 //! matrix product over an im2col operand it gathers on the fly (plus a Pad node), which on the
@@ -36,9 +36,10 @@
 //! weights in 192 KB; same bits).
 //! [`TiledConv`] holds the crate's unsafe code (SIMD intrinsics and the tile's pointer
 //! arithmetic), confined to its module and tested against a direct convolution over odd shapes;
-//! results agree with tract's to float rounding, and the golden tests run through it. The only other
-//! `unsafe` is `row_softmax`'s and `row_layer_norm`'s calls into their AVX2 builds once the CPU has
-//! been checked for AVX2. All three are tract ops of ours (tract's `TypedOp`/`EvalOp` traits, no fork of tract).
+//! results agree with tract's to float rounding, and the golden tests run through it. The only
+//! other `unsafe` is `row_softmax`'s and `row_layer_norm`'s calls into their AVX2 builds once the
+//! CPU has been checked for AVX2. All three are tract ops of ours (tract's `TypedOp`/`EvalOp`
+//! traits, no fork of tract).
 
 use std::sync::Arc;
 
