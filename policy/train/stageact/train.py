@@ -72,6 +72,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--stage-balance", type=float, default=0.5,
                    help="share of samples drawn stage-balanced (each stage equally often; the rest uniform over "
                         "ticks); short stages such as S1 and S3 are otherwise a few %% of the ticks (default 0.5)")
+    p.add_argument("--chunk-within-stage", action="store_true",
+                   help="stageact only: L1 on a chunk's actions only while the stage label stays the one of its "
+                        "first tick (later steps are masked like padding). The console flushes a stage's "
+                        "predictions when the stage changes, so those steps never run; without the mask a stage's "
+                        "chunk is taught the next stage's motion, and a stage that lasts longer (a held prompt) has "
+                        "no target of its own")
     p.add_argument("--seed", type=int, default=0, help="the run's seed (weights, batches, dropout)")
     p.add_argument("--train-seeds", type=str, default=None, help="only episodes with these seeds: A-B (inclusive) or A,B,C")
     p.add_argument("--include-failed", action="store_true", help="train on failed runs too")
@@ -164,9 +170,10 @@ class Batches:
     ``(seed, step)`` alone, so it is the same after a resume."""
 
     def __init__(self, episodes: list[Episode], cfg: Config, stats: Stats, shift: int, device: torch.device,
-                 stage_balance: float = 0.5):
+                 stage_balance: float = 0.5, within_stage: bool = False):
         self.eps = episodes
         self.cfg = cfg
+        self.within_stage = within_stage
         self.shift = shift
         self.device = device
         # Every tick, with its sampling weight: a mix of uniform over ticks and uniform over stages
@@ -189,6 +196,11 @@ class Batches:
         k = self.cfg.chunk_size
         a = e.actions[t : t + k]
         pad = np.zeros(k, bool)
+        if self.within_stage:
+            # The first step whose label differs from this tick's, and everything after it.
+            changed = np.flatnonzero(e.stages[t : t + k] != e.stages[t])
+            if len(changed):
+                pad[changed[0] :] = True
         if len(a) < k:
             pad[len(a) :] = True
             a = np.concatenate([a, np.repeat(a[-1:], k - len(a), 0)])
@@ -336,6 +348,10 @@ def main(argv: list[str] | None = None) -> int:
         d_model=args.d_model,
         keypoint_token=not args.no_keypoint_token,
     )
+    if args.chunk_within_stage and args.kind != "stageact":
+        print(f"error: --chunk-within-stage is for --kind stageact (--kind {args.kind} does not see the stage, and the "
+              "console keeps its predictions across a stage change)", file=sys.stderr)
+        return 2
     if not args.data and not args.lerobot:
         print("error: no training data: give --data DIR and/or --lerobot DIR", file=sys.stderr)
         return 2
@@ -428,7 +444,8 @@ def main(argv: list[str] | None = None) -> int:
             imported = init["meta"]["imported_from"]
             meta["init_from"]["imported_from"] = {"model": imported["model"], "training": imported.get("training")}
         print(f"starting from the weights of {args.init_from} (step {init['step']})", file=sys.stderr)
-    batches = Batches(episodes, cfg, stats, args.augment_shift, device, args.stage_balance)
+    batches = Batches(episodes, cfg, stats, args.augment_shift, device, args.stage_balance,
+                      args.chunk_within_stage)
     stop = {"now": False}
 
     def on_signal(signum, _frame):

@@ -250,6 +250,35 @@ class Pipeline(unittest.TestCase):
             self.assertTrue(torch.equal(x[k], y[k]), k)
         self.assertFalse(torch.equal(b.draw(5, 18, 8)["images"], x["images"]))
 
+    def test_chunk_within_stage_masks_the_steps_after_the_label_changes(self):
+        eps = load_episodes([self.data], 120, 160, Path(self.tmp.name) / "cache-w", include_failed=True, workers=1)
+        cfg = train.Config(num_stages=5)
+        stats = train.compute_stats(eps, 0.01, 5)
+        import torch
+
+        plain = train.Batches(eps, cfg, stats, 0, torch.device("cpu"))
+        within = train.Batches(eps, cfg, stats, 0, torch.device("cpu"), within_stage=True)
+        e = next(e for e in eps if len(set(e.stages.tolist())) > 1)
+        change = int(np.flatnonzero(np.diff(e.stages))[0]) + 1  # first tick of the second stage
+        t = max(0, change - 10)
+        a0, pad0 = plain.chunk(e, t)
+        a1, pad1 = within.chunk(e, t)
+        np.testing.assert_array_equal(a0, a1)  # the targets are the same; only the mask differs
+        k = change - t
+        self.assertFalse(pad1[:k].any())
+        self.assertTrue(pad1[k:].all())
+        self.assertFalse(pad0[:k].any() or pad0[k : min(len(pad0), len(e) - t)].any())
+        # A chunk that starts on the new stage's first tick is not cut there.
+        _, pad2 = within.chunk(e, change)
+        self.assertFalse(pad2[0])
+
+    def test_chunk_within_stage_is_refused_for_a_model_without_the_stage(self):
+        out = Path(self.tmp.name) / "refused"
+        rc = train.main(["--data", str(self.data), "--kind", "act", "--out", str(out), "--steps", "1",
+                         "--chunk-within-stage", "--no-progress"])
+        self.assertEqual(rc, 2)
+        self.assertFalse((out / "checkpoint.pt").exists())
+
 
 if __name__ == "__main__":
     unittest.main()
