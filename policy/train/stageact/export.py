@@ -99,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         "steps": step,
         "batch": meta["args"]["batch"],
         "seed": meta["args"]["seed"],
+        # Chunk targets cut where the stage label changes (train.py --chunk-within-stage).
+        "chunk_within_stage": bool(meta["args"].get("chunk_within_stage", False)),
         "minutes": round(meta["seconds"] / 60, 1),
         "samples_per_s": round(meta.get("samples_per_s", 0.0), 1),
         "data": {k: v for k, v in meta["data"].items() if k != "runs"} | {"runs": len(meta["data"]["runs"])},
