@@ -29,6 +29,20 @@ from .model import Config, StageACT
 OPSET = 17
 
 
+def lineage(base: dict) -> dict:
+    """Where a checkpoint's weights came from, as the export records it: the run it started from
+    (checkpoint, step, kind), the export that run was imported from, and that run's own lineage."""
+    out = {"checkpoint": base["checkpoint"], "step": base["step"], "kind": base["kind"]}
+    if base.get("imported_from"):
+        imported = base["imported_from"]
+        earlier = imported.get("training") or {}
+        out["imported_from"] = {"model": imported["model"], "steps": earlier.get("steps"),
+                                "git_commit": earlier.get("git_commit"), "init_from": earlier.get("init_from")}
+    if base.get("init_from"):
+        out["init_from"] = lineage(base["init_from"])
+    return out
+
+
 def load(checkpoint: Path) -> tuple[StageACT, Config, Stats, dict, int]:
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     meta = state["meta"]
@@ -109,20 +123,18 @@ def main(argv: list[str] | None = None) -> int:
         "final_loss": meta["history"][-1] if meta["history"] else None,
     }
     if meta.get("init_from"):
-        # The lineage: the run these weights started from (and the export it was imported from).
-        base = meta["init_from"]
-        training["init_from"] = {"checkpoint": base["checkpoint"], "step": base["step"], "kind": base["kind"]}
-        if base.get("imported_from"):
-            imported = base["imported_from"]
-            earlier = imported.get("training") or {}
-            training["init_from"]["imported_from"] = {
-                "model": imported["model"], "steps": earlier.get("steps"), "git_commit": earlier.get("git_commit"),
-                "init_from": earlier.get("init_from")}
+        training["init_from"] = lineage(meta["init_from"])
     seeds = meta["data"]["seeds"]
     trained = f"trained {step} steps"
     if meta.get("init_from"):
-        base = meta["init_from"].get("imported_from", {}).get("model") or meta["init_from"]["checkpoint"]
-        trained = f"fine-tuned {step} steps from {Path(base).name} (step {meta['init_from']['step']})"
+        # "fine-tuned 4000 + 4000 steps from stageact_door.onnx (step 4000)": this run's steps, then
+        # each fine-tune's before it, back to where the weights began.
+        steps, base = [step], meta["init_from"]
+        while base.get("init_from"):
+            steps.append(base["step"])
+            base = base["init_from"]
+        root = (base.get("imported_from") or {}).get("model") or base["checkpoint"]
+        trained = f"fine-tuned {' + '.join(map(str, steps))} steps from {Path(root).name} (step {base['step']})"
     source = (f"stageact-console {meta['kind']} ({args.name or stem}), {trained} on {len(meta['data']['runs'])} "
               f"recorded runs (seeds {seeds[0]}–{seeds[-1]}), commit {meta['git_commit']}, torch {meta['torch']}")
     props = metadata(cfg, stats, source, {"stageact.training": json.dumps(training)})

@@ -436,8 +436,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"resuming {ckpt_path} at step {step}", file=sys.stderr)
     elif init is not None:
         trainer.load_state_dict(init["model"])
+        # The base run's own lineage goes along, so a run fine-tuned from a fine-tune still says where
+        # its weights began (an export's import, or a run from scratch).
         meta["init_from"] = {"checkpoint": str(args.init_from), "step": init["step"], "args": init["meta"].get("args"),
-                             "kind": init["meta"]["kind"]}
+                             "kind": init["meta"]["kind"], "init_from": init["meta"].get("init_from")}
         if init["meta"].get("frozen_batch_norm"):
             meta["frozen_batch_norm"] = True  # weights imported from an export (import_onnx.py)
         if "imported_from" in init["meta"]:

@@ -279,6 +279,17 @@ class Pipeline(unittest.TestCase):
         self.assertEqual(rc, 2)
         self.assertFalse((out / "checkpoint.pt").exists())
 
+    def test_a_fine_tune_of_a_fine_tune_records_where_its_weights_began(self):
+        imported = {"checkpoint": "import/checkpoint.pt", "step": 4000, "kind": "stageact",
+                    "imported_from": {"model": "../models/stageact_door.onnx", "training": {"steps": 4000, "git_commit": "abc"}}}
+        first = {"checkpoint": "v10/checkpoint.pt", "step": 4000, "kind": "stageact", "args": {}, "init_from": imported}
+        out = export.lineage(first)
+        self.assertEqual(out["checkpoint"], "v10/checkpoint.pt")
+        self.assertNotIn("args", out)
+        self.assertEqual(out["init_from"]["imported_from"]["model"], "../models/stageact_door.onnx")
+        self.assertEqual(out["init_from"]["imported_from"]["steps"], 4000)
+        self.assertNotIn("init_from", export.lineage(imported))
+
 
 if __name__ == "__main__":
     unittest.main()
