@@ -221,6 +221,39 @@ fn on_a_fixed_latched_door_the_shipped_stageact_opens_it_and_act_does_not() {
     assert_eq!(act["metrics"]["stages"][2]["entered"], false, "ACT never reaches S3 here: {act}");
 }
 
+/// The stage input is a command: held at S1 ("find the handle") on one latch-free door (seed 23),
+/// the shipped StageACT walks to the door — the ground truth has it where the oracle's push (S4)
+/// begins — and stands there, the door unmoved for 15 s. The StageACT it replaced, trained
+/// without cut chunks and stage holds, pushed this door to 0.79 rad under the same constant S1
+/// (BENCHMARKS.md, "Chunk targets cut at the stage's change"); so would a model whose stage input
+/// is lost or ignored.
+#[test]
+fn held_at_s1_the_shipped_stageact_stands_at_a_door_it_could_push_open() {
+    let v = eval(&[
+        "--stage-source",
+        "constant",
+        "--variant",
+        "no-latch",
+        "--n",
+        "1",
+        "--seed",
+        "23",
+        "--timeout",
+        "15",
+        "--jobs",
+        "1",
+        "--camera-path",
+        "raw",
+    ]);
+    let r = &v["results"][0];
+    let truth = &r["truth"];
+    assert_eq!(r["success"], false, "{r}");
+    assert!(r["stage_changes"].as_array().unwrap().is_empty(), "S1 throughout: {r}");
+    assert!(truth["stage_entered"][3].is_number(), "the robot reached the door: {truth}");
+    let angle = truth["max_door_angle"].as_f64().unwrap();
+    assert!(angle < 0.01, "the door stayed shut, not pushed to {angle} rad: {truth}");
+}
+
 /// `--stage-source auto` on one fixed latched door (seed 10009): the shipped stage estimator,
 /// followed with hysteresis, moves the shipped StageACT through S2, S3 and S4 (and S5, if it gets
 /// there before the door is open) by itself and the door opens (287 ticks when measured); the
