@@ -429,9 +429,13 @@ fn observations_of_the_wrong_size_are_refused() {
 /// budget (≤ 10 MB).
 #[test]
 fn the_shipped_trained_policies_match_pytorch_and_say_how_they_were_trained() {
-    for (stem, stages, history) in
-        [("stageact_door", 5, 1), ("act_door", 0, 1), ("act_door_equal", 0, 1), ("act_history_door", 0, 5)]
-    {
+    for (stem, stages, history) in [
+        ("stageact_door", 5, 1),
+        ("stageact_door_v4", 5, 1),
+        ("act_door", 0, 1),
+        ("act_door_equal", 0, 1),
+        ("act_history_door", 0, 5),
+    ] {
         let path = models_dir().join(format!("{stem}.onnx"));
         if stem != "stageact_door" && !path.exists() {
             // The default (compiled into the server) is always there; act-history is not trained yet.
