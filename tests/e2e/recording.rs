@@ -70,10 +70,12 @@ fn a_simulator_run_is_recorded_to_mcap_and_reads_back_in_rust_python_and_the_rev
         "the run ended early: {st}\n{}",
         api(&c, "GET", &format!("/api/runs/{id}"), "").1["events"]
     );
-    // The trained default can be in S4 by now; the prompt to S4 must be a change.
-    if st["run"]["stage"] == "S4" {
-        op.send(&json!({"type": "prompt_stage", "stage": "S3"}));
-        op.until("the prompt to S3", Duration::from_secs(2), |v| event(v, "stage_change") && v["stage"] == "S3");
+    // The trained default can be in S4 by now, or get there between a status read and a prompt
+    // (the oracle moves on as the policy does): the prompt to S4 must be a change, so it comes
+    // from S1, where the oracle never goes back by itself.
+    if st["run"]["stage"] != "S1" {
+        op.send(&json!({"type": "prompt_stage", "stage": "S1"}));
+        op.until("the prompt to S1", Duration::from_secs(2), |v| event(v, "stage_change") && v["stage"] == "S1");
     }
     op.send(&json!({"type": "prompt_stage", "stage": "S4"}));
     op.until("the prompt", Duration::from_secs(2), |v| event(v, "stage_change") && v["stage"] == "S4");
