@@ -222,8 +222,8 @@ fn on_a_fixed_latched_door_the_shipped_stageact_opens_it_and_act_does_not() {
 }
 
 /// The stage input is a command: held at S1 ("find the handle") on one latch-free door (seed 23),
-/// the shipped StageACT walks to the door — the ground truth has it where the oracle's push (S4)
-/// begins — and stands there, the door unmoved for 15 s. The StageACT it replaced, trained
+/// the shipped StageACT reaches the door — the ground truth has it where the oracle's push (S4)
+/// begins — and leaves it shut for 15 s. The StageACT it replaced, trained
 /// without cut chunks and stage holds, pushed this door to 0.79 rad under the same constant S1
 /// (BENCHMARKS.md, "Chunk targets cut at the stage's change"); so would a model whose stage input
 /// is lost or ignored.
