@@ -174,6 +174,14 @@ fn a_constant_stage_stays_put_the_ablation_is_four_rows_and_bad_input_is_named()
     assert!(String::from_utf8_lossy(&out.stderr).contains("0 ≤ K < N"), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
+/// One episode on one fixed door, 15 s on the raw camera path (which keeps a test short): the
+/// fixed-door tests below, each with its own models, stage source and jobs in `extra`.
+fn one_door(variant: &str, seed: &str, extra: &[&str]) -> Value {
+    let mut args = vec!["--variant", variant, "--n", "1", "--seed", seed, "--timeout", "15", "--camera-path", "raw"];
+    args.extend_from_slice(extra);
+    eval(&args)
+}
+
 /// The shipped models on one fixed latched door (seed 22): StageACT finds the handle, presses it
 /// and pushes the door open (S1, S2 and S3 completed, success in about 10 s); the ACT baseline, the
 /// same network without the stage input, is still in S2 at 15 s, as on most latched doors
@@ -185,22 +193,7 @@ fn a_constant_stage_stays_put_the_ablation_is_four_rows_and_bad_input_is_named()
 fn on_a_fixed_latched_door_the_shipped_stageact_opens_it_and_act_does_not() {
     let models = concat!(env!("CARGO_MANIFEST_DIR"), "/../policy/models");
     let list = format!("{models}/stageact_door.onnx,{models}/act_door.onnx");
-    let v = eval(&[
-        "--models",
-        &list,
-        "--variant",
-        "latched",
-        "--n",
-        "1",
-        "--seed",
-        "22",
-        "--timeout",
-        "15",
-        "--jobs",
-        "2",
-        "--camera-path",
-        "raw",
-    ]);
+    let v = one_door("latched", "22", &["--models", &list, "--jobs", "2"]);
     let of = |name: &str| {
         v["results"]
             .as_array()
@@ -229,22 +222,7 @@ fn on_a_fixed_latched_door_the_shipped_stageact_opens_it_and_act_does_not() {
 /// is lost or ignored.
 #[test]
 fn held_at_s1_the_shipped_stageact_stands_at_a_door_it_could_push_open() {
-    let v = eval(&[
-        "--stage-source",
-        "constant",
-        "--variant",
-        "no-latch",
-        "--n",
-        "1",
-        "--seed",
-        "23",
-        "--timeout",
-        "15",
-        "--jobs",
-        "1",
-        "--camera-path",
-        "raw",
-    ]);
+    let v = one_door("no-latch", "23", &["--stage-source", "constant", "--jobs", "1"]);
     let r = &v["results"][0];
     let truth = &r["truth"];
     assert_eq!(r["success"], false, "{r}");
@@ -259,27 +237,12 @@ fn held_at_s1_the_shipped_stageact_stands_at_a_door_it_could_push_open() {
 /// there before the door is open) by itself and the door opens (287 ticks when measured); the
 /// episode's estimate is scored against the oracle and the cell sums it. With the estimator not
 /// followed (the stage stuck in S1), or its torque or image inputs broken, the policy never
-/// presses the handle: the shipped StageACT held at S1 stands at the handle (BENCHMARKS.md, "Chunk
+/// presses the handle: the shipped StageACT held at S1 leaves the door shut (BENCHMARKS.md, "Chunk
 /// targets cut at the stage's change"). (The door was seed 10000 until that StageACT, which the
 /// estimator, trained on its predecessor's runs, sends back from S3 to S2 there.)
 #[test]
 fn on_a_fixed_latched_door_the_auto_source_follows_the_estimator_to_the_open_door() {
-    let v = eval(&[
-        "--stage-source",
-        "auto",
-        "--variant",
-        "latched",
-        "--n",
-        "1",
-        "--seed",
-        "10009",
-        "--timeout",
-        "15",
-        "--jobs",
-        "1",
-        "--camera-path",
-        "raw",
-    ]);
+    let v = one_door("latched", "10009", &["--stage-source", "auto", "--jobs", "1"]);
     let r = &v["results"][0];
     assert_eq!(r["success"], true, "auto on seed 10009: {r}");
     let changes: Vec<(&str, &str)> = r["stage_changes"]
