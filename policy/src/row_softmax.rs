@@ -90,7 +90,10 @@ fn softmax_rows_avx2(buf: &mut [f32], row_len: usize, padded_len: usize) {
 /// [`softmax_rows_padded`] for any CPU, written so that the compiler vectorises it for the
 /// instruction set it is compiled for (SSE2 on a plain x86-64 build; AVX2 inlined into
 /// `softmax_rows_avx2`). The row's sum is taken as eight running sums (one AVX register) over
-/// the padded row's whole chunks of eight, added up, then its last values one by one.
+/// the padded row's whole chunks of eight, added up, then its last values one by one. The
+/// exponentials of the whole chunks are one loop and their sums another: written as one loop,
+/// the AVX2 build ran the exponential a lane at a time (2.6× slower on rows of 302, LeRobot's
+/// full-size ACT's attention).
 #[inline(always)]
 pub fn softmax_rows_portable(buf: &mut [f32], row_len: usize, padded_len: usize) {
     if row_len == 0 {
@@ -114,10 +117,14 @@ pub fn softmax_rows_portable(buf: &mut [f32], row_len: usize, padded_len: usize)
         }
         let max = tail.iter().chain(&m).fold(f32::NEG_INFINITY, |a, &x| if x > a { x } else { a });
         let (body, rest) = row.split_at_mut(whole);
+        // The exponentials, then their sums: two simple loops the compiler vectorises (the one
+        // loop doing both it did not, on AVX2); the same values and the same order of sums.
+        for x in body.iter_mut() {
+            *x = exp_nonpositive(*x - max);
+        }
         let mut s = [0.0f32; LANES];
-        for chunk in body.chunks_exact_mut(LANES) {
+        for chunk in body.chunks_exact(LANES) {
             for (s, x) in s.iter_mut().zip(chunk) {
-                *x = exp_nonpositive(*x - max);
                 *s += *x;
             }
         }
