@@ -10,9 +10,11 @@
 //! - **Completion time**: running start to end in seconds, for successful runs only.
 //! - **Per-stage result**: stage *k* is *entered* when it appears among the run's stage entries; it
 //!   *succeeded* when it was entered and a stage with a larger index was entered after its first
-//!   entry, or, for S5, when the run succeeded. A stage's attempts are the runs that entered it, so
-//!   on canonical S1→…→S5 runs they are the previous stage's successes; a skip-latch run
-//!   (S1→S4→S5) enters neither S2 nor S3 and counts in neither.
+//!   entry, or when the run succeeded and this is the stage it ended in (S5 in a run the operator
+//!   took to rest; S4 in an evaluation episode, which ends when the ground truth has the door open
+//!   and the robot through, before the oracle prompts S5). A stage's attempts are the runs that
+//!   entered it, so on canonical S1→…→S5 runs they are the previous stage's successes; a
+//!   skip-latch run (S1→S4→S5) enters neither S2 nor S3 and counts in neither.
 //! - **E_upper** = (1/T) Σ_t ‖q_t − q*_t‖₂ over the run's T running samples, with q_t the model state
 //!   (29 values on the G1, reference order) and q*_t the reference state.
 //! - **E_root** = (1/T) Σ_t ‖V_t − V*_t‖₂, with V_t = (vx, vy, yaw_rate) the velocity command.
@@ -105,7 +107,7 @@ pub struct RunMetrics {
 pub struct StageResult {
     /// The run entered the stage.
     pub entered: bool,
-    /// The run entered a later stage after first entering this one (S5: the run succeeded).
+    /// The run entered a later stage after first entering this one, or succeeded and ended in it.
     pub succeeded: bool,
 }
 
@@ -155,14 +157,14 @@ pub fn run_metrics(input: &RunInput<'_>) -> RunMetrics {
 }
 
 /// The per-stage rule: entered = appears; succeeded = entered and a larger stage follows its first
-/// entry, or S5 in a successful run.
+/// entry, or the stage a successful run ended in.
 pub fn stage_results(entries: &[(f64, Stage)], success: Option<bool>) -> [StageResult; 5] {
     let mut out = [StageResult::default(); 5];
+    let ended_in = entries.last().map(|&(_, s)| s.index()).filter(|_| success == Some(true));
     for (k, r) in out.iter_mut().enumerate() {
         let Some(first) = entries.iter().position(|&(_, s)| s.index() == k) else { continue };
         r.entered = true;
-        r.succeeded = entries[first + 1..].iter().any(|&(_, s)| s.index() > k)
-            || (k == Stage::S5.index() && success == Some(true));
+        r.succeeded = entries[first + 1..].iter().any(|&(_, s)| s.index() > k) || ended_in == Some(k);
     }
     out
 }
@@ -783,6 +785,22 @@ mod tests {
         use Stage::*;
         let s = stages_of(&[S1, S2, S3], Some(false));
         assert_eq!(s, [(true, true), (true, true), (true, false), (false, false), (false, false)]);
+    }
+
+    /// An evaluation episode ends when the ground truth has the door open, in S4 before the
+    /// oracle's S5: its push succeeded, and S5 was never attempted. A failed or unmarked run that
+    /// ended in S4 did not succeed in it; a success that went back from S4 to S2 and ended there
+    /// succeeded in S2, not in S4 (only a smaller stage followed S4).
+    #[test]
+    fn a_successful_run_succeeded_in_the_stage_it_ended_in() {
+        use Stage::*;
+        let s = stages_of(&[S1, S2, S3, S4], Some(true));
+        assert_eq!(s, [(true, true), (true, true), (true, true), (true, true), (false, false)]);
+        assert_eq!(stages_of(&[S1, S2, S3, S4], Some(false))[3], (true, false));
+        assert_eq!(stages_of(&[S1, S2, S3, S4], None)[3], (true, false));
+        let back = stages_of(&[S1, S2, S3, S4, S2], Some(true));
+        assert_eq!(back[1], (true, true), "S2: a later stage followed, and the run ended in it");
+        assert_eq!(back[3], (true, false), "S4 was followed by S2 only, and the run did not end in it");
     }
 
     #[test]

@@ -74,9 +74,9 @@
 //!
 //! Computed when a run closes and kept in the summary ([`metrics`] has the exact definitions):
 //! success (the operator's mark, else the simulator's truth), completion time of successful runs,
-//! per-stage entered/succeeded (a stage succeeded when a later stage followed it, or S5 in a
-//! successful run — so each stage's attempts are the previous stage's successes in a canonical
-//! run), E_upper = mean over running ticks of ‖q_t − q*_t‖₂ over the model's 29 state dimensions
+//! per-stage entered/succeeded (a stage succeeded when a later stage followed it, or when the run
+//! succeeded and ended in it — so each stage's attempts are the previous stage's successes in a
+//! canonical run), E_upper = mean over running ticks of ‖q_t − q*_t‖₂ over the model's 29 state dimensions
 //! and E_root = mean of ‖V_t − V*_t‖₂ over (vx, vy, yaw rate) as sent, against a **reference
 //! trajectory** (the mean of demonstrations, each time-normalised to \[0, 1\], compared at the
 //! same normalised time of the trial) when one is configured, inference latency and tick lateness
