@@ -126,14 +126,16 @@ pub fn max_pool_planes(g: &PoolGeometry, input: &[f32], output: &mut [f32]) {
     if g.c == 0 || g.ho == 0 || g.wo == 0 {
         return;
     }
-    let planes = input.chunks_exact(g.h * g.w).zip(output.chunks_exact_mut(g.ho * g.wo));
+    let (plane, out_plane) = (g.h * g.w, g.ho * g.wo);
     if rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1 {
         use rayon::prelude::*;
-        let planes: Vec<_> = planes.collect();
-        planes.into_par_iter().for_each_init(|| vec![0.0f32; g.w], |row, (i, o)| pool_plane(g, i, o, row));
+        input
+            .par_chunks_exact(plane)
+            .zip(output.par_chunks_exact_mut(out_plane))
+            .for_each_init(|| vec![0.0f32; g.w], |row, (i, o)| pool_plane(g, i, o, row));
     } else {
         let mut row = vec![0.0f32; g.w];
-        for (i, o) in planes {
+        for (i, o) in input.chunks_exact(plane).zip(output.chunks_exact_mut(out_plane)) {
             pool_plane(g, i, o, &mut row);
         }
     }
@@ -242,11 +244,8 @@ pub fn plane_max_pools(model: &mut TypedModel) -> TractResult<usize> {
         if !geometry.windows_see_the_image() {
             continue;
         }
-        let name = node.name.clone();
-        let mut patch = TypedModelPatch::new(format!("plane max pool for {name}"));
-        let tapped = patch.tap_model(model, node.inputs[0])?;
-        let y = patch.wire_node(format!("{name}.planes"), PlaneMaxPool { geometry }, &[tapped])?[0];
-        patch.shunt_outside(model, OutletId::new(id, 0), y)?;
+        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs, PlaneMaxPool { geometry })?
+            .with_context(format!("plane max pool for {}", node.name));
         patch.apply(model)?;
         rewired += 1;
     }
