@@ -12,9 +12,9 @@
 //! [`crate::row_layer_norm::RowLayerNorm`] (tract's norm, then a second pass for the affine part,
 //! each split over the pool), and [`plane_max_pools`] every 2-D max pool (a ResNet backbone's,
 //! after its stem) as [`crate::plane_max_pool::PlaneMaxPool`] (row maxima instead of tract's
-//! per-point window walk). All are exact up to float rounding (the pool exactly). The pool side: [`kernel_pool`]
-//! builds the kernels' pool (and lowers tract's threading gate for it), [`run_on`] starts a run on
-//! it with the other workers awake ([`with_awake_workers`]).
+//! per-point window walk). All are exact up to float rounding (the pool exactly). The pool side:
+//! [`kernel_pool`] builds the kernels' pool (and lowers tract's threading gate for it), [`run_on`]
+//! starts a run on it with the other workers awake ([`with_awake_workers`]).
 //!
 //! Why, measured on the bundled model (BENCHMARKS.md): tract lowers every convolution to a
 //! matrix product over an im2col operand it gathers on the fly (plus a Pad node), which on the
