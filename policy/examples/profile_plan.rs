@@ -10,7 +10,7 @@
 //! gate; default 1),
 //! runs it RUNS times (default 200, after 10 warm-ups) with a timing wrapper around every node's
 //! eval, and prints the median whole-run time, the top nodes by summed time, and the time per op
-//! kind.
+//! kind (`PROFILE_TOP=N` lists N nodes instead of 40, `PROFILE_OPS` prints each one's op).
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -83,8 +83,9 @@ fn main() -> TractResult<()> {
     );
     let mut nodes: Vec<_> = per_node.iter().map(|(id, t)| (*id, t * 1e3 / runs as f64)).collect();
     nodes.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let top = std::env::var("PROFILE_TOP").ok().and_then(|s| s.parse().ok()).unwrap_or(40);
     println!("\ntop nodes (mean ms per run):");
-    for (id, t) in nodes.iter().take(40) {
+    for (id, t) in nodes.iter().take(top) {
         let (op, name) = &labels[id];
         let node = state.model().node(*id);
         let shape = node.outputs.first().map(|o| format!("{:?}", o.fact)).unwrap_or_default();
