@@ -22,6 +22,11 @@
 //! degree-5 polynomial, the power of two built in the exponent bits): within 2 ulp of `f32::exp`
 //! over the softmax's domain (x − max ≤ 0), tested against it; inputs below −87 (where `f32::exp`
 //! is subnormal) give e^−87 ≈ 1.6e−38, which changes no normalised value by more than that.
+//!
+//! A softmax of at least [`SPLIT_MIN_VALUES`] values run on a pool of more than one worker (as
+//! `Policy` runs its plan) splits its rows over the pool: LeRobot's full-size ACT's attention, 8
+//! × 303 rows of 303, took 0.48 ms a layer at one thread and at two alike (BENCHMARKS.md, "On an
+//! AVX-512 host"). Rows are independent, so the bits do not depend on the split (tested).
 
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::internal::*;
@@ -30,6 +35,11 @@ use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
 
 /// Lanes the row loops are written for: one AVX register of f32, two SSE ones.
 const LANES: usize = 8;
+
+/// The fewest values a softmax splits its rows over the pool for: below it, waking the second
+/// worker costs about what it saves (the shipped default's attention, 8 × 83 × 83 values, about
+/// 5 µs a softmax, stays on one thread; the full-size ACT's, 8 × 303 × 303, splits).
+pub const SPLIT_MIN_VALUES: usize = 1 << 17;
 
 /// `e^x` for `x ≤ 0` (the softmax's shifted values); see the module docs for its accuracy.
 #[inline(always)]
@@ -79,6 +89,19 @@ pub fn softmax_rows_padded(buf: &mut [f32], row_len: usize, padded_len: usize) {
         return;
     }
     softmax_rows_portable(buf, row_len, padded_len);
+}
+
+/// [`softmax_rows_padded`], its rows split in one run of whole rows per worker when called on a
+/// worker of a pool of more than one and `buf` holds at least [`SPLIT_MIN_VALUES`] values.
+pub fn softmax_rows_pooled(buf: &mut [f32], row_len: usize, padded_len: usize) {
+    let threads = rayon::current_num_threads();
+    if row_len == 0 || buf.len() < SPLIT_MIN_VALUES || threads < 2 || rayon::current_thread_index().is_none() {
+        softmax_rows_padded(buf, row_len, padded_len);
+        return;
+    }
+    use rayon::prelude::*;
+    let rows_each = (buf.len() / row_len).div_ceil(threads);
+    buf.par_chunks_mut(rows_each * row_len).for_each(|rows| softmax_rows_padded(rows, row_len, padded_len));
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -211,7 +234,7 @@ impl EvalOp for RowSoftmax {
         let mut output = input.into_tensor();
         let row_len = self.row_len(output.shape());
         let padded_len = self.padded_len.unwrap_or(row_len);
-        softmax_rows_padded(output.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?, row_len, padded_len);
+        softmax_rows_pooled(output.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?, row_len, padded_len);
         Ok(tvec!(output.into_tvalue()))
     }
 }
@@ -430,6 +453,32 @@ mod tests {
             return;
         }
         eprintln!("skipped: one instruction set on this host (no AVX2), nothing to compare");
+    }
+
+    /// Split over a pool of two or three workers, a softmax past [`SPLIT_MIN_VALUES`] (an odd
+    /// number of rows, so the runs differ in length) gets the bits of the one-thread run, and every
+    /// row is a softmax (a split that cut a row, or left rows out, fails).
+    #[test]
+    fn rows_split_over_the_pool_get_the_one_thread_bits() {
+        for (row_len, padded_len) in [(303usize, 303usize), (301, 320)] {
+            let rows = (SPLIT_MIN_VALUES / row_len) | 1;
+            let input = values(rows * row_len, row_len as u32, 12.0);
+            let mut one = input.clone();
+            softmax_rows_padded(&mut one, row_len, padded_len);
+            for threads in [2, 3] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let mut split = input.clone();
+                pool.install(|| softmax_rows_pooled(&mut split, row_len, padded_len));
+                let same = split.iter().zip(&one).all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "row_len {row_len} padded to {padded_len}, {threads} threads");
+            }
+            if row_len == padded_len {
+                for row in one.chunks_exact(row_len) {
+                    let sum: f32 = row.iter().sum();
+                    assert!((sum - 1.0).abs() < 1e-4, "a row sums to {sum}");
+                }
+            }
+        }
     }
 
     /// A row without its −∞ padding gets the bits the padded row gets, for every length against
