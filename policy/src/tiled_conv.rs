@@ -20,7 +20,8 @@
 //! group, batch 1, NCHW, dilation 1, stride 1 or 2 along W, output channels a multiple of 16,
 //! constant weights and bias) and only on an x86-64 host with AVX-512F or AVX2 + FMA; everything
 //! else stays with tract. Runs on the calling thread, or splits its rows over the current rayon
-//! pool when it runs on one (as `Policy` does with more than one thread).
+//! pool when it runs on one (as `Policy` does with more than one thread) — the zero-padded copy of
+//! the input as well as the output rows (a copy, the same bits either way).
 //!
 //! Unsafe code is confined to this module: the SIMD intrinsics and the pointer arithmetic of the
 //! tile kernels, whose bounds follow from [`Geometry`] (checked in [`TiledConv::with_isa`] and
@@ -330,45 +331,7 @@ impl TiledConv {
         assert_eq!(input.len(), g.c * g.h * g.w, "TiledConv input length");
         assert_eq!(padded.len(), self.scratch_len(), "TiledConv scratch length");
         assert_eq!(out.len(), g.oc * ho * wo, "TiledConv output length");
-        let (hp, wp) = (g.padded_h(), g.padded_w());
-        match self.interleave {
-            Interleave::Planar => {
-                for ci in 0..g.c {
-                    for y in 0..g.h {
-                        let at = (ci * hp + y + g.pad_top) * wp + g.pad_left;
-                        padded[at..at + g.w].copy_from_slice(&input[(ci * g.h + y) * g.w..][..g.w]);
-                    }
-                }
-            }
-            Interleave::By8 => {
-                // Row by row, the 8 channels of a group side by side: whole groups as an 8-wide
-                // transpose with contiguous writes; the last group's missing lanes stay zero.
-                let plane = g.h * g.w;
-                for group in 0..g.c.div_ceil(8) {
-                    let lanes = (g.c - group * 8).min(8);
-                    for y in 0..g.h {
-                        let at = ((group * hp + y + g.pad_top) * wp + g.pad_left) * 8;
-                        let dst = &mut padded[at..at + g.w * 8];
-                        let src = &input[group * 8 * plane + y * g.w..];
-                        if lanes == 8 {
-                            let rows: [&[f32]; 8] = std::array::from_fn(|l| &src[l * plane..][..g.w]);
-                            for (x, point) in dst.chunks_exact_mut(8).enumerate() {
-                                for (l, d) in point.iter_mut().enumerate() {
-                                    *d = rows[l][x];
-                                }
-                            }
-                        } else {
-                            for l in 0..lanes {
-                                let row = &src[l * plane..][..g.w];
-                                for (d, v) in dst[l..].iter_mut().step_by(8).zip(row) {
-                                    *d = *v;
-                                }
-                            }
-                        }
-                    }
-                }
-            }
-        }
+        self.pad_input(input, padded);
         let packed = self.packed.try_as_plain_ram().and_then(|t| t.as_slice::<f32>());
         let bias = self.bias.try_as_plain_ram().and_then(|t| t.as_slice::<f32>());
         let (Ok(packed), Ok(bias)) = (packed, bias) else { unreachable!("TiledConv holds f32 tensors") };
@@ -391,6 +354,54 @@ impl TiledConv {
             (0..units).into_par_iter().with_min_len(2).for_each(|u| job.unit(u));
         } else {
             (0..units).for_each(|u| job.unit(u));
+        }
+    }
+
+    /// Copies `input` into the interior of `padded` in the op's layout, one padded row at a
+    /// time: rows are disjoint, so on a worker of a pool of more than one they are split over the
+    /// pool (a pure copy: the same bits either way). The border rows and columns are not touched.
+    fn pad_input(&self, input: &[f32], padded: &mut [f32]) {
+        let g = self.geo;
+        let (hp, wp, cb) = (g.padded_h(), g.padded_w(), self.interleave.width());
+        let plane = g.h * g.w;
+        // Padded row `r` of channel group `r / hp`; only the input's own rows are written.
+        let fill = |r: usize, dst: &mut [f32]| {
+            let (group, y) = (r / hp, r % hp);
+            if y < g.pad_top || y >= g.pad_top + g.h {
+                return;
+            }
+            let y = y - g.pad_top;
+            let dst = &mut dst[g.pad_left * cb..(g.pad_left + g.w) * cb];
+            match self.interleave {
+                Interleave::Planar => dst.copy_from_slice(&input[(group * g.h + y) * g.w..][..g.w]),
+                Interleave::By8 => {
+                    // The 8 channels of a group side by side: whole groups as an 8-wide transpose
+                    // with contiguous writes; the last group's missing lanes stay zero.
+                    let lanes = (g.c - group * 8).min(8);
+                    let src = &input[group * 8 * plane + y * g.w..];
+                    if lanes == 8 {
+                        let rows: [&[f32]; 8] = std::array::from_fn(|l| &src[l * plane..][..g.w]);
+                        for (x, point) in dst.chunks_exact_mut(8).enumerate() {
+                            for (l, d) in point.iter_mut().enumerate() {
+                                *d = rows[l][x];
+                            }
+                        }
+                    } else {
+                        for l in 0..lanes {
+                            let row = &src[l * plane..][..g.w];
+                            for (d, v) in dst[l..].iter_mut().step_by(8).zip(row) {
+                                *d = *v;
+                            }
+                        }
+                    }
+                }
+            }
+        };
+        if rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1 {
+            use rayon::prelude::*;
+            padded.par_chunks_exact_mut(wp * cb).enumerate().with_min_len(8).for_each(|(r, dst)| fill(r, dst));
+        } else {
+            padded.chunks_exact_mut(wp * cb).enumerate().for_each(|(r, dst)| fill(r, dst));
         }
     }
 
