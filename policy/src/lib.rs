@@ -57,6 +57,7 @@ pub mod device;
 pub mod error;
 pub mod estimator;
 pub mod norm;
+pub mod plane_downsample;
 pub mod plane_max_pool;
 pub mod preprocess;
 pub mod row_layer_norm;

@@ -12,7 +12,9 @@
 //! [`crate::row_layer_norm::RowLayerNorm`] (tract's norm, then a second pass for the affine part,
 //! each split over the pool), and [`plane_max_pools`] every 2-D max pool (a ResNet backbone's,
 //! after its stem) as [`crate::plane_max_pool::PlaneMaxPool`] (row maxima instead of tract's
-//! per-point window walk). All are exact up to float rounding (the pool exactly). The pool side:
+//! per-point window walk), and [`plane_downsamples`] every `Downsample` (a strided 1 × 1 conv's,
+//! once decluttered) as [`crate::plane_downsample::PlaneDownsample`] (slice copies, split over the
+//! pool). All are exact up to float rounding (the pool and the downsample exactly). The pool side:
 //! [`kernel_pool`] builds the kernels' pool (and lowers tract's threading gate for it), [`run_on`]
 //! starts a run on it with the other workers awake ([`with_awake_workers`]).
 //!
@@ -53,6 +55,7 @@ use tract_onnx::tract_core::ops::cnn::wire_reshape_bias_for_bin;
 use tract_onnx::tract_core::ops::math::Max;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
+use crate::plane_downsample::plane_downsamples;
 use crate::plane_max_pool::plane_max_pools;
 use crate::row_layer_norm::row_layer_norms;
 use crate::row_softmax::row_softmaxes;
@@ -121,14 +124,15 @@ fn plain_f32_2d(conv: &Conv, x_fact: &TypedFact) -> bool {
 
 /// The rewrites `Policy::load` applies between declutter and codegen: [`tiled_convs`], then
 /// [`direct_convs_for_few_inputs`] for the convolutions the first left (all of them on a host
-/// without AVX-512F or AVX2), then [`row_softmaxes`], [`row_layer_norms`] and [`plane_max_pools`]
-/// on x86. Returns how many nodes were rewired.
+/// without AVX-512F or AVX2), then [`row_softmaxes`], [`row_layer_norms`], [`plane_max_pools`]
+/// and [`plane_downsamples`] on x86. Returns how many nodes were rewired.
 pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
     Ok(tiled_convs(model)?
         + direct_convs_for_few_inputs(model)?
         + row_softmaxes(model)?
         + row_layer_norms(model)?
-        + plane_max_pools(model)?)
+        + plane_max_pools(model)?
+        + plane_downsamples(model)?)
 }
 
 /// Runs every f32 2-D convolution that [`TiledConv`] takes as one, with the Relu that follows it
