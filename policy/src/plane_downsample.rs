@@ -65,10 +65,7 @@ impl PlaneDownsample {
             }
         };
         let (src_block, dst_block) = (len * inner, kept * inner);
-        let split = output.len() >= SPLIT_MIN_VALUES
-            && outer > 1
-            && rayon::current_thread_index().is_some()
-            && rayon::current_num_threads() > 1;
+        let split = output.len() >= SPLIT_MIN_VALUES && outer > 1 && crate::tune::on_a_shared_pool();
         if split {
             use rayon::prelude::*;
             input
@@ -136,22 +133,14 @@ pub fn plane_downsamples(model: &mut TypedModel) -> TractResult<usize> {
     if !cfg!(target_arch = "x86_64") {
         return Ok(0);
     }
-    let mut rewired = 0;
-    for id in model.eval_order()? {
-        let node = model.node(id);
-        let Some(down) = node.op_as::<Downsample>() else { continue };
+    crate::tune::replace_each(model, "plane downsample", |model, node, down: &Downsample| {
         let x_fact = model.outlet_fact(node.inputs[0])?;
-        let Some(shape) = x_fact.shape.as_concrete() else { continue };
+        let Some(shape) = x_fact.shape.as_concrete() else { return Ok(None) };
         if x_fact.datum_type != f32::datum_type() || down.modulo != 0 || down.stride < 1 || down.axis >= shape.len() {
-            continue;
+            return Ok(None);
         }
-        let op = PlaneDownsample { shape: shape.into(), axis: down.axis, stride: down.stride as usize };
-        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs, op)?
-            .with_context(format!("plane downsample for {}", node.name));
-        patch.apply(model)?;
-        rewired += 1;
-    }
-    Ok(rewired)
+        Ok(Some(PlaneDownsample { shape: shape.into(), axis: down.axis, stride: down.stride as usize }))
+    })
 }
 
 #[cfg(test)]

@@ -127,7 +127,7 @@ pub fn max_pool_planes(g: &PoolGeometry, input: &[f32], output: &mut [f32]) {
         return;
     }
     let (plane, out_plane) = (g.h * g.w, g.ho * g.wo);
-    if rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1 {
+    if crate::tune::on_a_shared_pool() {
         use rayon::prelude::*;
         input
             .par_chunks_exact(plane)
@@ -212,12 +212,9 @@ pub fn plane_max_pools(model: &mut TypedModel) -> TractResult<usize> {
     if !cfg!(target_arch = "x86_64") {
         return Ok(0);
     }
-    let mut rewired = 0;
-    for id in model.eval_order()? {
-        let node = model.node(id);
-        let Some(pool) = node.op_as::<MaxPool>() else { continue };
+    crate::tune::replace_each(model, "plane max pool", |model, node, pool: &MaxPool| {
         let x_fact = model.outlet_fact(node.inputs[0])?;
-        let Some(&[1, c, h, w]) = x_fact.shape.as_concrete() else { continue };
+        let Some(&[1, c, h, w]) = x_fact.shape.as_concrete() else { return Ok(None) };
         let spec = &pool.pool_spec;
         if pool.with_index_outputs.is_some()
             || x_fact.datum_type != f32::datum_type()
@@ -225,7 +222,7 @@ pub fn plane_max_pools(model: &mut TypedModel) -> TractResult<usize> {
             || spec.kernel_shape.len() != 2
             || spec.dilations().iter().any(|&d| d != 1)
         {
-            continue;
+            return Ok(None);
         }
         let pads = spec.computed_padding(&[h, w]);
         let geometry = PoolGeometry {
@@ -241,15 +238,8 @@ pub fn plane_max_pools(model: &mut TypedModel) -> TractResult<usize> {
             pad_top: pads[0].pad_before,
             pad_left: pads[1].pad_before,
         };
-        if !geometry.windows_see_the_image() {
-            continue;
-        }
-        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs, PlaneMaxPool { geometry })?
-            .with_context(format!("plane max pool for {}", node.name));
-        patch.apply(model)?;
-        rewired += 1;
-    }
-    Ok(rewired)
+        Ok(geometry.windows_see_the_image().then_some(PlaneMaxPool { geometry }))
+    })
 }
 
 #[cfg(test)]

@@ -94,13 +94,12 @@ pub fn softmax_rows_padded(buf: &mut [f32], row_len: usize, padded_len: usize) {
 /// [`softmax_rows_padded`], its rows split in one run of whole rows per worker when called on a
 /// worker of a pool of more than one and `buf` holds at least [`SPLIT_MIN_VALUES`] values.
 pub fn softmax_rows_pooled(buf: &mut [f32], row_len: usize, padded_len: usize) {
-    let threads = rayon::current_num_threads();
-    if row_len == 0 || buf.len() < SPLIT_MIN_VALUES || threads < 2 || rayon::current_thread_index().is_none() {
+    if row_len == 0 || buf.len() < SPLIT_MIN_VALUES || !crate::tune::on_a_shared_pool() {
         softmax_rows_padded(buf, row_len, padded_len);
         return;
     }
     use rayon::prelude::*;
-    let rows_each = (buf.len() / row_len).div_ceil(threads);
+    let rows_each = (buf.len() / row_len).div_ceil(rayon::current_num_threads());
     buf.par_chunks_mut(rows_each * row_len).for_each(|rows| softmax_rows_padded(rows, row_len, padded_len));
 }
 

@@ -349,7 +349,7 @@ impl TiledConv {
         // Units of work: (pair of L-channel blocks, output row), the pairs of a group row by row.
         // Pairs never overlap, so no two units write the same output element.
         let units = g.pairs(self.isa.lanes()) * ho;
-        if rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1 {
+        if crate::tune::on_a_shared_pool() {
             use rayon::prelude::*;
             (0..units).into_par_iter().with_min_len(2).for_each(|u| job.unit(u));
         } else {
@@ -397,7 +397,7 @@ impl TiledConv {
                 }
             }
         };
-        if rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1 {
+        if crate::tune::on_a_shared_pool() {
             use rayon::prelude::*;
             padded.par_chunks_exact_mut(wp * cb).enumerate().with_min_len(8).for_each(|(r, dst)| fill(r, dst));
         } else {

@@ -135,6 +135,34 @@ pub fn rewrite(model: &mut TypedModel) -> TractResult<usize> {
         + plane_downsamples(model)?)
 }
 
+/// Whether the caller runs on a worker of a rayon pool of more than one (as `Policy` runs its
+/// plan with more than one thread): where the kernels of our ops split their work over the pool.
+pub fn on_a_shared_pool() -> bool {
+    rayon::current_thread_index().is_some() && rayon::current_num_threads() > 1
+}
+
+/// Replaces every node whose op is an `O` by the op `replacement` makes of it, on the same inputs
+/// (`TypedModelPatch::replace_single_op`; a patch labelled `what` and the node's name), skipping
+/// the nodes it gives `None` for. Returns how many it replaced. The loop of [`plane_max_pools`]
+/// and [`plane_downsamples`], whose `replacement` says what they take.
+pub(crate) fn replace_each<O: Op, N: TypedOp>(
+    model: &mut TypedModel,
+    what: &str,
+    mut replacement: impl FnMut(&TypedModel, &TypedNode, &O) -> TractResult<Option<N>>,
+) -> TractResult<usize> {
+    let mut replaced = 0;
+    for id in model.eval_order()? {
+        let node = model.node(id);
+        let Some(op) = node.op_as::<O>() else { continue };
+        let Some(new) = replacement(model, node, op)? else { continue };
+        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs, new)?
+            .with_context(format!("{what} for {}", node.name));
+        patch.apply(model)?;
+        replaced += 1;
+    }
+    Ok(replaced)
+}
+
 /// Runs every f32 2-D convolution that [`TiledConv`] takes as one, with the Relu that follows it
 /// folded in. Returns how many nodes it rewired. Call it on a decluttered model, before
 /// `into_optimized`.
